@@ -1,0 +1,37 @@
+# Every target builds its own virtual environment first, so a fresh clone needs nothing else.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
+export PYTHONUNBUFFERED := 1
+
+.PHONY: venv test lint format train-multistep train-onestep pretrain-vae bench-sim plot-throws clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+test: venv
+	$(BIN)/python -m pytest -n 2 --durations=15 tests
+
+lint: venv
+	$(BIN)/ruff check ppt experiments tests
+	$(BIN)/ruff format --check ppt experiments tests
+
+format: venv
+	$(BIN)/ruff format ppt experiments tests
+	$(BIN)/ruff check --fix ppt experiments tests
+
+bench-sim: venv
+	$(BIN)/python experiments/bench_sim.py
+
+plot-throws: venv
+	$(BIN)/python experiments/plot_throws.py
+
+clean:
+	rm -rf $(VENV) .cache .pytest_cache .ruff_cache

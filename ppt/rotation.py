@@ -1,0 +1,62 @@
+"""Quaternion helpers with MuJoCo's conventions: (w, x, y, z), active rotations, unit norm."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def normalize(q: jax.Array) -> jax.Array:
+    return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+    """(4,) quaternion -> (3, 3) rotation matrix (normalizes first, as mj_kinematics does)."""
+    w, x, y, z = normalize(q)
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def axis_angle(axis: jax.Array, angle: jax.Array) -> jax.Array:
+    """Quaternion of a rotation by ``angle`` (radians) about the unit vector ``axis``."""
+    half = 0.5 * angle
+    return jnp.concatenate([jnp.cos(half)[..., None], axis * jnp.sin(half)[..., None]], axis=-1)
+
+
+def quat_integrate(q: jax.Array, omega: jax.Array, dt: jax.Array) -> jax.Array:
+    """Rotate q by a body-frame angular velocity omega (3,) for dt (mju_quatIntegrate).
+
+    The zero-rotation branch is written so that gradients stay finite at omega = 0.
+    """
+    sq = jnp.sum(omega * omega)
+    safe = sq > 1e-30
+    norm = jnp.sqrt(jnp.where(safe, sq, 1.0))
+    axis = jnp.where(safe, omega / norm, jnp.array([1.0, 0.0, 0.0], omega.dtype))
+    dq = axis_angle(axis, jnp.where(safe, norm * dt, 0.0))
+    return quat_mul(normalize(q), dq)
+
+
+def rotate(q: jax.Array, v: jax.Array) -> jax.Array:
+    """Apply quaternion q (..., 4) to vector v (..., 3)."""
+    qv = jnp.concatenate([jnp.zeros_like(v[..., :1]), v], axis=-1)
+    conj = q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+    return quat_mul(quat_mul(q, qv), conj)[..., 1:]

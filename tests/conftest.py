@@ -1,0 +1,10 @@
+"""CPU-only test settings: a persistent compilation cache, so each program compiles once."""
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ.get("JAX_COMPILATION_CACHE_DIR", ".cache/jax"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
