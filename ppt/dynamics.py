@@ -14,7 +14,7 @@ manifold), so a throw lands where MuJoCo C's does.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

@@ -14,7 +14,7 @@ and viscosity 0, and the fleet keeps the air and MuJoCo's per-geom fluid coeffic
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -88,7 +88,9 @@ def build_spec(design: PlaneDesign, physics: PhysicsConfig = PhysicsConfig()) ->
     opt.gravity = [0.0, 0.0, -physics.gravity]
     opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT  # a flight ends at the ground test
 
-    spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[20, 20, 0.1], rgba=[0.3, 0.4, 0.5, 1])
+    spec.worldbody.add_geom(
+        name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[20, 20, 0.1], rgba=[0.3, 0.4, 0.5, 1]
+    )
     body = spec.worldbody.add_body(name="plane", pos=[0, 0, 3])
     body.add_freejoint(name="flight")
     body.explicitinertial = True

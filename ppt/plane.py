@@ -13,7 +13,7 @@ wing surface: their z follows from x and y, as in the paper's appendix A.3.
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -43,8 +43,8 @@ _BASE_VERTICES = {
     "A'": (0.012, 0.0, 0.046),
     "B": (-0.095, 0.0, 0.05),
     "B'": (0.095, 0.0, 0.05),
-    "C": (-0.095, -0.04, 0.058),
-    "C'": (0.095, -0.04, 0.058),
+    "C": (-0.095, -0.04, 0.062),
+    "C'": (0.095, -0.04, 0.062),
     "M": (-0.02, 0.25, 0.0),
     "M'": (0.02, 0.25, 0.0),
 }
@@ -86,14 +86,19 @@ def project_mass_points(vertices: jax.Array) -> jax.Array:
         a, b, c = (vertices[..., vertex_index(v), :] for v in dict(PANELS)[wing])
         normal = jnp.cross(b - a, c - a)
         p = vertices[..., vertex_index(point), :]
-        z = a[..., 2] - (normal[..., 0] * (p[..., 0] - a[..., 0]) + normal[..., 1] * (p[..., 1] - a[..., 1])) / normal[..., 2]
+        z = (
+            a[..., 2]
+            - (normal[..., 0] * (p[..., 0] - a[..., 0]) + normal[..., 1] * (p[..., 1] - a[..., 1])) / normal[..., 2]
+        )
         out = out.at[..., vertex_index(point), 2].set(z)
     return out
 
 
 def base_design() -> PlaneDesign:
     """The symmetric dart that every randomized design perturbs."""
-    vertices = jnp.asarray([_BASE_VERTICES[n] for n in VERTEX_NAMES], dtype=jnp.float64 if jax.config.x64_enabled else jnp.float32)
+    vertices = jnp.asarray(
+        [_BASE_VERTICES[n] for n in VERTEX_NAMES], dtype=jnp.float64 if jax.config.x64_enabled else jnp.float32
+    )
     return PlaneDesign(vertices=project_mass_points(vertices))
 
 
@@ -229,7 +234,7 @@ def plane_geometry(design: PlaneDesign, paper: PaperSpec = PaperSpec()) -> Plane
     # One ellipsoid per panel: same centroid and principal directions as the triangle, in-plane
     # semi-axes proportional to the triangle's radii of gyration, scaled to the triangle's area.
     mats, semiaxes = [], []
-    for t, m, a in zip(tris, panel_mass, area):
+    for t, a in zip(tris, area):
         cov = _triangle_second_moment(t - t.mean(axis=0), 1.0)
         evals, evecs = np.linalg.eigh(cov)  # ascending; the smallest is the normal's (zero)
         major, minor = evecs[:, 2], evecs[:, 1]

@@ -45,9 +45,9 @@ class ActionBounds:
         for name, (lo, hi) in (("pitch", self.pitch), ("yaw", self.yaw), ("speed", self.speed)):
             if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
                 raise ValueError(f"{name} bounds must be finite with low < high, got ({lo}, {hi})")
-        if not (-90 <= self.pitch[0] and self.pitch[1] <= 90):
+        if not (self.pitch[0] >= -90 and self.pitch[1] <= 90):
             raise ValueError(f"pitch bounds must lie in [-90, 90] degrees, got {self.pitch}")
-        if not (-180 <= self.yaw[0] and self.yaw[1] <= 180):
+        if not (self.yaw[0] >= -180 and self.yaw[1] <= 180):
             raise ValueError(f"yaw bounds must lie in [-180, 180] degrees, got {self.yaw}")
         if not (self.speed[0] >= 0 and self.speed[1] <= 30):
             raise ValueError(f"speed bounds must lie in [0, 30] m/s, got {self.speed}")
@@ -185,7 +185,7 @@ def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConf
     carry = _Carry(
         qpos=qpos, qvel=qvel, low=lowest_height(world, qpos), time=zero,
         min_distance=jnp.linalg.norm(qpos[:3] - target), landing_position=qpos[:3], landing_time=zero,
-        landed=jnp.array(False), diverged=jnp.array(False),
+        landed=jnp.array(False), diverged=~(jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))),
     )  # fmt: skip
     carry, (points, flying) = jax.lax.scan(record, carry, None, length=config.record_points - 1)
     last = jnp.concatenate([carry.qpos[:3], carry.qvel[:3], carry.qpos[3:7]])
@@ -214,6 +214,8 @@ def throw(fleet: Fleet, launch: Launch, target: jax.Array, config: FlightConfig 
     The fleet must hold exactly B designs (``fleet.take(design_index)`` picks them).
     """
     if fleet.num_designs != launch.position.shape[0]:
-        raise ValueError(f"fleet has {fleet.num_designs} designs for {launch.position.shape[0]} launches: use fleet.take")
+        raise ValueError(
+            f"fleet has {fleet.num_designs} designs for {launch.position.shape[0]} launches: use fleet.take"
+        )
     fly = jax.vmap(functools.partial(_fly_one, config=config), in_axes=(fleet.in_axes(), 0, 0))
     return fly(fleet, launch, jnp.broadcast_to(target, launch.position.shape))

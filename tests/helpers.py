@@ -18,7 +18,9 @@ def random_states(rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.
     return qpos, qvel
 
 
-def mujoco_throw(design: PlaneDesign, physics: PhysicsConfig, qpos: np.ndarray, qvel: np.ndarray, max_time: float = 6.0):
+def mujoco_throw(
+    design: PlaneDesign, physics: PhysicsConfig, qpos: np.ndarray, qvel: np.ndarray, max_time: float = 6.0
+):
     """MuJoCo C's flight of one plane to the ground: (landing point interpolated as ppt does, time)."""
     m = build_mj_model(design, physics)
     d = mujoco.MjData(m)

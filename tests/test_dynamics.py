@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-
 from helpers import random_states
+
 from ppt.dynamics import qacc, step_fn
 from ppt.model import PhysicsConfig, build_fleet, build_mj_model
 from ppt.plane import sample_designs
@@ -26,8 +26,9 @@ def test_one_step_matches_mujoco_c_in_float64(integrator):
         worlds = build_fleet(designs, physics).take(jnp.repeat(jnp.arange(DESIGNS), STATES))
         qpos, qvel = random_states(np.random.default_rng(20), DESIGNS * STATES)
         ref_pos, ref_vel, ref_acc = np.zeros_like(qpos), np.zeros_like(qvel), np.zeros_like(qvel)
+        models = [build_mj_model(designs[i], physics) for i in range(DESIGNS)]
         for k in range(DESIGNS * STATES):
-            m = build_mj_model(designs[k // STATES], physics) if k % STATES == 0 else m
+            m = models[k // STATES]
             d = mujoco.MjData(m)
             d.qpos[:], d.qvel[:] = qpos[k], qvel[k]
             mujoco.mj_forward(m, d)

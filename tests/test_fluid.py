@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-
 from helpers import random_states
+
 from ppt.fluid import fluid_qfrc
 from ppt.model import PhysicsConfig, build_fleet, build_mj_model
 from ppt.plane import sample_designs
@@ -32,7 +32,9 @@ def _max_relative_error(physics: PhysicsConfig, x64: bool, seed: int) -> float:
                 mujoco.mj_forward(m, d)
                 reference[k] = d.qfrc_fluid
         worlds = fleet.take(jnp.repeat(jnp.arange(DESIGNS), STATES_PER_DESIGN))
-        ours = jax.jit(jax.vmap(fluid_qfrc, in_axes=(worlds.in_axes(), 0, 0)))(worlds, jnp.asarray(qpos), jnp.asarray(qvel))
+        ours = jax.jit(jax.vmap(fluid_qfrc, in_axes=(worlds.in_axes(), 0, 0)))(
+            worlds, jnp.asarray(qpos), jnp.asarray(qvel)
+        )
         err = np.linalg.norm(np.asarray(ours, np.float64) - reference, axis=1) / np.linalg.norm(reference, axis=1)
         assert np.all(np.isfinite(err))
         return float(err.max())

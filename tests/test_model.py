@@ -13,7 +13,9 @@ def test_mjcf_export_loads_in_plain_mujoco_and_is_the_same_model():
     ref = build_mj_model(design)
     loaded = mujoco.MjModel.from_xml_string(to_mjcf(design))
     for field in ("body_mass", "body_inertia", "geom_size", "geom_pos", "geom_fluid"):
-        np.testing.assert_allclose(getattr(loaded, field), getattr(ref, field), rtol=1e-5, atol=1e-9, err_msg=field)  # XML keeps 6 digits
+        np.testing.assert_allclose(
+            getattr(loaded, field), getattr(ref, field), rtol=1e-5, atol=1e-9, err_msg=field
+        )  # XML keeps 6 digits
     assert loaded.opt.density == pytest.approx(1.204)
     assert loaded.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
 

@@ -1,0 +1,130 @@
+"""Whole throws: against MuJoCo C, across time steps, over the action bounds, and as a glider."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import mujoco_throw
+
+from ppt.model import PhysicsConfig, build_fleet
+from ppt.plane import base_design
+from ppt.rotation import quat_to_mat
+from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw
+
+LAUNCH = jnp.array([0.0, 0.0, 3.0])
+GLIDES = [[5.0, 0.0, 6.0], [5.0, 0.0, 8.0], [5.0, 0.0, 10.0], [10.0, 15.0, 8.0], [0.0, -20.0, 9.0]]
+TARGET = jnp.array([0.0, 8.0, 1.0])
+
+
+def _throw_base(actions, physics=PhysicsConfig(), config=FlightConfig()):
+    actions = jnp.asarray(actions)
+    fleet = build_fleet(base_design(), physics).take(jnp.zeros(len(actions), int))
+    return jax.jit(throw, static_argnums=3)(fleet, launch_from_action(actions, LAUNCH), TARGET, config)
+
+
+def test_throw_lands_where_mujoco_c_lands_in_float64():
+    with jax.enable_x64(True):
+        physics = PhysicsConfig()
+        flight = _throw_base(GLIDES, physics)
+        launch = launch_from_action(jnp.asarray(GLIDES), LAUNCH)
+        for i in range(len(GLIDES)):
+            qpos = np.concatenate([launch.position[i], launch.quat[i]])
+            qvel = np.concatenate([launch.velocity[i], np.zeros(3)])
+            point, time = mujoco_throw(base_design(), physics, qpos, qvel)
+            assert np.linalg.norm(np.asarray(flight.landing_position[i]) - point) < 1e-3
+            assert abs(float(flight.landing_time[i]) - time) < 1e-3
+
+
+def test_float32_throw_drifts_less_than_a_centimetre_from_float64():
+    flight32 = _throw_base(GLIDES)
+    with jax.enable_x64(True):
+        flight64 = _throw_base(GLIDES)
+    drift = np.linalg.norm(
+        np.asarray(flight32.landing_position, np.float64) - np.asarray(flight64.landing_position), axis=1
+    )
+    assert drift.max() < 0.01
+
+
+def test_halving_the_timestep_moves_the_landing_by_less_than_a_centimetre():
+    with jax.enable_x64(True):
+        coarse = _throw_base(GLIDES, PhysicsConfig(timestep=0.004))
+        fine = _throw_base(GLIDES, PhysicsConfig(timestep=0.002))
+    gap = np.linalg.norm(np.asarray(coarse.landing_position) - np.asarray(fine.landing_position), axis=1)
+    assert gap.max() < 0.01
+
+
+def test_no_launch_within_bounds_goes_unstable():
+    b = ActionBounds()
+    grid = np.stack(np.meshgrid(*[np.linspace(lo, hi, 4) for lo, hi in zip(b.low, b.high)]), -1).reshape(-1, 3)
+    flight = _throw_base(grid)
+    assert not np.any(flight.diverged)
+    assert np.all(flight.landed)
+    assert np.all(np.isfinite(flight.trajectory)) and np.all(np.isfinite(flight.min_distance))
+
+
+def test_base_dart_glides_without_tumbling():
+    speeds = [6.0, 8.0, 10.0]
+    flight = _throw_base([[0.0, 0.0, s] for s in speeds])
+    reach = np.linalg.norm(np.asarray(flight.landing_position[:, :2]), axis=1)
+    assert np.all((reach > 5.0) & (reach < 12.0)), reach
+    assert np.all((reach / 3.0 > 3.0) & (reach / 3.0 < 6.0)), reach / 3.0  # range over launch height
+    for traj, mask in zip(np.asarray(flight.trajectory), np.asarray(flight.mask)):
+        points = traj[mask]
+        mats = np.asarray(jax.vmap(quat_to_mat)(jnp.asarray(points[:, 6:10])))
+        assert np.all(mats[:, 2, 2] > 0.5)  # the wings' normal keeps pointing up: no roll-over
+        pitch = np.degrees(np.arcsin(np.clip(mats[:, 2, 1], -1, 1)))
+        assert np.all(np.abs(pitch) < 75)  # no loop, no nose dive past vertical
+        # Still gliding over the second half of the flight, once the launch speed has bled off.
+        half = points[len(points) // 2 :]
+        run = np.linalg.norm(half[-1, :2] - half[0, :2])
+        drop = half[0, 2] - half[-1, 2]
+        assert 1.8 < run / drop < 7.0, run / drop
+
+
+def test_outputs_are_consistent():
+    flight = _throw_base(GLIDES)
+    mask = np.asarray(flight.mask)
+    assert mask.shape == (len(GLIDES), FlightConfig().record_points)
+    assert np.all(mask[:, 0])  # the launch is a point of the flight
+    assert np.all(np.diff(mask.astype(int), axis=1) <= 0)  # valid points form a prefix
+    traj = np.asarray(flight.trajectory)
+    for i in range(len(GLIDES)):
+        last = traj[i, mask[i].sum() - 1]
+        assert last[2] < 0.2  # the last valid point is at touchdown
+        dist = np.linalg.norm(traj[i, mask[i], :3] - np.asarray(TARGET), axis=1).min()
+        assert float(flight.min_distance[i]) <= dist + 1e-6  # every step counts, not only the recorded ones
+    np.testing.assert_allclose(flight.landing_position[:, 2], flight.landing_position[:, 2].mean(), atol=0.06)
+
+
+def test_out_of_bound_actions_are_clipped():
+    b = ActionBounds()
+    wild = jnp.array([[200.0, -300.0, 99.0]])
+    clipped = jnp.array([[b.pitch[1], b.yaw[0], b.speed[1]]])
+    a, c = launch_from_action(wild, LAUNCH), launch_from_action(clipped, LAUNCH)
+    np.testing.assert_allclose(a.quat, c.quat)
+    np.testing.assert_allclose(a.velocity, c.velocity)
+
+
+def test_non_finite_states_are_flagged_and_never_look_valid():
+    fleet = build_fleet(base_design()).take(jnp.zeros(3, int))
+    fleet = fleet.replace(geom_fluid=fleet.geom_fluid.at[1].set(jnp.inf))  # world 1's air is broken
+    launch = launch_from_action(jnp.asarray(GLIDES[:3]), LAUNCH)
+    launch = launch.replace(velocity=launch.velocity.at[2, 0].set(jnp.nan))  # world 2 starts broken
+    flight = jax.jit(throw)(fleet, launch, TARGET)
+    assert list(np.asarray(flight.diverged)) == [False, True, True]
+    assert np.isfinite(flight.min_distance[0]) and np.all(np.isnan(flight.min_distance[1:]))
+    assert np.all(np.isnan(flight.landing_position[1:])) and np.all(np.isnan(flight.landing_time[1:]))
+    assert int(flight.mask[1].sum()) == 1  # only the (finite) launch point
+    assert int(flight.mask[2].sum()) == 0
+    assert np.all(np.isfinite(np.asarray(flight.trajectory)[flight.mask]))
+
+
+def test_bad_flight_configs_are_rejected():
+    with pytest.raises(ValueError, match="engine"):
+        FlightConfig(engine="bullet")
+    with pytest.raises(ValueError, match="record_points"):
+        FlightConfig(record_points=1)
+    with pytest.raises(ValueError, match="pitch"):
+        ActionBounds(pitch=(10.0, -10.0))
+    with pytest.raises(ValueError, match="designs for"):
+        throw(build_fleet(base_design()), launch_from_action(jnp.zeros((2, 3)), LAUNCH), TARGET)
