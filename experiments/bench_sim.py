@@ -37,7 +37,9 @@ def bench_ppt(batch: int, steps: int, distinct: int, physics: PhysicsConfig, unr
     config = FlightConfig(max_time=steps * physics.timestep, record_points=64, unroll=unroll)
     every = config.record_every(physics.timestep)
     total_steps = every * (config.record_points - 1)
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (batch, 3), minval=jnp.array([0.0, -20, 5]), maxval=jnp.array([20.0, 20, 10]))
+    actions = jax.random.uniform(
+        jax.random.PRNGKey(1), (batch, 3), minval=jnp.array([0.0, -20, 5]), maxval=jnp.array([20.0, 20, 10])
+    )
     launch = launch_from_action(actions, jnp.array([0.0, 0.0, 3.0]))
     target = jnp.array([0.0, 8.0, 1.0])
     index = jnp.arange(batch) % distinct
@@ -74,7 +76,7 @@ def bench_mujoco(batch: int, steps: int, distinct: int, physics: PhysicsConfig, 
     rng = np.random.default_rng(1)
     states = []
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    for i in range(batch):
+    for _ in range(batch):
         pitch, speed = np.deg2rad(rng.uniform(0, 20)), rng.uniform(5, 10)
         data.qpos[:] = [0, 0, 3, np.cos(pitch / 2), np.sin(pitch / 2), 0, 0]
         data.qvel[:] = [0, speed * np.cos(pitch), speed * np.sin(pitch), 0, 0, 0]
@@ -88,7 +90,13 @@ def bench_mujoco(batch: int, steps: int, distinct: int, physics: PhysicsConfig, 
     t0 = time.perf_counter()
     rollout.rollout(batch_models, datas, np.asarray(states), nstep=steps, state=out)
     wall = time.perf_counter() - t0
-    return {"batch": batch, "steps": steps, "wall_s": wall, "plane_steps_per_s": batch * steps / wall, "threads": threads}
+    return {
+        "batch": batch,
+        "steps": steps,
+        "wall_s": wall,
+        "plane_steps_per_s": batch * steps / wall,
+        "threads": threads,
+    }
 
 
 def main() -> None:

@@ -60,7 +60,9 @@ def main() -> None:
     drag_only = dataclasses.replace(lift, fluid_model="inertia_box")
     with_lift, without_lift = reference_flight(lift), reference_flight(drag_only)
     reach = [float(np.linalg.norm(np.asarray(f.landing_position[0, :2]))) for f in (with_lift, without_lift)]
-    print(f"reference throw, base design: {reach[0]:.2f} m with lift (ellipsoid model), {reach[1]:.2f} m drag only (inertia box)")
+    print(
+        f"reference throw, base design: {reach[0]:.2f} m with lift (ellipsoid model), {reach[1]:.2f} m drag only (inertia box)"
+    )
 
     designs = sample_designs(jax.random.PRNGKey(args.seed), args.designs)
     fleet = build_fleet(designs, lift)

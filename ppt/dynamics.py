@@ -22,7 +22,7 @@ from mujoco import mjx
 
 from ppt.fluid import PLANE_BODY, fluid_qfrc
 from ppt.model import Fleet
-from ppt.rotation import quat_integrate, quat_to_mat
+from ppt.rotation import mat_mul, mat_vec, quat_integrate, quat_to_mat
 
 ENGINES = ("freebody", "mjx")
 State = tuple[jax.Array, jax.Array]  # (qpos (7,), qvel (6,))
@@ -33,11 +33,14 @@ def qacc(world: Fleet, qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     m = world.model
     frc = fluid_qfrc(world, qpos, qvel)
     mass = m.body_mass[PLANE_BODY]
-    principal = quat_to_mat(m.body_iquat[PLANE_BODY])
-    inertia = principal @ jnp.diag(m.body_inertia[PLANE_BODY]) @ principal.T
+    principal = quat_to_mat(m.body_iquat[PLANE_BODY])  # body frame -> principal axes
+    diag = m.body_inertia[PLANE_BODY]
     omega = qvel[3:6]
+    # I = P diag P^T, so I w and I^-1 t are rotations and a diagonal scaling: no 3x3 solve.
+    inertia = mat_mul(principal * diag, principal.T)
+    inverse = mat_mul(principal / diag, principal.T)
     lin = m.opt.gravity + frc[:3] / mass
-    ang = jnp.linalg.solve(inertia, frc[3:6] - jnp.cross(omega, inertia @ omega))
+    ang = mat_vec(inverse, frc[3:6] - jnp.cross(omega, mat_vec(inertia, omega)))
     return jnp.concatenate([lin, ang])
 
 

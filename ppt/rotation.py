@@ -60,3 +60,18 @@ def rotate(q: jax.Array, v: jax.Array) -> jax.Array:
     qv = jnp.concatenate([jnp.zeros_like(v[..., :1]), v], axis=-1)
     conj = q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
     return quat_mul(quat_mul(q, qv), conj)[..., 1:]
+
+
+def mat_vec(m: jax.Array, v: jax.Array) -> jax.Array:
+    """m (..., 3, 3) times v (..., 3), written elementwise.
+
+    XLA lowers tiny batched dots to library calls (one kernel each on a GPU); a multiply and a
+    sum fuse with their neighbours. (Measured: worth it for loop constants, not inside the fluid
+    model, where XLA's CPU dots were twice as fast.)
+    """
+    return jnp.sum(m * v[..., None, :], axis=-1)
+
+
+def mat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a (..., 3, 3) times b (..., 3, 3), elementwise (see mat_vec)."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)

@@ -129,7 +129,8 @@ def launch_from_action(action: jax.Array, position: jax.Array, bounds: ActionBou
 
 def lowest_height(world: Fleet, qpos: jax.Array) -> jax.Array:
     """Height of the lowest corner of the paper above the ground."""
-    return qpos[2] + jnp.min((world.surface_vertices @ quat_to_mat(qpos[3:7]).T)[:, 2])
+    rot = quat_to_mat(qpos[3:7])
+    return qpos[2] + jnp.min(jnp.sum(world.surface_vertices * rot[2], axis=-1))
 
 
 @struct.dataclass
