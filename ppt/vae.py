@@ -1,0 +1,185 @@
+"""The paper's trajectory VAE in Flax: attention encoder, attention + LSTM decoder.
+
+A trajectory is (T, 10) points (position, velocity, quaternion) with a (T,) validity mask; padding
+is masked in attention, in the pooling and in the loss, so appending padding never changes a
+latent. Features are normalized with statistics computed from data (``Normalizer``) and kept with
+the parameters.
+
+Choices the paper leaves open:
+- pooling: the encoder's per-point features are averaged over valid points (masked mean);
+- reparameterization: z = mu + sigma * eps, the standard form (the paper writes sigma^2);
+- reconstruction: mean squared error on normalized features over valid points, i.e. a
+  unit-variance Gaussian log-likelihood up to a constant; the loss is that plus beta * KL.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from ppt.throw import TRAJECTORY_FEATURES
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+    features: int = TRAJECTORY_FEATURES
+    hidden: int = 16
+    latent: int = 8
+    heads: int = 2
+    beta: float = 1.0
+    learning_rate: float = 1e-3
+
+    def __post_init__(self):
+        for name in ("features", "hidden", "latent", "heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.hidden % self.heads:
+            raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        if not self.beta >= 0:
+            raise ValueError(f"beta must be >= 0, got {self.beta}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+
+
+@struct.dataclass
+class Normalizer:
+    """Per-feature mean and standard deviation of valid trajectory points."""
+
+    mean: jax.Array  # (F,)
+    std: jax.Array  # (F,)
+
+    @staticmethod
+    def fit(trajectories: jax.Array, mask: jax.Array) -> Normalizer:
+        w = mask[..., None].astype(trajectories.dtype)
+        count = jnp.maximum(w.sum(axis=tuple(range(w.ndim - 1))), 1.0)
+        mean = (trajectories * w).sum(axis=tuple(range(w.ndim - 1))) / count
+        var = (((trajectories - mean) ** 2) * w).sum(axis=tuple(range(w.ndim - 1))) / count
+        return Normalizer(mean=mean, std=jnp.sqrt(var) + 1e-3)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return (x - self.mean) / self.std
+
+
+def sinusoidal_encoding(length: int, dim: int) -> jax.Array:
+    """(length, dim) positional encoding of Vaswani et al."""
+    position = jnp.arange(length)[:, None]
+    freq = jnp.exp(-jnp.log(10000.0) * (2 * (jnp.arange(dim) // 2)) / dim)
+    angle = position * freq[None]
+    return jnp.where(jnp.arange(dim) % 2 == 0, jnp.sin(angle), jnp.cos(angle))
+
+
+def _attention_mask(mask: jax.Array) -> jax.Array:
+    return nn.make_attention_mask(mask, mask)
+
+
+class Encoder(nn.Module):
+    config: VAEConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """x (..., T, F) normalized, mask (..., T) -> mu, log_var (..., latent)."""
+        c = self.config
+        h = x + sinusoidal_encoding(x.shape[-2], x.shape[-1])
+        h = nn.relu(nn.Dense(c.hidden)(h))
+        h = nn.MultiHeadDotProductAttention(num_heads=c.heads, qkv_features=c.hidden)(h, h, mask=_attention_mask(mask))
+        h = nn.relu(nn.Dense(c.hidden)(h))
+        w = mask[..., None].astype(h.dtype)
+        pooled = (h * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
+        return nn.Dense(c.latent, name="mu")(pooled), nn.Dense(c.latent, name="log_var")(pooled)
+
+
+class Decoder(nn.Module):
+    config: VAEConfig
+
+    @nn.compact
+    def __call__(self, z: jax.Array, mask: jax.Array) -> jax.Array:
+        """z (..., latent), mask (..., T) -> reconstruction (..., T, F) in normalized units."""
+        c = self.config
+        length = mask.shape[-1]
+        h = nn.Dense(c.hidden)(z)[..., None, :]
+        h = jnp.broadcast_to(h, (*h.shape[:-2], length, c.hidden)) + sinusoidal_encoding(length, c.hidden)
+        h = nn.MultiHeadDotProductAttention(num_heads=c.heads, qkv_features=c.hidden)(h, h, mask=_attention_mask(mask))
+        h = nn.RNN(nn.OptimizedLSTMCell(c.hidden))(h)
+        return nn.Dense(c.features)(h)
+
+
+class TrajectoryVAE(nn.Module):
+    config: VAEConfig
+
+    def setup(self):
+        self.encoder = Encoder(self.config)
+        self.decoder = Decoder(self.config)
+
+    def __call__(self, x: jax.Array, mask: jax.Array, rng: jax.Array):
+        mu, log_var = self.encoder(x, mask)
+        z = mu + jnp.exp(0.5 * log_var) * jax.random.normal(rng, mu.shape, mu.dtype)
+        return self.decoder(z, mask), mu, log_var
+
+    def encode(self, x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return self.encoder(x, mask)
+
+
+@struct.dataclass
+class VAEState:
+    """Parameters, optimizer state and feature normalization: everything a saved VAE needs."""
+
+    params: Any
+    opt_state: Any
+    normalizer: Normalizer
+
+
+def _check(trajectories: jax.Array, mask: jax.Array, config: VAEConfig) -> None:
+    if trajectories.shape[-1] != config.features:
+        raise ValueError(
+            f"trajectories have {trajectories.shape[-1]} features per point, the VAE expects {config.features}"
+        )
+    if trajectories.shape[:-1] != mask.shape:
+        raise ValueError(f"mask shape {mask.shape} does not match trajectories {trajectories.shape[:-1]}")
+
+
+def optimizer(config: VAEConfig) -> optax.GradientTransformation:
+    return optax.adam(config.learning_rate)
+
+
+def init(rng: jax.Array, trajectories: jax.Array, mask: jax.Array, config: VAEConfig = VAEConfig()) -> VAEState:
+    """Fresh parameters; normalization fitted to (a sample of) the given trajectories (N, T, F)."""
+    _check(trajectories, mask, config)
+    init_rng, sample_rng = jax.random.split(rng)
+    params = TrajectoryVAE(config).init(init_rng, trajectories[:1], mask[:1], sample_rng)["params"]
+    return VAEState(
+        params=params, opt_state=optimizer(config).init(params), normalizer=Normalizer.fit(trajectories, mask)
+    )
+
+
+def encode(state: VAEState, trajectories: jax.Array, mask: jax.Array, config: VAEConfig = VAEConfig()):
+    """Latent mean and log-variance (..., latent) of trajectories (..., T, F); no decoder runs."""
+    _check(trajectories, mask, config)
+    x = state.normalizer(trajectories)
+    return TrajectoryVAE(config).apply({"params": state.params}, x, mask, method=TrajectoryVAE.encode)
+
+
+def loss(params, normalizer: Normalizer, trajectories, mask, rng, config: VAEConfig = VAEConfig()):
+    """beta-VAE loss and its parts: masked MSE (per valid point and feature) + beta * KL."""
+    x = normalizer(trajectories)
+    recon, mu, log_var = TrajectoryVAE(config).apply({"params": params}, x, mask, rng)
+    w = mask[..., None].astype(x.dtype)
+    mse = ((recon - x) ** 2 * w).sum() / jnp.maximum(w.sum() * x.shape[-1], 1.0)
+    kl = jnp.mean(-0.5 * jnp.sum(1 + log_var - mu**2 - jnp.exp(log_var), axis=-1))
+    return mse + config.beta * kl, {"reconstruction": mse, "kl": kl}
+
+
+def update(state: VAEState, trajectories, mask, rng, config: VAEConfig = VAEConfig()):
+    """One Adam step on a batch (N, T, F): pure and jittable, for fusing into a training step."""
+    _check(trajectories, mask, config)
+    (total, parts), grads = jax.value_and_grad(loss, has_aux=True)(
+        state.params, state.normalizer, trajectories, mask, rng, config
+    )
+    updates, opt_state = optimizer(config).update(grads, state.opt_state, state.params)
+    new = state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state)
+    return new, {"loss": total, **parts}
