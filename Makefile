@@ -33,5 +33,8 @@ bench-sim: venv
 plot-throws: venv
 	$(BIN)/python experiments/plot_throws.py
 
+pretrain-vae: venv
+	$(BIN)/python experiments/pretrain_vae.py
+
 clean:
 	rm -rf $(VENV) .cache .pytest_cache .ruff_cache
