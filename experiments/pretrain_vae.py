@@ -83,7 +83,9 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=15)
     parser.add_argument("--batch", type=int, default=128)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
-    parser.add_argument("--beta", type=float, default=1.0)
+    parser.add_argument(
+        "--beta", type=float, default=0.01, help="KL weight; at 1 the posterior collapses (docs/vae.md)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="run folder (default runs/vae-<time>)")
     args = parser.parse_args()
