@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv test lint format train-multistep train-onestep pretrain-vae bench-sim plot-throws clean
+.PHONY: venv test lint format train-multistep train-onestep sweep pretrain-vae range-search bench-sim bench-train plot-throws clean
 
 venv: $(STAMP)
 
@@ -26,6 +26,22 @@ lint: venv
 format: venv
 	$(BIN)/ruff format ppt experiments tests
 	$(BIN)/ruff check --fix ppt experiments tests
+
+# ARGS passes options and overrides through, e.g. make train-onestep ARGS="history=0 seed=3"
+train-multistep: venv
+	$(BIN)/python -m ppt.train --setting multistep $(ARGS)
+
+train-onestep: venv
+	$(BIN)/python -m ppt.train --setting onestep $(ARGS)
+
+sweep: venv
+	$(BIN)/python experiments/sweep.py $(ARGS)
+
+range-search: venv
+	$(BIN)/python experiments/range_search.py $(ARGS)
+
+bench-train: venv
+	$(BIN)/python experiments/bench_train.py $(ARGS)
 
 bench-sim: venv
 	$(BIN)/python experiments/bench_sim.py

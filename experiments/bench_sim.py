@@ -30,6 +30,8 @@ from ppt.plane import sample_designs
 from ppt.throw import FlightConfig, launch_from_action, throw
 from ppt.versions import versions
 
+LAUNCH_HEIGHT = 100.0  # m
+
 
 def bench_ppt(batch: int, steps: int, distinct: int, physics: PhysicsConfig, unroll: int, repeats: int) -> dict:
     designs = sample_designs(jax.random.PRNGKey(0), distinct)
@@ -40,8 +42,9 @@ def bench_ppt(batch: int, steps: int, distinct: int, physics: PhysicsConfig, unr
     actions = jax.random.uniform(
         jax.random.PRNGKey(1), (batch, 3), minval=jnp.array([0.0, -20, 5]), maxval=jnp.array([20.0, 20, 10])
     )
-    launch = launch_from_action(actions, jnp.array([0.0, 0.0, 3.0]))
-    target = jnp.array([0.0, 8.0, 1.0])
+    # Launched high enough that no plane lands within the steps: every batch runs all of them.
+    launch = launch_from_action(actions, jnp.array([0.0, 0.0, LAUNCH_HEIGHT]))
+    target = jnp.array([0.0, 8.0, LAUNCH_HEIGHT - 2.0])
     index = jnp.arange(batch) % distinct
 
     @jax.jit
@@ -78,7 +81,7 @@ def bench_mujoco(batch: int, steps: int, distinct: int, physics: PhysicsConfig, 
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     for _ in range(batch):
         pitch, speed = np.deg2rad(rng.uniform(0, 20)), rng.uniform(5, 10)
-        data.qpos[:] = [0, 0, 3, np.cos(pitch / 2), np.sin(pitch / 2), 0, 0]
+        data.qpos[:] = [0, 0, LAUNCH_HEIGHT, np.cos(pitch / 2), np.sin(pitch / 2), 0, 0]
         data.qvel[:] = [0, speed * np.cos(pitch), speed * np.sin(pitch), 0, 0, 0]
         state = np.zeros(mujoco.mj_stateSize(models[0], spec))
         mujoco.mj_getState(models[0], data, state, spec)

@@ -109,8 +109,9 @@ def _around_base(name: str, half_widths: tuple[float, float, float]) -> tuple[tu
 def _default_intervals() -> dict[str, tuple[tuple[float, float], ...]]:
     out = {}
     for side in ("", "'"):
-        out["B" + side] = (*_around_base("B" + side, (0.005, 0.005, 0.0))[:2], (0.04, 0.06))  # the report's
-        out["C" + side] = (*_around_base("C" + side, (0.005, 0.005, 0.0))[:2], (0.043, 0.063))  # the report's
+        # z of B, B', C, C': DesignRanges.wing_tip_z and winglet_z (the report's ranges) replace these.
+        out["B" + side] = _around_base("B" + side, (0.005, 0.005, 0.0))
+        out["C" + side] = _around_base("C" + side, (0.005, 0.005, 0.0))
         out["M" + side] = _around_base("M" + side, (0.01, 0.02, 0.0))
     return out
 
@@ -122,11 +123,15 @@ class DesignRanges:
     Every vertex coordinate is drawn independently, so designs are asymmetric; vertices not named
     stay at the base design. Defaults: B/B' z in (0.04, 0.06) and C/C' z in (0.043, 0.063), as in
     the report; B, C x and y within 5 mm of the base; M, M' within 1 cm (x) and 2 cm (y). The z of
-    M and M' is not free (they stay on the wing). ``scale`` shrinks (< 1) or widens (> 1) every
-    interval about its midpoint, for parameter-range searches.
+    M and M' is not free (they stay on the wing). ``wing_tip_z`` and ``winglet_z``, the two
+    parameters the report names, replace the z intervals of B, B' and C, C' (so they can be set
+    from the command line); ``scale`` shrinks (< 1) or widens (> 1) every interval about its
+    midpoint, for parameter-range searches.
     """
 
     intervals: Mapping[str, tuple[tuple[float, float], ...]] = dataclasses.field(default_factory=_default_intervals)
+    wing_tip_z: tuple[float, float] = (0.04, 0.06)
+    winglet_z: tuple[float, float] = (0.043, 0.063)
     scale: float = 1.0
 
     def __post_init__(self):
@@ -139,6 +144,9 @@ class DesignRanges:
                     raise ValueError(f"interval of {name}.{axis} must be finite with low <= high, got ({lo}, {hi})")
                 if hi - lo > 0.06:
                     raise ValueError(f"interval of {name}.{axis} is wider than 6 cm and would fold the dart inside out")
+        for name, (lo, hi) in (("wing_tip_z", self.wing_tip_z), ("winglet_z", self.winglet_z)):
+            if not (np.isfinite(lo) and np.isfinite(hi) and 0.02 <= lo <= hi <= 0.08):
+                raise ValueError(f"{name} must satisfy 0.02 <= low <= high <= 0.08 m, got ({lo}, {hi})")
         if not (np.isfinite(self.scale) and 0 <= self.scale <= 3):
             raise ValueError(f"scale must be in [0, 3], got {self.scale}")
 
@@ -149,6 +157,9 @@ class DesignRanges:
         for name, box in self.intervals.items():
             i = vertex_index(name)
             lo[i], hi[i] = np.asarray(box, np.float64).T
+        for names, (z_lo, z_hi) in ((("B", "B'"), self.wing_tip_z), (("C", "C'"), self.winglet_z)):
+            for name in names:
+                lo[vertex_index(name), 2], hi[vertex_index(name), 2] = z_lo, z_hi
         mid, half = (lo + hi) / 2, (hi - lo) / 2 * self.scale
         return mid - half, mid + half
 

@@ -176,11 +176,15 @@ def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConf
             diverged=c.diverged | (flying & ~finite),
         )
 
-    def record(c: _Carry, _):
-        point = jnp.concatenate([c.qpos[:3], c.qvel[:3], c.qpos[3:7]])
-        was_flying = ~(c.landed | c.diverged)
-        c_next = jax.lax.fori_loop(0, every, physics_step, c, unroll=min(config.unroll, every))
-        return c_next, (point, was_flying)
+    def flying(state) -> jax.Array:
+        index, c, _ = state
+        return (index < config.record_points - 1) & ~(c.landed | c.diverged)
+
+    def record(state):
+        index, c, points = state
+        points = points.at[index].set(jnp.concatenate([c.qpos[:3], c.qvel[:3], c.qpos[3:7]]))
+        c = jax.lax.fori_loop(0, every, physics_step, c, unroll=min(config.unroll, every))
+        return index + 1, c, points
 
     zero = jnp.zeros((), qpos.dtype)
     carry = _Carry(
@@ -188,13 +192,15 @@ def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConf
         min_distance=jnp.linalg.norm(qpos[:3] - target), landing_position=qpos[:3], landing_time=zero,
         landed=jnp.array(False), diverged=~(jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))),
     )  # fmt: skip
-    carry, (points, flying) = jax.lax.scan(record, carry, None, length=config.record_points - 1)
+    # A while loop: under vmap a batch stops as soon as its last plane is down, not at max_time.
+    empty = jnp.zeros((config.record_points, TRAJECTORY_FEATURES), qpos.dtype)
+    recorded, carry, points = jax.lax.while_loop(flying, record, (jnp.zeros((), jnp.int32), carry, empty))
     last = jnp.concatenate([carry.qpos[:3], carry.qvel[:3], carry.qpos[3:7]])
-    trajectory = jnp.concatenate([points, last[None]])
+    in_flight = jnp.arange(config.record_points) < recorded
+    trajectory = jnp.where(in_flight[:, None], points, last)
     # In-flight points form a prefix; the state after them (the touchdown, or the last state when
     # time ran out) is valid too, unless the flight diverged.
-    valid = jnp.sum(flying) + ~carry.diverged
-    mask = jnp.arange(config.record_points) < valid
+    mask = jnp.arange(config.record_points) < recorded + ~carry.diverged
     nan = jnp.full((), jnp.nan, qpos.dtype)
     landing_position = jnp.where(carry.landed, carry.landing_position, carry.qpos[:3])
     landing_time = jnp.where(carry.landed, carry.landing_time, carry.time)

@@ -1,0 +1,89 @@
+"""Training speed: the fused step, a whole run end to end, and many seeds against one.
+
+    python experiments/bench_train.py [--preset fast] [--seeds 16] [--json out.json] [key=value ...]
+
+In one process, for the config's multistep setting: (1) compile time and steady wall time of
+one chunk of fused steps, as throws/s; (2) ``jax.jit(train)`` for the whole run (the paper's
+15000 episodes x 6 throws under ``fast``), compile and run timed apart and together; (3) the same
+run for ``--seeds`` seeds vmapped, against one seed's time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ppt.config import PRESETS, override, preset, to_dict
+from ppt.learner import make_train
+from ppt.train import build_fleets, default_preset
+from ppt.versions import versions
+
+
+def _timed(fn, *args):
+    started = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - started
+
+
+def _compile(fn, *args):
+    started = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - started
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("overrides", nargs="*")
+    p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
+    p.add_argument("--setting", default="multistep")
+    p.add_argument("--seeds", type=int, default=16)
+    p.add_argument("--skip-full", action="store_true", help="only the fused step")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    config = override(preset(default_preset() if args.preset == "auto" else args.preset, args.setting), args.overrides)
+    fleets = build_fleets(config)
+    trainer = make_train(config, fleets[0])
+    key = jax.random.PRNGKey(0)
+    result = {"config": to_dict(config), "device": str(jax.devices()[0]), "date": time.strftime("%Y-%m-%d"),
+              "versions": versions(), "throws_per_run": config.throws, "steps_per_run": config.steps}  # fmt: skip
+
+    state = jax.jit(trainer.init)(key)
+    chunk, compile_chunk = _compile(trainer.chunk, state)
+    (state, _), _ = _timed(chunk, state)  # warm
+    (state, _), seconds = _timed(chunk, state)
+    result["fused_step"] = {
+        "compile_s": compile_chunk, "steps": config.log_every, "seconds": seconds,
+        "seconds_per_step": seconds / config.log_every, "throws_per_s": config.log_every * config.envs / seconds,
+    }  # fmt: skip
+    print(json.dumps(result["fused_step"]), flush=True)
+
+    if not args.skip_full:
+        started = time.perf_counter()
+        train, compile_one = _compile(trainer.train, key)
+        (_, metrics), run_one = _timed(train, key)
+        result["one_seed"] = {"compile_s": compile_one, "run_s": run_one, "end_to_end_s": time.perf_counter() - started,
+                              "throws_per_s": config.throws / run_one,
+                              "final_miss_m": float(np.mean(np.asarray(metrics["miss"])[-config.episode_throws :]))}  # fmt: skip
+        print(json.dumps(result["one_seed"]), flush=True)
+        keys = jax.random.split(key, args.seeds)
+        started = time.perf_counter()
+        train_many, compile_many = _compile(jax.vmap(trainer.train), keys)
+        _, run_many = _timed(train_many, keys)
+        result["many_seeds"] = {"seeds": args.seeds, "compile_s": compile_many, "run_s": run_many,
+                                "end_to_end_s": time.perf_counter() - started,
+                                "time_ratio_vs_one_seed": run_many / run_one,
+                                "throws_per_s": args.seeds * config.throws / run_many}  # fmt: skip
+        print(json.dumps(result["many_seeds"]), flush=True)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,308 @@
+"""Training configuration: one frozen dataclass tree, presets, and typed command-line overrides.
+
+Every setting lives in ``TrainConfig`` (nested: ``sac``, ``vae``, ``task``, ``flight``,
+``physics``, ``ranges``). Presets are complete configs; ``override`` applies ``key=value``
+strings with dotted keys (``sac.learning_rate=1e-3``), parsing each value by the field's type and
+rebuilding the dataclasses, so every validation runs before anything compiles. Configs round-trip
+through JSON (``to_dict``/``from_dict``), which is how a run folder records and resumes them.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ppt.model import PhysicsConfig
+from ppt.plane import DesignRanges
+from ppt.sac import SACConfig
+from ppt.task import TaskConfig
+from ppt.throw import FlightConfig
+from ppt.vae import VAEConfig
+
+SETTINGS = ("onestep", "multistep")
+
+
+class ConfigError(ValueError):
+    """A config that cannot be built; its message is one line meant for the user."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run.
+
+    setting: ``onestep`` (episodes of one throw; each of the ``designs`` planes in the store keeps
+      its previous throws across episodes) or ``multistep`` (episodes of ``history + 1`` throws of
+      one plane, the history empty at the start of each episode).
+    history: n, the number of previous throws whose latents the agent sees.
+    envs: planes thrown in parallel per training step; ``episodes`` in all, rounded up to whole
+      rounds of ``envs`` episodes (and the rounds to whole chunks of ``log_every`` steps).
+    gradient_steps: SAC gradient steps per training step (G); ``learning_starts`` throws with
+      uniform random actions come first.
+    vae_update_every: k; the VAE takes an Adam step on every k consecutive throws' trajectories.
+    design_filter: keep only designs whose median best miss over random targets, by a grid of
+      ``filter_grid`` launches, is below this (metres; 0: keep all); see ``ppt.oracle``.
+    vae_checkpoint: a pretrained VAE (``experiments/pretrain_vae.py``'s ``vae`` folder) or "".
+    eval_episodes: evaluation episodes over the ``eval_designs`` unseen planes (drawn with
+      ``eval_seed``), every ``eval_every`` chunks; ``checkpoint_every`` chunks a checkpoint.
+    """
+
+    setting: str = "multistep"
+    history: int = 5
+    designs: int = 10
+    design_seed: int = 0
+    design_filter: float = 0.0
+    filter_grid: tuple[int, int, int] = (8, 10, 7)
+    envs: int = 64
+    episodes: int = 3072
+    gradient_steps: int = 16
+    learning_starts: int = 100
+    buffer_size: int = 1_000_000
+    vae_update_every: int = 64
+    vae_checkpoint: str = ""
+    seed: int = 0
+    log_every: int = 12
+    eval_every: int = 4
+    eval_designs: int = 20
+    eval_seed: int = 1
+    eval_episodes: int = 300
+    checkpoint_every: int = 4
+    keep_checkpoints: int = 3
+    sac: SACConfig = SACConfig()
+    vae: VAEConfig = VAEConfig(beta=0.01)
+    task: TaskConfig = TaskConfig()
+    flight: FlightConfig = FlightConfig()
+    physics: PhysicsConfig = PhysicsConfig()
+    ranges: DesignRanges = DesignRanges()
+
+    def __post_init__(self):
+        if self.setting not in SETTINGS:
+            raise ConfigError(f"setting must be one of {SETTINGS}, got {self.setting!r}")
+        positive = ("designs", "envs", "episodes", "log_every", "eval_every", "eval_designs", "eval_episodes")
+        for name in (*positive, "checkpoint_every", "keep_checkpoints", "vae_update_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (0 <= self.history <= 64):
+            raise ConfigError(f"history must be in [0, 64], got {self.history}")
+        if not (np.isfinite(self.design_filter) and self.design_filter >= 0):
+            raise ConfigError(f"design_filter must be >= 0 metres, got {self.design_filter}")
+        if min(self.filter_grid) < 2:
+            raise ConfigError(f"filter_grid needs >= 2 points per axis, got {self.filter_grid}")
+        if self.gradient_steps < 0 or self.learning_starts < 0:
+            raise ConfigError("gradient_steps and learning_starts must be >= 0")
+        k, b = self.vae_update_every, self.envs
+        if b % k and k % b:
+            raise ConfigError(f"vae_update_every ({k}) must divide envs ({b}) or be a multiple of it")
+        if self.buffer_size < self.envs:
+            raise ConfigError(f"buffer_size ({self.buffer_size}) must hold at least one step's {self.envs} throws")
+        if self.eval_episodes % self.eval_designs:
+            raise ConfigError(
+                f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"
+            )
+
+    @property
+    def episode_throws(self) -> int:
+        return 1 if self.setting == "onestep" else self.history + 1
+
+    @property
+    def steps(self) -> int:
+        """Training steps (each throws ``envs`` planes), in whole chunks."""
+        rounds = math.ceil(self.episodes / self.envs) * self.episode_throws
+        return math.ceil(rounds / self.log_every) * self.log_every
+
+    @property
+    def chunks(self) -> int:
+        return self.steps // self.log_every
+
+    @property
+    def throws(self) -> int:
+        return self.steps * self.envs
+
+    @property
+    def replay_capacity(self) -> int:
+        """No larger than the run needs: the buffer of a short run never holds empty slots."""
+        return min(self.buffer_size, self.throws)
+
+
+def _tiny() -> dict:
+    return {
+        "designs": 3, "envs": 4, "episodes": 8, "gradient_steps": 2, "learning_starts": 8, "log_every": 2,
+        "vae_update_every": 4, "eval_designs": 2, "eval_episodes": 4, "eval_every": 1, "checkpoint_every": 1,
+        "sac": {"batch_size": 8, "hidden": (16, 16)}, "vae": {"hidden": 8, "latent": 4},
+        "flight": {"max_time": 1.0, "record_points": 8},
+    }  # fmt: skip
+
+
+# The paper's temperature starts at 1 and its learning rate is 3e-4: on rewards of a few metres the
+# entropy bonus then outweighs the miss for tens of thousands of updates. Runs with few, batched
+# steps start cooler and learn faster.
+QUICK_SAC = {"initial_temperature": 0.1, "learning_rate": 1e-3}
+
+# The parameter-range search (experiments/range_search.py, docs/results.md): about a third of the
+# report's designs cannot get near most targets, and no single parameter separates them, so the
+# GPU presets keep the designs that a fine grid of launches can bring within 0.3 m (median).
+# On a CPU that search would take minutes, so the cpu preset trains on the report's ranges as drawn.
+REACHABLE = {"design_filter": 0.3, "filter_grid": (14, 19, 13)}
+
+PRESETS: dict[str, dict] = {
+    # stable-baselines3's defaults and the paper's sizes: one plane per step, one gradient step per throw.
+    "paper": {
+        "envs": 1, "episodes": 15000, "gradient_steps": 1, "learning_starts": 100, "vae_update_every": 6,
+        "log_every": 300, "eval_every": 5, "checkpoint_every": 5, **REACHABLE,
+    },
+    # A GPU throws a thousand planes at once; more gradient steps per step keep the agent learning.
+    "fast": {
+        "envs": 1024, "episodes": 15000, "gradient_steps": 128, "learning_starts": 1024, "vae_update_every": 256,
+        "log_every": 6, "eval_every": 3, "checkpoint_every": 3, **REACHABLE,
+        "sac": QUICK_SAC,
+    },
+    # The embedded default without a GPU: minutes on two cores, long enough to learn visibly.
+    "cpu": {"sac": QUICK_SAC},
+    # For tests: tiny networks, short flights, seconds to compile.
+    "tiny": _tiny(),
+}  # fmt: skip
+
+# One-step episodes are single throws: more of them, fewer in parallel.
+ONESTEP = {
+    "fast": {"envs": 256, "episodes": 30720},
+    "cpu": {"episodes": 12288},
+}
+
+
+def _is_dataclass_type(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _convert(tp: Any, value: Any, key: str) -> Any:
+    """A JSON/CLI value as field type ``tp``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if _is_dataclass_type(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key} is a group of settings; set its fields as {key}.<name>=<value>")
+        return _build(tp, value, key)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            return _convert(arg, value, key)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key} must be true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int | float) or value != int(value):
+            raise ConfigError(f"{key} must be an integer, got {value!r}")
+        return int(value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be a string, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key} must be a tuple such as (1, 2), got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, key) for v in value)
+        if len(value) != len(args):
+            raise ConfigError(f"{key} must have {len(args)} entries, got {value!r}")
+        return tuple(_convert(a, v, key) for a, v in zip(args, value))
+    if origin in (Mapping, dict) or tp is Mapping:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key} must be a mapping, got {value!r}")
+        return {k: _convert(args[1], v, f"{key}.{k}") if args else v for k, v in value.items()}
+    raise ConfigError(f"{key} has a type ({tp}) that cannot be set")
+
+
+def _build(cls: type, values: Mapping, prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        key = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        raise ConfigError(f"unknown config key {key!r}; valid keys here: {', '.join(sorted(names))}")
+    kwargs = {k: _convert(hints[k], v, f"{prefix}.{k}" if prefix else k) for k, v in values.items()}
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"{prefix or 'config'}: {err}") from err
+
+
+def to_dict(config: Any) -> dict:
+    """JSON-ready nested dict (tuples become lists)."""
+
+    def plain(x):
+        if dataclasses.is_dataclass(x):
+            return {f.name: plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, Mapping):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [plain(v) for v in x]
+        if isinstance(x, np.generic):
+            return x.item()
+        return x
+
+    return plain(config)
+
+
+def from_dict(values: Mapping) -> TrainConfig:
+    return _build(TrainConfig, values)
+
+
+def _merge(base: dict, update: Mapping) -> dict:
+    out = dict(base)
+    for k, v in update.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+    return out
+
+
+def _parse_value(text: str) -> Any:
+    lowered = text.strip().lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered in ("none", "null"):
+        return None
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text  # a bare string, such as a path or a setting name
+
+
+def override(config: TrainConfig, assignments: list[str]) -> TrainConfig:
+    """``config`` with ``key=value`` assignments applied (dotted keys for nested settings)."""
+    values = to_dict(config)
+    for assignment in assignments:
+        if "=" not in assignment:
+            raise ConfigError(f"override {assignment!r} must look like key=value")
+        key, text = assignment.split("=", 1)
+        node, parts = values, key.strip().split(".")
+        for i, part in enumerate(parts[:-1]):
+            if not isinstance(node.get(part), Mapping):
+                raise ConfigError(f"unknown config key {'.'.join(parts[: i + 1])!r}")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ConfigError(f"unknown config key {key!r}")
+        node[parts[-1]] = _parse_value(text)
+    return from_dict(values)
+
+
+def preset(name: str, setting: str = "multistep") -> TrainConfig:
+    """A named preset for one setting."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    values = _merge({"setting": setting}, PRESETS[name])
+    if setting == "onestep":
+        values = _merge(values, ONESTEP.get(name, {}))
+    return from_dict(values)

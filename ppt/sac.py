@@ -1,0 +1,191 @@
+"""Soft Actor-Critic in pure JAX (Haarnoja et al. 2018, with the automatic temperature).
+
+Follows stable-baselines3's SAC, which the paper used: twin critics with Polyak-averaged targets,
+a tanh-Gaussian actor, a learned temperature with target entropy -|A|, and per gradient step the
+order temperature -> critics -> actor -> targets. Every function is pure; ``update`` can be
+scanned for G gradient steps inside a jitted training step.
+
+Transitions carry a ``weight`` (1 for a usable transition, 0 otherwise): losses are weighted
+means, so a replay sample whose inputs went stale can be dropped without changing shapes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from ppt.networks import Actor, Critics, deterministic_action, sample_tanh_gaussian
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Defaults are stable-baselines3's (learning rate 3e-4, batch 256, tau 0.005, gamma 0.99,
+    two 256-unit layers, initial temperature 1, target entropy -|A|)."""
+
+    learning_rate: float = 3e-4
+    batch_size: int = 256
+    tau: float = 0.005
+    gamma: float = 0.99
+    hidden: tuple[int, ...] = (256, 256)
+    initial_temperature: float = 1.0
+    target_entropy: float | None = None  # None: -action_dim
+
+    def __post_init__(self):
+        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not (0 < self.tau <= 1):
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if not (0 <= self.gamma < 1):
+            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden must be one or more positive widths, got {self.hidden}")
+        if not (np.isfinite(self.initial_temperature) and self.initial_temperature > 0):
+            raise ValueError(f"initial_temperature must be > 0, got {self.initial_temperature}")
+
+
+@struct.dataclass
+class Transitions:
+    """A batch of transitions, (N, ...) each."""
+
+    obs: jax.Array  # (N, O)
+    action: jax.Array  # (N, A) in [-1, 1]
+    reward: jax.Array  # (N,)
+    next_obs: jax.Array  # (N, O)
+    done: jax.Array  # (N,) bool: no bootstrap
+    weight: jax.Array  # (N,) 0 or 1
+
+
+@struct.dataclass
+class SACState:
+    actor: Any
+    critic: Any
+    target_critic: Any
+    log_temperature: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    temperature_opt: Any
+
+
+def _nets(config: SACConfig, action_dim: int) -> tuple[Actor, Critics]:
+    return Actor(config.hidden, action_dim), Critics(config.hidden)
+
+
+def _optimizer(config: SACConfig) -> optax.GradientTransformation:
+    return optax.adam(config.learning_rate)
+
+
+def init(rng: jax.Array, obs_dim: int, action_dim: int, config: SACConfig) -> SACState:
+    actor, critics = _nets(config, action_dim)
+    a_rng, c_rng = jax.random.split(rng)
+    actor_params = actor.init(a_rng, jnp.zeros((1, obs_dim)))["params"]
+    critic_params = critics.init(c_rng, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))["params"]
+    log_temperature = jnp.log(jnp.asarray(config.initial_temperature, jnp.float32))
+    opt = _optimizer(config)
+    return SACState(
+        actor=actor_params,
+        critic=critic_params,
+        target_critic=critic_params,
+        log_temperature=log_temperature,
+        actor_opt=opt.init(actor_params),
+        critic_opt=opt.init(critic_params),
+        temperature_opt=opt.init(log_temperature),
+    )
+
+
+def _action_dim(state: SACState) -> int:
+    return jax.tree.leaves(state.actor)[-1].shape[-1] // 2  # the last layer's bias: mean and log std
+
+
+def act(state: SACState, obs: jax.Array, rng: jax.Array | None, config: SACConfig) -> jax.Array:
+    """Actions in [-1, 1] (..., A): sampled with ``rng``, the policy's mode without."""
+    actor, _ = _nets(config, _action_dim(state))
+    mean, log_std = actor.apply({"params": state.actor}, obs)
+    if rng is None:
+        return deterministic_action(mean)
+    return sample_tanh_gaussian(rng, mean, log_std)[0]
+
+
+def _weighted_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
+    return jnp.sum(x * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def _target_entropy(config: SACConfig, action_dim: int) -> float:
+    return -float(action_dim) if config.target_entropy is None else config.target_entropy
+
+
+def update(state: SACState, batch: Transitions, rng: jax.Array, config: SACConfig) -> tuple[SACState, dict]:
+    """One gradient step on temperature, critics and actor, then the Polyak target update."""
+    action_dim = batch.action.shape[-1]
+    actor, critics = _nets(config, action_dim)
+    opt = _optimizer(config)
+    pi_rng, next_rng = jax.random.split(rng)
+    w = batch.weight.astype(batch.reward.dtype)
+
+    def policy(params, obs, key):
+        mean, log_std = actor.apply({"params": params}, obs)
+        return sample_tanh_gaussian(key, mean, log_std)
+
+    # Temperature, on the current policy's entropy (as stable-baselines3 does first).
+    pi_action, log_prob = policy(state.actor, batch.obs, pi_rng)
+    target_entropy = _target_entropy(config, action_dim)
+
+    def temperature_loss(log_t):
+        return -_weighted_mean(log_t * jax.lax.stop_gradient(log_prob + target_entropy), w)
+
+    t_loss, t_grad = jax.value_and_grad(temperature_loss)(state.log_temperature)
+    t_update, temperature_opt = opt.update(t_grad, state.temperature_opt)
+    log_temperature = optax.apply_updates(state.log_temperature, t_update)
+    temperature = jnp.exp(state.log_temperature)  # this step uses the temperature before its update
+
+    # Critics, towards the soft Bellman target of the target networks.
+    next_action, next_log_prob = policy(state.actor, batch.next_obs, next_rng)
+    next_q = jnp.min(critics.apply({"params": state.target_critic}, batch.next_obs, next_action), axis=0)
+    soft_next = next_q - temperature * next_log_prob
+    target = batch.reward + config.gamma * (1.0 - batch.done.astype(w.dtype)) * soft_next
+    target = jax.lax.stop_gradient(target)
+
+    def critic_loss(params):
+        q = critics.apply({"params": params}, batch.obs, batch.action)
+        return 0.5 * jnp.sum(jax.vmap(lambda qi: _weighted_mean((qi - target) ** 2, w))(q)), q
+
+    (c_loss, q), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
+    c_update, critic_opt = opt.update(c_grad, state.critic_opt)
+    critic = optax.apply_updates(state.critic, c_update)
+
+    # Actor, against the updated critics.
+    def actor_loss(params):
+        action, lp = policy(params, batch.obs, pi_rng)
+        q_pi = jnp.min(critics.apply({"params": critic}, batch.obs, action), axis=0)
+        return _weighted_mean(temperature * lp - q_pi, w), lp
+
+    (a_loss, lp), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
+    a_update, actor_opt = opt.update(a_grad, state.actor_opt)
+    actor_params = optax.apply_updates(state.actor, a_update)
+
+    target_critic = optax.incremental_update(critic, state.target_critic, config.tau)
+    new = SACState(
+        actor=actor_params,
+        critic=critic,
+        target_critic=target_critic,
+        log_temperature=log_temperature,
+        actor_opt=actor_opt,
+        critic_opt=critic_opt,
+        temperature_opt=temperature_opt,
+    )
+    metrics = {
+        "critic_loss": c_loss,
+        "actor_loss": a_loss,
+        "temperature": temperature,
+        "entropy": -_weighted_mean(lp, w),
+        "q": _weighted_mean(jnp.mean(q, axis=0), w),
+        "temperature_loss": t_loss,
+    }
+    return new, metrics

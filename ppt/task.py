@@ -1,0 +1,91 @@
+"""The throwing task (FACTS.md): targets, the agent's state, action scaling and the reward.
+
+Targets are drawn around the origin: radius r ~ U(4, 10) m in the x-y plane, angle alpha ~
+U(-30, 30) degrees from the +y axis (positive towards -x, the same sense as the launch yaw), height
+z ~ U(0.5, 2.2) m. The launch point is (0, 0, h) with h drawn from ``launch_height`` (a single
+value by default: the report's 3 m).
+
+State: ``(z_initial, z_target, d, v, z_1..z_n)``. The paper normalizes ``v = target - launch``
+"so its components sum to 1", which is undefined when they cancel; ppt divides by the L1 norm,
+so ``v`` keeps its signs and ``|v|_1 = 1``. Missing latents (fewer than n previous throws) are 0.
+
+Reward: minus the minimal distance between the plane's COM and the target over the flight. A
+diverged throw (non-finite state, which the simulator reports as NaN) gets minus the launch-to-
+target distance, the miss of a throw that never left, so no NaN reaches the learner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ppt.throw import ActionBounds, Flight
+
+TASK_FEATURES = 6  # z_initial, z_target, d, v (3)
+
+
+def _check_interval(name: str, interval: tuple[float, float], low: float, high: float) -> None:
+    lo, hi = interval
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+        raise ValueError(f"{name} must be finite with low <= high, got {interval}")
+    if not (low <= lo and hi <= high):
+        raise ValueError(f"{name} must lie within [{low}, {high}], got {interval}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """Target and launch distributions (metres, degrees) and the launch bounds of the action."""
+
+    radius: tuple[float, float] = (4.0, 10.0)
+    angle: tuple[float, float] = (-30.0, 30.0)
+    height: tuple[float, float] = (0.5, 2.2)
+    launch_height: tuple[float, float] = (3.0, 3.0)
+    bounds: ActionBounds = ActionBounds()
+
+    def __post_init__(self):
+        _check_interval("radius", self.radius, 0.5, 50.0)
+        _check_interval("angle", self.angle, -90.0, 90.0)
+        _check_interval("height", self.height, 0.0, 20.0)
+        _check_interval("launch_height", self.launch_height, 0.1, 20.0)
+
+
+def sample_targets(rng: jax.Array, count: int, config: TaskConfig) -> jax.Array:
+    """(count, 3) targets."""
+    r_rng, a_rng, z_rng = jax.random.split(rng, 3)
+    r = jax.random.uniform(r_rng, (count,), minval=config.radius[0], maxval=config.radius[1])
+    alpha = jnp.deg2rad(jax.random.uniform(a_rng, (count,), minval=config.angle[0], maxval=config.angle[1]))
+    z = jax.random.uniform(z_rng, (count,), minval=config.height[0], maxval=config.height[1])
+    return jnp.stack([-r * jnp.sin(alpha), r * jnp.cos(alpha), z], axis=-1)
+
+
+def sample_launches(rng: jax.Array, count: int, config: TaskConfig) -> jax.Array:
+    """(count, 3) launch points above the origin."""
+    h = jax.random.uniform(rng, (count,), minval=config.launch_height[0], maxval=config.launch_height[1])
+    return jnp.stack([jnp.zeros_like(h), jnp.zeros_like(h), h], axis=-1)
+
+
+def task_features(launch: jax.Array, target: jax.Array) -> jax.Array:
+    """(..., 6): launch height, target height, distance, L1-normalized direction."""
+    delta = target - launch
+    distance = jnp.linalg.norm(delta, axis=-1, keepdims=True)
+    direction = delta / jnp.maximum(jnp.sum(jnp.abs(delta), axis=-1, keepdims=True), 1e-9)
+    return jnp.concatenate([launch[..., 2:3], target[..., 2:3], distance, direction], axis=-1)
+
+
+def observation(task: jax.Array, latents: jax.Array) -> jax.Array:
+    """The agent's state (..., 6 + n * latent) from task features (..., 6) and latents (..., n, latent)."""
+    return jnp.concatenate([task, latents.reshape(*latents.shape[:-2], -1)], axis=-1)
+
+
+def scale_action(action: jax.Array, bounds: ActionBounds) -> jax.Array:
+    """Policy actions in [-1, 1] (..., 3) -> pitch (deg), yaw (deg), speed (m/s)."""
+    low, high = jnp.asarray(bounds.low, action.dtype), jnp.asarray(bounds.high, action.dtype)
+    return low + (jnp.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+
+
+def reward(flight: Flight, task: jax.Array) -> jax.Array:
+    """(B,) minus the miss distance; a diverged throw misses by the launch-to-target distance."""
+    return -jnp.where(flight.diverged, task[..., 2], flight.min_distance)

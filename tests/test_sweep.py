@@ -1,0 +1,36 @@
+"""The sweep's seed axis sharded over 4 forced CPU devices gives the per-seed results of 1 device."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _sweep(out: Path, devices: int) -> None:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    cmd = [sys.executable, str(ROOT / "experiments" / "sweep.py"), "--preset", "tiny", "--seeds", "0", "1", "2", "3",
+           "--devices", str(devices), "--out", str(out), "--no-progress", "episodes=8"]  # fmt: skip
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def test_sharded_sweep_matches_one_device(tmp_path):
+    _sweep(tmp_path / "one", 1)
+    _sweep(tmp_path / "four", 4)
+    one, four = (json.loads((tmp_path / d / "aggregate.json").read_text()) for d in ("one", "four"))
+    assert len(one["devices"]) == 1 and len(four["devices"]) == 4
+    for seed in range(4):
+        a = (tmp_path / "one" / f"seed_{seed}" / "metrics.csv").read_text().splitlines()
+        b = (tmp_path / "four" / f"seed_{seed}" / "metrics.csv").read_text().splitlines()
+        assert a[0] == b[0]
+        rows_a = np.array([[float(v) for v in r.split(",")] for r in a[1:]])
+        rows_b = np.array([[float(v) for v in r.split(",")] for r in b[1:]])
+        # Same program, other batch shapes per device: float32 rounding differs slightly, no more.
+        np.testing.assert_allclose(rows_a, rows_b, rtol=2e-4, atol=1e-5, equal_nan=True)
+    means = [four["per_throw"][t]["seed_means"] for t in four["per_throw"]]
+    np.testing.assert_allclose(means, [one["per_throw"][t]["seed_means"] for t in one["per_throw"]], rtol=2e-4)

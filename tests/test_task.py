@@ -1,0 +1,64 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ppt import task
+from ppt.throw import ActionBounds, Flight
+
+
+def test_targets_follow_the_paper_distribution():
+    config = task.TaskConfig()
+    t = np.asarray(task.sample_targets(jax.random.PRNGKey(0), 20000, config))
+    r = np.hypot(t[:, 0], t[:, 1])
+    alpha = np.degrees(np.arctan2(-t[:, 0], t[:, 1]))  # from +y, positive towards -x
+    assert r.min() >= 4 and r.max() <= 10 and abs(r.mean() - 7) < 0.05
+    assert alpha.min() >= -30 and alpha.max() <= 30 and abs(alpha.mean()) < 0.5
+    assert t[:, 2].min() >= 0.5 and t[:, 2].max() <= 2.2
+
+
+def test_task_features_normalize_direction_by_l1():
+    launch = jnp.array([[0.0, 0.0, 3.0]])
+    target = jnp.array([[-3.0, 4.0, 1.0]])
+    f = np.asarray(task.task_features(launch, target))[0]
+    assert f[0] == 3.0 and f[1] == 1.0
+    np.testing.assert_allclose(f[2], np.sqrt(9 + 16 + 4), rtol=1e-6)
+    np.testing.assert_allclose(f[3:], np.array([-3.0, 4.0, -2.0]) / 9.0, rtol=1e-6)
+    assert np.isclose(np.abs(f[3:]).sum(), 1.0)
+
+
+def test_observation_zero_fills_missing_latents():
+    features = jnp.ones((2, task.TASK_FEATURES))
+    latents = jnp.zeros((2, 5, 8)).at[0, 4].set(1.0)
+    obs = task.observation(features, latents)
+    assert obs.shape == (2, 6 + 40)
+    assert float(obs[0, -8:].sum()) == 8.0 and float(obs[1, 6:].sum()) == 0.0
+
+
+def test_scale_action_maps_the_unit_box_onto_the_bounds():
+    bounds = ActionBounds()
+    corners = jnp.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0], [5.0, -5.0, 2.0]])
+    out = np.asarray(task.scale_action(corners, bounds))
+    np.testing.assert_allclose(out[0], bounds.low)
+    np.testing.assert_allclose(out[1], bounds.high)
+    np.testing.assert_allclose(out[2], (bounds.low + bounds.high) / 2)
+    np.testing.assert_allclose(out[3], [bounds.high[0], bounds.low[1], bounds.high[2]])
+
+
+def test_reward_is_minus_the_miss_and_diverged_throws_are_finite():
+    n = jnp.full((2,), jnp.nan)
+    flight = Flight(
+        trajectory=None, mask=None, min_distance=jnp.array([0.3, jnp.nan]), landing_position=n,
+        landing_time=n, landed=jnp.array([True, False]), diverged=jnp.array([False, True]),
+    )  # fmt: skip
+    features = jnp.array([[3.0, 1.0, 7.0, 0, 1, 0], [3.0, 1.0, 9.0, 0, 1, 0]])
+    np.testing.assert_allclose(np.asarray(task.reward(flight, features)), [-0.3, -9.0])
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"radius": (5.0, 4.0)}, {"angle": (-100.0, 0.0)}, {"height": (0.0, float("nan"))}, {"launch_height": (0.0, 1.0)}],
+)
+def test_impossible_ranges_are_rejected(kwargs):
+    with pytest.raises(ValueError):
+        task.TaskConfig(**kwargs)
