@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=16)
     p.add_argument("--skip-full", action="store_true", help="only the fused step")
     p.add_argument("--json", type=Path)
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)
     config = override(preset(default_preset() if args.preset == "auto" else args.preset, args.setting), args.overrides)
     fleets = build_fleets(config)
     trainer = make_train(config, fleets[0])

@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
     p.add_argument("--grid", type=int, nargs=3, default=(14, 19, 13))
     p.add_argument("--json", type=Path)
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)
     config = override(preset(default_preset() if args.preset == "auto" else args.preset, args.setting), args.overrides)
     _, unseen = build_fleets(config)
     launches, targets, design = evaluation_targets(config, unseen.num_designs)
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     miss = np.asarray(score(unseen, flat, jnp.asarray(launches[0, 0]), actions, config.flight, 1))  # (D, throws*E)
     per_throw = miss.reshape(unseen.num_designs, *targets.shape[:2])[design, :, np.arange(len(design))]
     summary = report.summarize(-per_throw)  # (episodes, throws) rewards
-    table = report.evaluation_table(config.setting, config.history, summary)
+    table = report.evaluation_table(config.setting, config.history, summary, label=f"best of a {args.grid} grid")
     print(table)
     if args.json:
         args.json.write_text(

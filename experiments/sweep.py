@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--distributed", action="store_true", help="jax.distributed.initialize() first (several hosts)")
     p.add_argument("--out", type=Path)
     p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)
     if args.distributed:
         jax.distributed.initialize()
     try:

@@ -27,18 +27,18 @@ def summarize(rewards: np.ndarray) -> dict:
     }
 
 
-def evaluation_table(setting: str, history: int, summary: dict) -> str:
-    """Markdown: ppt's evaluation rewards next to the paper's for the same setting."""
+def evaluation_table(setting: str, history: int, summary: dict, label: str = "ppt reward") -> str:
+    """Markdown: evaluation rewards (``label``) next to the paper's for the same setting."""
     if setting == "onestep":
         last = summary[max(summary)]
         paper = PAPER_ONESTEP.get(history)
         paper_text = f"{paper[0]:.4f} +- {paper[1]:.4f}" if paper else "-"
         return "\n".join([
-            "| one-step, previous trajectories | ppt reward | paper reward |",
+            f"| one-step, previous trajectories | {label} | paper reward |",
             "| --- | ---: | ---: |",
             f"| n = {history} | {last['mean']:.4f} +- {last['std']:.4f} | {paper_text} |",
         ])  # fmt: skip
-    rows = ["| multistep, throw number | ppt reward | paper reward |", "| ---: | ---: | ---: |"]
+    rows = [f"| multistep, throw number | {label} | paper reward |", "| ---: | ---: | ---: |"]
     for t, s in summary.items():
         paper = PAPER_MULTISTEP.get(t)
         paper_text = f"{paper[0]:.4f} +- {paper[1]:.4f}" if paper else "-"

@@ -275,7 +275,7 @@ def resolve(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = _parser().parse_intermixed_args(argv)
     try:
         config, run_dir = resolve(args)
         vae_state = load_vae(config)

@@ -80,3 +80,24 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(straight, tmp_path)
                              capture_output=True, text=True)  # fmt: skip
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert (run / "metrics.csv").read_text() == (Path(straight) / "metrics.csv").read_text()
+
+
+def test_pretrained_vae_is_loaded_and_a_mismatched_one_is_refused(tmp_path, capsys):
+    import jax
+    import numpy as np
+
+    from ppt import checkpoint, vae
+    from ppt.config import override, preset
+    from ppt.train import load_vae
+
+    config = preset("tiny")
+    points = config.flight.record_points
+    trajectories = np.random.default_rng(0).normal(size=(4, points, 10)).astype(np.float32)
+    state = vae.init(jax.random.PRNGKey(3), trajectories, np.ones((4, points), bool), config.vae)
+    checkpoint.save(tmp_path / "vae", state)
+    loaded = load_vae(override(config, [f"vae_checkpoint={tmp_path / 'vae'}"]))
+    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(a, b)
+    wrong = [f"vae_checkpoint={tmp_path / 'vae'}", "vae.latent=3"]
+    assert main([*TINY, "--run-dir", str(tmp_path / "run"), *wrong]) == 2
+    assert "does not match" in capsys.readouterr().err
