@@ -101,6 +101,10 @@ class TrainConfig:
             raise ConfigError(f"vae_update_every ({k}) must divide envs ({b}) or be a multiple of it")
         if self.buffer_size < self.envs:
             raise ConfigError(f"buffer_size ({self.buffer_size}) must hold at least one step's {self.envs} throws")
+        if self.gradient_steps and self.learning_starts > self.throws:
+            raise ConfigError(
+                f"learning_starts ({self.learning_starts}) must not exceed the run's {self.throws} throws, or nothing is learned"
+            )
         if self.eval_episodes % self.eval_designs:
             raise ConfigError(
                 f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"

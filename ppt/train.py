@@ -297,7 +297,13 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    state = runner.run(state, step, progress=not args.no_progress)
+    try:
+        state = runner.run(state, step, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        done = checkpoints(run_dir)
+        where = f"step {done[-1][0]}" if done else "the start (no checkpoint yet)"
+        print(f"\ninterrupted; continue from {where} with: python -m ppt.train --resume {run_dir}", file=sys.stderr)
+        return 130
     summary = runner.finish(state)
     print((run_dir / "evaluation.md").read_text())
     last = summary["unseen"][max(summary["unseen"])]

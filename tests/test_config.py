@@ -39,6 +39,7 @@ def test_overrides_are_typed_and_nested():
         ("vae_update_every=7", "vae_update_every (7) must divide envs"),
         ("sac=3", "sac is a group of settings"),
         ("envs", "must look like key=value"),
+        ("learning_starts=10000000", "nothing is learned"),
     ],
 )
 def test_bad_overrides_give_one_clear_error(assignment, message):
