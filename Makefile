@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv test lint format train-multistep train-onestep sweep pretrain-vae range-search bench-sim bench-train plot-throws clean
+.PHONY: venv test lint format train-multistep train-onestep sweep pretrain-vae range-search sensitivity bench-sim bench-train plot-throws clean
 
 venv: $(STAMP)
 
@@ -39,6 +39,9 @@ sweep: venv
 
 range-search: venv
 	$(BIN)/python experiments/range_search.py $(ARGS)
+
+sensitivity: venv
+	$(BIN)/python experiments/sensitivity.py $(ARGS)
 
 bench-train: venv
 	$(BIN)/python experiments/bench_train.py $(ARGS)
