@@ -11,9 +11,10 @@ Several hosts: start the same command on every host with ``--distributed`` (and,
 a TPU pod, ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID`` set; see
 ``jax.distributed.initialize``). The mesh then spans every host's devices; process 0 writes.
 
-Writes OUT/seed_<s>/{metrics.csv, eval.csv, evaluation.json}, OUT/aggregate.{json,md} (per throw:
-the mean and spread over seeds, and the pooled mean +- std over all episodes, beside the paper's
-numbers) and OUT/config.json, OUT/versions.json.
+Writes OUT/seed_<s>/{metrics.csv, eval.csv, evaluation.json, tensorboard/, figures/},
+OUT/aggregate.{json,md} (per throw: the mean and spread over seeds, and the pooled mean +- std over
+all episodes, beside the paper's numbers), OUT/checkpoint (orbax: the final train states of every
+seed, stacked) and OUT/config.json, OUT/versions.json. Sweeps do not resume; ``ppt.train`` runs do.
 """
 
 from __future__ import annotations
@@ -28,11 +29,12 @@ from pathlib import Path
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tensorboardX import SummaryWriter
 
-from ppt import report
+from ppt import checkpoint, report
 from ppt.config import PRESETS, SETTINGS, ConfigError, TrainConfig, override, preset, to_dict
 from ppt.learner import make_train
-from ppt.train import CSVLog, build_fleets, default_preset, eval_rows, load_vae, metric_rows
+from ppt.train import CSVLog, build_fleets, default_preset, eval_rows, load_vae, metric_rows, write_scalars
 from ppt.versions import versions
 
 
@@ -70,7 +72,8 @@ def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: 
     if out is not None and process_zero:
         for s in seeds:
             (out / f"seed_{s}").mkdir(parents=True, exist_ok=True)
-            csvs[s] = (CSVLog(out / f"seed_{s}" / "metrics.csv"), CSVLog(out / f"seed_{s}" / "eval.csv"))
+            csvs[s] = (CSVLog(out / f"seed_{s}" / "metrics.csv"), CSVLog(out / f"seed_{s}" / "eval.csv"),
+                       SummaryWriter(str(out / f"seed_{s}" / "tensorboard")))  # fmt: skip
 
     from tqdm import tqdm
 
@@ -91,17 +94,19 @@ def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: 
             }
         for i, s in enumerate(seeds):
             if s in csvs:
-                csvs[s][0].write(
-                    metric_rows({k: v[i] for k, v in metrics.items()}, step - config.log_every, config.envs)
-                )
+                rows = metric_rows({k: v[i] for k, v in metrics.items()}, step - config.log_every, config.envs)
+                csvs[s][0].write(rows)
+                write_scalars(csvs[s][2], rows)
                 if evals is not None:
                     csvs[s][1].write(eval_rows({k: v[i] for k, v in evals.items()}, step, config.envs))
         bar.set_postfix({"miss_m": f"{float(np.nanmean(metrics['miss'][:, -1])):.2f}"})
         bar.update(config.log_every * config.envs * len(seeds))
     bar.close()
     seconds = time.perf_counter() - started
+    for logs in csvs.values():
+        logs[2].close()
     per_seed = {k: np.concatenate([m[k] for m in history], axis=1) for k in history[0]}
-    return per_seed, evals, seconds, mesh
+    return states, per_seed, evals, seconds, mesh
 
 
 def aggregate(config: TrainConfig, seeds: list[int], rewards: np.ndarray) -> dict:
@@ -151,12 +156,14 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(to_dict(config), indent=2))
         (out / "versions.json").write_text(json.dumps(versions(), indent=2))
-    _, evals, seconds, mesh = run_sweep(config, args.seeds, out, args.devices, not args.no_progress)
+    states, _, evals, seconds, mesh = run_sweep(config, args.seeds, out, args.devices, not args.no_progress)
+    checkpoint.save(out / "checkpoint", states)  # every seed's final train state, stacked on axis 0
     if jax.process_index() != 0:
         return 0
     for i, s in enumerate(args.seeds):
         summary = {split: report.summarize(r[i]) for split, r in evals.items()}
         (out / f"seed_{s}" / "evaluation.json").write_text(json.dumps(summary, indent=2))
+        report.plot_learning_curves(out / f"seed_{s}")
     result = aggregate(config, args.seeds, evals["unseen"])
     result.update({
         "devices": [str(d) for d in mesh.devices.flat], "seconds": seconds,

@@ -128,6 +128,14 @@ def metric_rows(metrics: dict, first_step: int, envs: int) -> list[dict]:
     return rows
 
 
+def write_scalars(writer, rows: list[dict]) -> None:
+    """Metric rows to TensorBoard, by throws; NaN (no update yet) is left out."""
+    for row in rows:
+        for key, value in row.items():
+            if key not in ("step", "throws") and np.isfinite(float(value)):
+                writer.add_scalar(f"train/{key}", float(value), row["throws"])
+
+
 def eval_rows(rewards: dict[str, np.ndarray], step: int, envs: int) -> list[dict]:
     rows = []
     for split, r in rewards.items():
@@ -210,10 +218,7 @@ class Runner:
                 self.timing.write(
                     [{"step": step, "seconds": repr(elapsed), "throws_per_s": repr(c.log_every * c.envs / elapsed)}]
                 )
-                for row in rows:
-                    for key, value in row.items():
-                        if key not in ("step", "throws") and np.isfinite(float(value)):
-                            writer.add_scalar(f"train/{key}", float(value), row["throws"])
+                write_scalars(writer, rows)
                 last = index + 1 == c.chunks
                 if (index + 1) % c.eval_every == 0 or last:
                     rewards = self.evaluate_all(state)

@@ -24,6 +24,9 @@ def test_sharded_sweep_matches_one_device(tmp_path):
     _sweep(tmp_path / "four", 4)
     one, four = (json.loads((tmp_path / d / "aggregate.json").read_text()) for d in ("one", "four"))
     assert len(one["devices"]) == 1 and len(four["devices"]) == 4
+    assert (tmp_path / "four" / "checkpoint").is_dir()  # the sharded train states, saved
+    assert (tmp_path / "four" / "seed_3" / "figures" / "learning_curve.png").exists()
+    assert list((tmp_path / "four" / "seed_3" / "tensorboard").iterdir())
     for seed in range(4):
         a = (tmp_path / "one" / f"seed_{seed}" / "metrics.csv").read_text().splitlines()
         b = (tmp_path / "four" / f"seed_{seed}" / "metrics.csv").read_text().splitlines()
