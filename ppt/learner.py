@@ -152,9 +152,10 @@ def make_train(config: TrainConfig, fleet: Fleet, vae_init: vae.VAEState | None 
         r = state.replay
         slots = ids % r.capacity
         history = r.history[slots]  # (N, n)
-        both = jnp.concatenate([history, ids[:, None]], axis=1)  # history, then the throw itself
-        trajectory, mask, available = rb.lookup(r, both)
-        z = _encode(state.vae, trajectory, mask, available, config) if n else jnp.zeros((*both.shape, 0))
+        # Multistep also needs the next state's history: this one shifted, with the throw itself last.
+        wanted = history if onestep else jnp.concatenate([history, ids[:, None]], axis=1)
+        trajectory, mask, available = rb.lookup(r, wanted)
+        z = _encode(state.vae, trajectory, mask, available, config) if n else jnp.zeros((*wanted.shape, 0))
         obs = task.observation(r.task[slots], z[:, :n])
         next_obs = obs if onestep else task.observation(r.next_task[slots], z[:, 1:])
         fresh = jnp.all(available[:, :n] | (history == rb.MISSING), axis=1)

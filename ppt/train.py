@@ -292,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
         (run_dir / "config.json").write_text(json.dumps(to_dict(config), indent=2))
         (run_dir / "versions.json").write_text(json.dumps(versions(), indent=2))
     print(f"run folder: {run_dir}  ({config.setting}, {config.throws} throws, {jax.default_backend()})", flush=True)
-    runner = Runner(config, run_dir, make_train(config, (fleets := build_fleets(config))[0], vae_state), fleets)
+    fleets = build_fleets(config)
+    runner = Runner(config, run_dir, make_train(config, fleets[0], vae_state), fleets)
     try:
         if args.resume:
             state, step = runner.restore(args.from_step)
