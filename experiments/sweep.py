@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -56,7 +55,8 @@ def _host(x) -> np.ndarray:
 
 
 def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: int | None = None, progress=True):
-    """Train ``seeds`` together; returns per-seed metrics (seeds, steps) and final rewards."""
+    """Train ``seeds`` together, writing per-seed logs under ``out``; returns the final train states
+    (stacked on a leading seed axis), the last evaluation's rewards, the wall time and the mesh."""
     fleets = build_fleets(config)
     trainer = make_train(config, fleets[0], load_vae(config))
     mesh = seed_mesh(len(seeds), devices)
@@ -79,12 +79,10 @@ def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: 
 
     started = time.perf_counter()
     states = init(keys)
-    history = []
     bar = tqdm(total=config.throws * len(seeds), unit="throw", disable=not (progress and process_zero))
     for index in range(config.chunks):
         states, metrics = chunk(states)
         metrics = {k: _host(v) for k, v in metrics.items()}
-        history.append(metrics)
         step = (index + 1) * config.log_every
         last = index + 1 == config.chunks
         evals = None
@@ -105,8 +103,7 @@ def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: 
     seconds = time.perf_counter() - started
     for logs in csvs.values():
         logs[2].close()
-    per_seed = {k: np.concatenate([m[k] for m in history], axis=1) for k in history[0]}
-    return states, per_seed, evals, seconds, mesh
+    return states, evals, seconds, mesh
 
 
 def aggregate(config: TrainConfig, seeds: list[int], rewards: np.ndarray) -> dict:
@@ -156,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(to_dict(config), indent=2))
         (out / "versions.json").write_text(json.dumps(versions(), indent=2))
-    states, _, evals, seconds, mesh = run_sweep(config, args.seeds, out, args.devices, not args.no_progress)
+    states, evals, seconds, mesh = run_sweep(config, args.seeds, out, args.devices, not args.no_progress)
     checkpoint.save(out / "checkpoint", states)  # every seed's final train state, stacked on axis 0
     if jax.process_index() != 0:
         return 0
@@ -180,5 +177,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     sys.exit(main())

@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from ppt.model import PhysicsConfig, build_fleet
 from ppt.oracle import action_grid, best_miss, segment_distance, usable_designs
@@ -39,9 +40,5 @@ def test_usable_designs_filters_by_threshold_and_is_deterministic():
     again, _ = usable_designs(jax.random.PRNGKey(0), 3, *args, targets=4, candidates=4)
     assert designs.vertices.shape == (3, 10, 3) and info["accepted"] == 4  # everything passes 100 m
     np.testing.assert_array_equal(designs.vertices, again.vertices)
-    try:
+    with pytest.raises(ValueError, match="reach the targets"):
         usable_designs(jax.random.PRNGKey(0), 1, *args[:3], 1e-6, (2, 2, 2), targets=4, candidates=4, max_candidates=8)
-    except ValueError as err:
-        assert "reach the targets" in str(err)
-    else:
-        raise AssertionError("a threshold no design meets must fail")
