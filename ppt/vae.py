@@ -8,8 +8,18 @@ the parameters.
 Choices the paper leaves open:
 - pooling: the encoder's per-point features are averaged over valid points (masked mean);
 - reparameterization: z = mu + sigma * eps, the standard form (the paper writes sigma^2);
-- reconstruction: mean squared error on normalized features over valid points, i.e. a
-  unit-variance Gaussian log-likelihood up to a constant; the loss is that plus beta * KL.
+- reconstruction: a Gaussian negative log-likelihood of the normalized features, summed over
+  valid points and features per trajectory, so that it and the KL (summed over latents) are both
+  nats per trajectory and beta = 1 is the paper's "reconstruction log-likelihood minus KL" (the
+  ELBO). An average over points and features instead weighs the KL by the trajectory's number of
+  valid values (about 200 times too much here), and its collapse at beta = 1 says nothing of the ELBO.
+- the decoder's variance is learned, one log-variance per feature shared over points and
+  trajectories. A fixed variance is the KL weight by another name (the NLL is squared error /
+  (2 sigma^2) + const, so sigma with beta trains as sigma = 1 with beta * sigma^2); learning it by
+  maximum likelihood leaves beta as the only weight. Per feature, because position, velocity and
+  quaternion are reconstructed to different accuracies. Its variance has a floor of
+  ``MIN_RECON_STD`` ** 2: a feature the decoder reproduces exactly (a constant one normalizes to 0)
+  would otherwise drive its variance, and the loss, to minus infinity.
 """
 
 from __future__ import annotations
@@ -24,6 +34,8 @@ import optax
 from flax import struct
 
 from ppt.throw import TRAJECTORY_FEATURES
+
+MIN_RECON_STD = 1e-2  # normalized units: 1% of the data's spread
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,15 +110,16 @@ class Decoder(nn.Module):
     config: VAEConfig
 
     @nn.compact
-    def __call__(self, z: jax.Array, mask: jax.Array) -> jax.Array:
-        """z (..., latent), mask (..., T) -> reconstruction (..., T, F) in normalized units."""
+    def __call__(self, z: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """z (..., latent), mask (..., T) -> mean (..., T, F) in normalized units, log-variance (F,)."""
         c = self.config
         length = mask.shape[-1]
         h = nn.Dense(c.hidden)(z)[..., None, :]
         h = jnp.broadcast_to(h, (*h.shape[:-2], length, c.hidden)) + sinusoidal_encoding(length, c.hidden)
         h = nn.MultiHeadDotProductAttention(num_heads=c.heads, qkv_features=c.hidden)(h, h, mask=_attention_mask(mask))
         h = nn.RNN(nn.OptimizedLSTMCell(c.hidden))(h)
-        return nn.Dense(c.features)(h)
+        free = self.param("log_var", nn.initializers.zeros, (c.features,))
+        return nn.Dense(c.features)(h), jnp.logaddexp(free, 2 * jnp.log(MIN_RECON_STD))
 
 
 class TrajectoryVAE(nn.Module):
@@ -117,9 +130,10 @@ class TrajectoryVAE(nn.Module):
         self.decoder = Decoder(self.config)
 
     def __call__(self, x: jax.Array, mask: jax.Array, rng: jax.Array):
+        """-> reconstruction mean (..., T, F) and log-variance (F,), latent mu and log-variance (..., latent)."""
         mu, log_var = self.encoder(x, mask)
         z = mu + jnp.exp(0.5 * log_var) * jax.random.normal(rng, mu.shape, mu.dtype)
-        return self.decoder(z, mask), mu, log_var
+        return *self.decoder(z, mask), mu, log_var
 
     def encode(self, x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self.encoder(x, mask)
@@ -164,14 +178,35 @@ def encode(state: VAEState, trajectories: jax.Array, mask: jax.Array, config: VA
     return TrajectoryVAE(config).apply({"params": state.params}, x, mask, method=TrajectoryVAE.encode)
 
 
+def gaussian_nll(x: jax.Array, mean: jax.Array, log_var: jax.Array, mask: jax.Array) -> jax.Array:
+    """-log N(x; mean, exp(log_var)) of x (..., T, F), summed over valid points and features -> (...,)."""
+    point = 0.5 * ((x - mean) ** 2 * jnp.exp(-log_var) + log_var + jnp.log(2 * jnp.pi))
+    return jnp.where(mask[..., None], point, 0.0).sum((-2, -1))
+
+
+def kl_divergence(mu: jax.Array, log_var: jax.Array) -> jax.Array:
+    """KL(N(mu, exp(log_var)) || N(0, 1)) summed over latents -> (...,)."""
+    return -0.5 * jnp.sum(1 + log_var - mu**2 - jnp.exp(log_var), axis=-1)
+
+
 def loss(params, normalizer: Normalizer, trajectories, mask, rng, config: VAEConfig = VAEConfig()):
-    """beta-VAE loss and its parts: masked MSE (per valid point and feature) + beta * KL."""
+    """Negative beta-ELBO in nats per trajectory, batch-averaged: Gaussian NLL + beta * KL.
+
+    The parts: "reconstruction" (NLL) and "kl", per trajectory; for reading, "mse" per valid point
+    and feature and "recon_std" (root mean of the learned variances), both in normalized units.
+    """
     x = normalizer(trajectories)
-    recon, mu, log_var = TrajectoryVAE(config).apply({"params": params}, x, mask, rng)
-    w = mask[..., None].astype(x.dtype)
-    mse = ((recon - x) ** 2 * w).sum() / jnp.maximum(w.sum() * x.shape[-1], 1.0)
-    kl = jnp.mean(-0.5 * jnp.sum(1 + log_var - mu**2 - jnp.exp(log_var), axis=-1))
-    return mse + config.beta * kl, {"reconstruction": mse, "kl": kl}
+    mean, recon_log_var, mu, log_var = TrajectoryVAE(config).apply({"params": params}, x, mask, rng)
+    nll, kl = gaussian_nll(x, mean, recon_log_var, mask), kl_divergence(mu, log_var)
+    valid = jnp.maximum(mask.sum() * x.shape[-1], 1)
+    mse = jnp.where(mask[..., None], (mean - x) ** 2, 0.0).sum() / valid
+    parts = {
+        "reconstruction": nll.mean(),
+        "kl": kl.mean(),
+        "mse": mse,
+        "recon_std": jnp.sqrt(jnp.exp(recon_log_var).mean()),
+    }
+    return jnp.mean(nll + config.beta * kl), parts
 
 
 def update(state: VAEState, trajectories, mask, rng, config: VAEConfig = VAEConfig()):

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,11 +46,92 @@ def test_loss_decreases_on_a_small_batch():
     x, mask = _batch(jax.random.PRNGKey(5))
     state = vae.init(jax.random.PRNGKey(6), x, mask, CONFIG)
     step = jax.jit(vae.update)
-    losses = []
+    losses, errors = [], []
     for i in range(150):
         state, metrics = step(state, x, mask, jax.random.PRNGKey(100 + i))
         losses.append(float(metrics["loss"]))
-    assert np.mean(losses[-10:]) < 0.6 * np.mean(losses[:10])
+        errors.append(float(metrics["mse"]))
+    assert np.mean(losses[-10:]) < np.mean(losses[:10])
+    assert np.mean(errors[-10:]) < 0.6 * np.mean(errors[:10])
+
+
+TINY = vae.VAEConfig(features=3, hidden=4, latent=2, heads=1)
+_loss = jax.jit(vae.loss, static_argnums=5)
+_forward = jax.jit(lambda params, x, mask, rng: vae.TrajectoryVAE(TINY).apply({"params": params}, x, mask, rng))
+
+
+def _tiny_case():
+    """Three trajectories of 5 points, 3 features, 5 / 3 / 1 valid; decoder variances moved off 1."""
+    x = jax.random.normal(jax.random.PRNGKey(20), (3, 5, 3)) * 2 + 1
+    mask = jnp.arange(5)[None] < jnp.array([5, 3, 1])[:, None]
+    state = vae.init(jax.random.PRNGKey(21), x, mask, TINY)
+    params = {**state.params, "decoder": {**state.params["decoder"], "log_var": jnp.array([-1.0, 0.5, 2.0])}}
+    return params, state.normalizer, x, mask
+
+
+def _reference_loss(params, normalizer, x, mask, rng):
+    """The negative beta-ELBO written out in numpy, point by point, from the network's outputs."""
+    xn = np.asarray(normalizer(x), np.float64)
+    mean, _, mu, log_var = (np.asarray(a, np.float64) for a in _forward(params, normalizer(x), mask, rng))
+    var = np.exp(np.asarray(params["decoder"]["log_var"], np.float64)) + vae.MIN_RECON_STD**2
+    total = []
+    for i in range(x.shape[0]):
+        nll = sum(
+            0.5 * (xn[i, t, f] - mean[i, t, f]) ** 2 / var[f] + 0.5 * np.log(2 * np.pi * var[f])
+            for t in range(x.shape[1])
+            if mask[i, t]
+            for f in range(x.shape[2])
+        )
+        kl = sum(0.5 * (np.exp(log_var[i, j]) + mu[i, j] ** 2 - 1 - log_var[i, j]) for j in range(TINY.latent))
+        total.append(nll + TINY.beta * kl)
+    return np.mean(total)
+
+
+def test_loss_is_the_gaussian_nll_summed_over_valid_points_plus_kl():
+    params, normalizer, x, mask = _tiny_case()
+    rng = jax.random.PRNGKey(22)
+    total, parts = _loss(params, normalizer, x, mask, rng, TINY)
+    np.testing.assert_allclose(total, _reference_loss(params, normalizer, x, mask, rng), rtol=1e-5)
+    np.testing.assert_allclose(total, parts["reconstruction"] + TINY.beta * parts["kl"], rtol=1e-6)
+    # A padding point's value reaches neither the latent nor the likelihood.
+    moved = x.at[1, 4].set(1e6).at[2, 1:].set(-1e6)
+    total_moved, parts_moved = _loss(params, normalizer, moved, mask, rng, TINY)
+    assert total_moved == total
+    assert parts_moved == parts
+
+
+def test_reconstruction_grows_with_the_number_of_valid_points():
+    # Error 1 at every point under unit variance: 0.5 * (1 + log 2 pi) nats per valid value.
+    x, mean, log_var = jnp.zeros((2, 8, 3)), jnp.ones((2, 8, 3)), jnp.zeros(3)
+    mask = jnp.arange(8)[None] < jnp.array([4, 8])[:, None]
+    nll = vae.gaussian_nll(x, mean, log_var, mask)
+    np.testing.assert_allclose(nll, np.array([4, 8]) * 3 * 0.5 * (1 + np.log(2 * np.pi)), rtol=1e-6)
+
+
+def test_beta_weights_the_kl():
+    params, normalizer, x, mask = _tiny_case()
+    rng = jax.random.PRNGKey(23)
+    losses = {b: _loss(params, normalizer, x, mask, rng, dataclasses.replace(TINY, beta=b)) for b in (0.0, 0.5, 2.0)}
+    kl = losses[0.0][1]["kl"]
+    assert kl > 0
+    np.testing.assert_allclose(losses[0.0][0], losses[0.0][1]["reconstruction"], rtol=1e-6)
+    np.testing.assert_allclose(losses[2.0][0] - losses[0.5][0], 1.5 * kl, rtol=1e-5)
+    for b in (0.5, 2.0):
+        assert losses[b][1] == losses[0.0][1]
+
+
+def test_learned_variance_is_the_maximum_likelihood_one():
+    # With the decoder's variance at each feature's mean squared error the loss is flat in it.
+    params, normalizer, x, mask = _tiny_case()
+    rng = jax.random.PRNGKey(24)
+    mean = _forward(params, normalizer(x), mask, rng)[0]
+    err = np.asarray((mean - normalizer(x)) ** 2)[np.asarray(mask)].mean(0)
+    free = jnp.log(err - vae.MIN_RECON_STD**2)
+    params = {**params, "decoder": {**params["decoder"], "log_var": free}}
+    grad = jax.jit(jax.grad(lambda p: vae.loss(p, normalizer, x, mask, rng, TINY)[0]))(params)["decoder"]["log_var"]
+    np.testing.assert_allclose(grad, 0.0, atol=1e-5)
+    _, parts = _loss(params, normalizer, x, mask, rng, TINY)
+    np.testing.assert_allclose(parts["mse"], err.mean(), rtol=1e-5)
 
 
 def test_save_load_round_trip(tmp_path):
