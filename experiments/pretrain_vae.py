@@ -1,15 +1,19 @@
 """Pretrain the trajectory VAE on simulated throws, then measure what its latents know.
 
 1. Collect: random designs from the feasible ranges, each thrown with random launches (batched).
-2. Train: Adam 1e-3, 15 epochs by default (the paper's setting), with a progress bar.
-3. Save: parameters, optimizer state and feature normalization (orbax) under OUT/vae.
-4. Report: reconstruction error per feature group and KL (OUT/metrics.json), a figure of
-   trajectories beside their reconstructions (OUT/reconstructions.png), and probes on held-out
-   throws of 10 new designs: k-nearest-neighbour design identification and a linear (ridge)
-   prediction of the winglet height (mean C/C' z), each against the same probe on a trivial
-   summary of the trajectory (landing x, y and flight time).
+2. Train: Adam 1e-3, 15 epochs by default (the paper's setting), with a progress bar; once per KL
+   weight given (``--beta 1 0.1``), all on the same throws from the same initialization.
+3. Save: parameters, optimizer state and feature normalization (orbax) under OUT/vae (OUT/beta_<b>/vae
+   with several betas).
+4. Report: held-out reconstruction error per feature group, the decoder's learned standard deviation,
+   NLL and KL per trajectory and the number of active latents (OUT/metrics.json, one entry per beta;
+   ``--json`` writes a copy elsewhere), a figure of trajectories beside their reconstructions
+   (reconstructions.png), and probes on held-out throws of 10 new designs: k-nearest-neighbour design
+   identification and a linear (ridge) prediction of the winglet height (mean C/C' z), each against
+   the same probe on a trivial summary of the trajectory (landing x, y and flight time).
 
     python experiments/pretrain_vae.py                     # small CPU default
+    python experiments/pretrain_vae.py --train-designs 256 --beta 1 0.1 0.01 --json docs/vae_probes_cpu.json
     python experiments/pretrain_vae.py --train-designs 1024 --throws 32 --batch 512   # GPU
 """
 
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import subprocess
 import time
 from pathlib import Path
 
@@ -37,6 +42,8 @@ from ppt.throw import ActionBounds, launch_from_action, throw  # noqa: E402
 from ppt.versions import versions  # noqa: E402
 
 GROUPS = {"position": slice(0, 3), "velocity": slice(3, 6), "quaternion": slice(6, 10)}
+CODE = ("ppt/vae.py", "experiments/pretrain_vae.py")
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def collect(rng: jax.Array, designs, throws: int, physics: PhysicsConfig):
@@ -54,6 +61,39 @@ def collect(rng: jax.Array, designs, throws: int, physics: PhysicsConfig):
         [np.asarray(flight.landing_position[:, :2]), np.asarray(flight.landing_time)[:, None]], axis=1
     )
     return (np.asarray(flight.trajectory)[ok], np.asarray(flight.mask)[ok], np.asarray(index)[ok], summary[ok])
+
+
+def code_commit() -> dict[str, str | bool | None]:
+    """The last commit of the code that makes these numbers, and whether it is edited since.
+
+    ``versions()["commit"]`` is the checkout's HEAD, which in a shared tree may be someone else's later
+    (and dirty) commit; this names the VAE's and this script's own.
+    """
+    try:
+        git = ["git", "-C", str(ROOT)]
+        commit = subprocess.run([*git, "log", "-1", "--format=%H", "--", *CODE], capture_output=True, text=True)
+        edited = subprocess.run([*git, "status", "--porcelain", "--", *CODE], capture_output=True, text=True)
+    except OSError:
+        return {"commit": None, "edited": None}
+    return {"commit": commit.stdout.strip() or None, "edited": bool(edited.stdout.strip())}
+
+
+def train(state, traj, mask, rng, config: vae.VAEConfig, epochs: int, batch: int):
+    """Adam over shuffled minibatches; the state and the last batch's metrics of every epoch."""
+    step = jax.jit(lambda s, x, m, r: vae.update(s, x, m, r, config))
+    batches = max(1, len(traj) // batch)
+    history = []
+    with tqdm(total=epochs * batches, desc=f"VAE beta={config.beta:g}", unit="step") as bar:
+        for epoch in range(epochs):
+            order = np.asarray(jax.random.permutation(jax.random.fold_in(rng, epoch), len(traj)))
+            for i in range(batches):
+                idx = order[i * batch : (i + 1) * batch]
+                r = jax.random.fold_in(rng, 10_000 + epoch * batches + i)
+                state, metrics = step(state, jnp.asarray(traj[idx]), jnp.asarray(mask[idx]), r)
+                bar.update()
+            history.append({k: float(v) for k, v in metrics.items()} | {"epoch": epoch + 1})
+            bar.set_postfix(nll=f"{history[-1]['reconstruction']:.1f}", kl=f"{history[-1]['kl']:.2f}")
+    return state, history
 
 
 def knn_accuracy(train_x, train_y, test_x, test_y, k: int = 5) -> float:
@@ -84,104 +124,106 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=128)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument(
-        "--beta", type=float, default=0.01, help="KL weight; at 1 the posterior collapses (docs/vae.md)"
+        "--beta", type=float, nargs="+", default=[1.0], help="KL weight(s); 1 is the paper's ELBO (docs/vae.md)"
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="run folder (default runs/vae-<time>)")
+    parser.add_argument("--json", default=None, help="also write the report here (e.g. docs/vae_probes_cpu.json)")
     args = parser.parse_args()
     if min(args.train_designs, args.throws, args.probe_designs, args.probe_throws, args.epochs, args.batch) < 1:
         parser.error("sizes must be >= 1")
+    if min(args.beta) < 0 or len(set(args.beta)) < len(args.beta):
+        parser.error("betas must be >= 0 and distinct")
     out = Path(args.out or f"runs/vae-{datetime.datetime.now():%Y%m%d-%H%M%S}")
     out.mkdir(parents=True, exist_ok=False)
-    config = vae.VAEConfig(learning_rate=args.learning_rate, beta=args.beta)
     physics = PhysicsConfig()
     start = time.perf_counter()
 
     rng = jax.random.PRNGKey(args.seed)
     k_design, k_throw, k_probe_design, k_probe_throw, k_init, k_train = jax.random.split(rng, 6)
-    train_designs = sample_designs(k_design, args.train_designs)
-    traj, mask, _, _ = collect(k_throw, train_designs, args.throws, physics)
-    print(
-        f"collected {len(traj)} trajectories from {args.train_designs} designs in {time.perf_counter() - start:.1f} s"
-    )
-
-    state = vae.init(k_init, jnp.asarray(traj), jnp.asarray(mask), config)
-    step = jax.jit(lambda s, x, m, r: vae.update(s, x, m, r, config))
-    batches = max(1, len(traj) // args.batch)
-    history = []
-    with tqdm(total=args.epochs * batches, desc="VAE", unit="step") as bar:
-        for epoch in range(args.epochs):
-            order = np.asarray(jax.random.permutation(jax.random.fold_in(k_train, epoch), len(traj)))
-            for i in range(batches):
-                idx = order[i * args.batch : (i + 1) * args.batch]
-                state, metrics = step(
-                    state,
-                    jnp.asarray(traj[idx]),
-                    jnp.asarray(mask[idx]),
-                    jax.random.fold_in(k_train, 10_000 + epoch * batches + i),
-                )
-                bar.update()
-            history.append({k: float(v) for k, v in metrics.items()} | {"epoch": epoch + 1})
-            bar.set_postfix(loss=f"{history[-1]['loss']:.3f}", kl=f"{history[-1]['kl']:.3f}")
-    checkpoint.save(out / "vae", state)
-
-    # Reconstruction error per feature group, on held-out throws of new designs (normalized units).
+    traj, mask, _, _ = collect(k_throw, sample_designs(k_design, args.train_designs), args.throws, physics)
     probe_designs = sample_designs(k_probe_design, args.probe_designs)
     p_traj, p_mask, p_design, p_summary = collect(k_probe_throw, probe_designs, args.probe_throws, physics)
-    x = state.normalizer(jnp.asarray(p_traj))
-    recon, mu, _ = vae.TrajectoryVAE(config).apply(
-        {"params": state.params}, x, jnp.asarray(p_mask), jax.random.PRNGKey(1)
-    )
-    w = p_mask[..., None]
-    errors = {
-        g: float((((np.asarray(recon) - np.asarray(x)) ** 2 * w)[..., s]).sum() / (w.sum() * (s.stop - s.start)))
-        for g, s in GROUPS.items()
-    }
-    latent = np.asarray(vae.encode(state, jnp.asarray(p_traj), jnp.asarray(p_mask), config)[0])
+    collected = time.perf_counter() - start
+    print(f"collected {len(traj)} + {len(p_traj)} trajectories in {collected:.1f} s")
 
     # Probes: half of each design's throws to fit, half to test.
     rank = np.concatenate([np.arange((p_design == d).sum()) for d in np.unique(p_design)])
-    order = np.argsort(p_design, kind="stable")
     is_test = np.empty(len(p_design), bool)
-    is_test[order] = rank % 2 == 1
+    is_test[np.argsort(p_design, kind="stable")] = rank % 2 == 1
     winglet = np.asarray(probe_designs.vertices[:, [vertex_index("C"), vertex_index("C'")], 2]).mean(axis=1)[p_design]
-    probes = {}
-    for name, feats in (("latent", latent), ("summary", p_summary)):
+
+    def probe(feats) -> dict[str, float]:
         tr, te = ~is_test, is_test
-        probes[name] = {
+        return {
             "knn_design_accuracy": knn_accuracy(feats[tr], p_design[tr], feats[te], p_design[te]),
             "winglet_r2": ridge_r2(feats[tr], winglet[tr], feats[te], winglet[te]),
         }
-    probes["chance_accuracy"] = 1.0 / args.probe_designs
 
-    report = {
-        "config": vars(args) | {"vae": config.__dict__},
-        "versions": versions(),
-        "device": str(jax.devices()[0].device_kind),
-        "seconds": time.perf_counter() - start,
-        "history": history,
-        "heldout_reconstruction_mse": errors,
-        "probes": probes,
-    }
-    (out / "metrics.json").write_text(json.dumps(report, indent=2))
+    summary_probe = probe(p_summary)
+    reports = {}
+    for beta in args.beta:
+        run_start = time.perf_counter()
+        folder = out if len(args.beta) == 1 else out / f"beta_{beta:g}"
+        folder.mkdir(exist_ok=True)
+        config = vae.VAEConfig(learning_rate=args.learning_rate, beta=beta)
+        state = vae.init(k_init, jnp.asarray(traj), jnp.asarray(mask), config)
+        state, history = train(state, traj, mask, k_train, config, args.epochs, args.batch)
+        checkpoint.save(folder / "vae", state)
 
+        # Held-out throws of new designs, in normalized units: per-group error, learned std, NLL, KL.
+        x = state.normalizer(jnp.asarray(p_traj))
+        mean, recon_log_var, mu, log_var = vae.TrajectoryVAE(config).apply(
+            {"params": state.params}, x, jnp.asarray(p_mask), jax.random.PRNGKey(1)
+        )
+        sq = (np.asarray(mean) - np.asarray(x)) ** 2 * p_mask[..., None]
+        std = np.exp(0.5 * np.asarray(recon_log_var))
+        mu = np.asarray(mu)
+        heldout = {
+            "mse": {g: float(sq[..., s].sum() / (p_mask.sum() * (s.stop - s.start))) for g, s in GROUPS.items()},
+            "recon_std": {g: float(np.sqrt((std[s] ** 2).mean())) for g, s in GROUPS.items()},
+            "nll_per_trajectory": float(vae.gaussian_nll(x, mean, recon_log_var, jnp.asarray(p_mask)).mean()),
+            "kl_per_trajectory": float(vae.kl_divergence(jnp.asarray(mu), log_var).mean()),
+            "active_latents": int((mu.var(axis=0) > 0.01).sum()),
+        }
+        latent = np.asarray(vae.encode(state, jnp.asarray(p_traj), jnp.asarray(p_mask), config)[0])
+        probes = {"latent": probe(latent), "summary": summary_probe, "chance_accuracy": 1.0 / args.probe_designs}
+        reports[f"beta_{beta:g}"] = {
+            "config": vars(args) | {"beta": beta, "vae": config.__dict__},
+            "versions": versions(),
+            "code": code_commit(),
+            "device": str(jax.devices()[0].device_kind),
+            "seconds": {"collect_all_betas": collected, "train_and_probe": time.perf_counter() - run_start},
+            "train_trajectories": len(traj),
+            "mean_valid_points": float(mask.sum(-1).mean()),
+            "history": history,
+            "heldout": heldout,
+            "probes": probes,
+        }
+        figure(p_traj, p_mask, mean, state.normalizer, folder / "reconstructions.png")
+        print(json.dumps({f"beta_{beta:g}": {"heldout": heldout, "probes": probes}}, indent=2))
+
+    text = json.dumps(reports, indent=2)
+    (out / "metrics.json").write_text(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    print(f"wrote {out} in {time.perf_counter() - start:.1f} s")
+
+
+def figure(traj, mask, recon, normalizer, path: Path) -> None:
+    """Height over distance of four held-out throws (black) beside their reconstructions (red)."""
     fig, axes = plt.subplots(1, 4, figsize=(14, 3.2))
-    raw_recon = np.asarray(recon) * np.asarray(state.normalizer.std) + np.asarray(state.normalizer.mean)
-    for ax, i in zip(axes, range(0, len(p_traj), max(1, len(p_traj) // 4))):
-        m = p_mask[i]
-        ax.plot(p_traj[i, m, 1], p_traj[i, m, 2], "k-", label="throw")
-        ax.plot(raw_recon[i, m, 1], raw_recon[i, m, 2], "r--", label="reconstruction")
+    raw = np.asarray(recon) * np.asarray(normalizer.std) + np.asarray(normalizer.mean)
+    for ax, i in zip(axes, range(0, len(traj), max(1, len(traj) // 4))):
+        m = mask[i]
+        ax.plot(traj[i, m, 1], traj[i, m, 2], "k-", label="throw")
+        ax.plot(raw[i, m, 1], raw[i, m, 2], "r--", label="reconstruction")
         ax.set_xlabel("y [m]")
         ax.set_ylabel("z [m]")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "reconstructions.png", dpi=100)
-    print(
-        json.dumps(
-            {"heldout_reconstruction_mse": errors, "probes": probes, "seconds": round(report["seconds"], 1)}, indent=2
-        )
-    )
-    print(f"wrote {out}")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
