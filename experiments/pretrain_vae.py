@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import matplotlib
 import numpy as np
+import optax
 from tqdm import tqdm
 
 matplotlib.use("Agg")
@@ -78,9 +79,33 @@ def code_commit() -> dict[str, str | bool | None]:
     return {"commit": commit.stdout.strip() or None, "edited": bool(edited.stdout.strip())}
 
 
-def train(state, traj, mask, rng, config: vae.VAEConfig, epochs: int, batch: int):
+def average_loss(params, normalizer, trajectories, mask, rng, config: vae.VAEConfig):
+    """The loss before the likelihood one, for comparison: squared error averaged over valid values + beta * KL."""
+    x = normalizer(trajectories)
+    mean, _, mu, log_var = vae.TrajectoryVAE(config).apply({"params": params}, x, mask, rng)
+    mse = jnp.where(mask[..., None], (mean - x) ** 2, 0.0).sum() / jnp.maximum(mask.sum() * x.shape[-1], 1)
+    kl = vae.kl_divergence(mu, log_var).mean()
+    return mse + config.beta * kl, {"reconstruction": mse, "kl": kl, "mse": mse}
+
+
+def average_update(state: vae.VAEState, trajectories, mask, rng, config: vae.VAEConfig):
+    """``vae.update`` with ``average_loss``."""
+    (total, parts), grads = jax.value_and_grad(average_loss, has_aux=True)(
+        state.params, state.normalizer, trajectories, mask, rng, config
+    )
+    updates, opt_state = vae.optimizer(config).update(grads, state.opt_state, state.params)
+    return state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state), {
+        "loss": total,
+        **parts,
+    }
+
+
+UPDATES = {"likelihood": vae.update, "average": average_update}
+
+
+def train(state, traj, mask, rng, config: vae.VAEConfig, epochs: int, batch: int, update=vae.update):
     """Adam over shuffled minibatches; the state and the last batch's metrics of every epoch."""
-    step = jax.jit(lambda s, x, m, r: vae.update(s, x, m, r, config))
+    step = jax.jit(lambda s, x, m, r: update(s, x, m, r, config))
     batches = max(1, len(traj) // batch)
     history = []
     with tqdm(total=epochs * batches, desc=f"VAE beta={config.beta:g}", unit="step") as bar:
@@ -128,7 +153,15 @@ def main() -> None:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="run folder (default runs/vae-<time>)")
-    parser.add_argument("--json", default=None, help="also write the report here (e.g. docs/vae_probes_cpu.json)")
+    parser.add_argument(
+        "--weighting",
+        choices=tuple(UPDATES),
+        default="likelihood",
+        help="the VAE's loss (likelihood), or the earlier per-value average for comparison (average)",
+    )
+    parser.add_argument(
+        "--json", default=None, help="also add the report's entries to this file (e.g. docs/vae_probes_cpu.json)"
+    )
     args = parser.parse_args()
     if min(args.train_designs, args.throws, args.probe_designs, args.probe_throws, args.epochs, args.batch) < 1:
         parser.error("sizes must be >= 1")
@@ -168,7 +201,7 @@ def main() -> None:
         folder.mkdir(exist_ok=True)
         config = vae.VAEConfig(learning_rate=args.learning_rate, beta=beta)
         state = vae.init(k_init, jnp.asarray(traj), jnp.asarray(mask), config)
-        state, history = train(state, traj, mask, k_train, config, args.epochs, args.batch)
+        state, history = train(state, traj, mask, k_train, config, args.epochs, args.batch, UPDATES[args.weighting])
         checkpoint.save(folder / "vae", state)
 
         # Held-out throws of new designs, in normalized units: per-group error, learned std, NLL, KL.
@@ -188,7 +221,8 @@ def main() -> None:
         }
         latent = np.asarray(vae.encode(state, jnp.asarray(p_traj), jnp.asarray(p_mask), config)[0])
         probes = {"latent": probe(latent), "summary": summary_probe, "chance_accuracy": 1.0 / args.probe_designs}
-        reports[f"beta_{beta:g}"] = {
+        name = f"beta_{beta:g}" if args.weighting == "likelihood" else f"{args.weighting}_beta_{beta:g}"
+        reports[name] = {
             "config": vars(args) | {"beta": beta, "vae": config.__dict__},
             "versions": versions(),
             "code": code_commit(),
@@ -201,12 +235,13 @@ def main() -> None:
             "probes": probes,
         }
         figure(p_traj, p_mask, mean, state.normalizer, folder / "reconstructions.png")
-        print(json.dumps({f"beta_{beta:g}": {"heldout": heldout, "probes": probes}}, indent=2))
+        print(json.dumps({name: {"heldout": heldout, "probes": probes}}, indent=2))
 
-    text = json.dumps(reports, indent=2)
-    (out / "metrics.json").write_text(text)
+    (out / "metrics.json").write_text(json.dumps(reports, indent=2))
     if args.json:
-        Path(args.json).write_text(text + "\n")
+        path = Path(args.json)
+        previous = json.loads(path.read_text()) if path.exists() else {}
+        path.write_text(json.dumps(previous | reports, indent=2) + "\n")
     print(f"wrote {out} in {time.perf_counter() - start:.1f} s")
 
 
