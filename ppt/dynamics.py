@@ -52,7 +52,7 @@ def integrate_pos(qpos: jax.Array, vel: jax.Array, dt: jax.Array) -> jax.Array:
 def euler_step(world: Fleet, state: State) -> State:
     """MuJoCo's semi-implicit Euler: velocity first, then position with the new velocity."""
     qpos, qvel = state
-    dt = world.model.opt.timestep
+    dt = world.timestep
     qvel = qvel + dt * qacc(world, qpos, qvel)
     return integrate_pos(qpos, qvel, dt), qvel
 
@@ -65,7 +65,7 @@ def rk4_step(world: Fleet, state: State) -> State:
     """MuJoCo's mj_RungeKutta(N=4): stages combine velocities and accelerations, then one
     manifold update of qpos with the combined velocity."""
     qpos0, qvel0 = state
-    dt = world.model.opt.timestep
+    dt = world.timestep
     vels, accs = [qvel0], [qacc(world, qpos0, qvel0)]
     for weights in _RK4_A:
         dvel = sum(w * v for w, v in zip(weights, vels))
@@ -82,8 +82,9 @@ def rk4_step(world: Fleet, state: State) -> State:
 def mjx_step(world: Fleet, state: State) -> State:
     """MJX's full pipeline with ppt's fluid force injected as ``qfrc_applied`` (Euler only)."""
     qpos, qvel = state
-    d = mjx.make_data(world.model).replace(qpos=qpos, qvel=qvel, qfrc_applied=fluid_qfrc(world, qpos, qvel))
-    d = mjx.step(world.model, d)
+    model = world.model.tree_replace({"opt.timestep": world.timestep})
+    d = mjx.make_data(model).replace(qpos=qpos, qvel=qvel, qfrc_applied=fluid_qfrc(world, qpos, qvel))
+    d = mjx.step(model, d)
     return d.qpos, d.qvel
 
 

@@ -115,16 +115,16 @@ def fluid_qfrc(world: Fleet, qpos: jax.Array, qvel: jax.Array) -> jax.Array:
         geoms = jnp.asarray(world.fluid_geoms)
         frames = rot @ jax.vmap(quat_to_mat)(m.geom_quat[geoms])  # (G, 3, 3) geom_xmat
         points = x + m.geom_pos[geoms] @ rot.T  # (G, 3) geom_xpos
-        local = jax.tree_util.Partial(_ellipsoid_local_force, density=world.density, viscosity=world.viscosity)
+        local = jax.tree_util.Partial(_ellipsoid_local_force, density=m.opt.density, viscosity=m.opt.viscosity)
         params = (m.geom_size[geoms], world.geom_fluid[geoms])
     else:
         frames = (rot @ quat_to_mat(m.body_iquat[PLANE_BODY]))[None]  # ximat
         points = x[None]  # xipos: the frame is at the COM
-        local = jax.tree_util.Partial(_inertia_box_local_force, density=world.density, viscosity=world.viscosity)
+        local = jax.tree_util.Partial(_inertia_box_local_force, density=m.opt.density, viscosity=m.opt.viscosity)
         params = (m.body_inertia[PLANE_BODY][None], m.body_mass[PLANE_BODY][None])
 
     arm = points - x
-    point_vel = qvel[:3] + jnp.cross(omega, arm) - world.wind
+    point_vel = qvel[:3] + jnp.cross(omega, arm) - m.opt.wind
     local_ang = jnp.einsum("gji,j->gi", frames, omega)
     local_lin = jnp.einsum("gji,gj->gi", frames, point_vel)
     torque, force = jax.vmap(local)(local_ang, local_lin, *params)

@@ -6,9 +6,10 @@ Each paper panel is a thin ellipsoid geom that carries MuJoCo's ellipsoid fluid 
 (``fluidshape="ellipsoid"``); the two extra masses are small massless spheres for show.
 
 MJX's JAX backend ignores the ellipsoid model (it has only the inertia box), so ppt computes fluid
-forces itself (``ppt.fluid``). The batched ``mjx.Model`` in a ``Fleet`` therefore carries density 0
-and viscosity 0, and the fleet keeps the air and MuJoCo's per-geom fluid coefficients beside it.
-``mj_model`` (MuJoCo C) keeps the real air: it is the reference that ppt must match.
+forces itself (``ppt.fluid``). The batched ``mjx.Model`` in a ``Fleet`` is made from models without
+air, so MJX's own fluid forces are compiled out, and then given the real air back in its ``opt``
+leaves, which ppt's fluid reads; the fleet keeps MuJoCo's per-geom fluid coefficients beside it.
+``build_mj_model`` (MuJoCo C) keeps the real air: it is the reference that ppt must match.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class PhysicsConfig:
     """
 
     fluid_model: str = "ellipsoid"
-    blunt_drag: float = 0.02
+    blunt_drag: float = 0.011
     slender_drag: float = 0.01
     angular_drag: float = 1.5
     kutta_lift: float = 1.0
@@ -143,26 +144,28 @@ class Fleet:
 
     Per-design leaves of ``model`` (those that differ between designs: mass, inertia, geom poses
     and sizes) have a leading axis of size ``num_designs``; the rest are shared, as in MuJoCo
-    Playground's domain randomization. ``in_axes()`` gives the matching ``vmap`` axes.
+    Playground's domain randomization. ``in_axes()`` gives the matching ``vmap`` axes. The air
+    (``model.opt.density``, ``viscosity``, ``wind``) and the integrator live in ``model`` only.
 
     geom_fluid: (D, ngeom, 12) MuJoCo's compiled fluid coefficients (``mjModel.geom_fluid``);
       MJX stores them as static NumPy data, which cannot vary across a batch.
     surface_vertices: (D, 8, 3) corners of the paper in the body frame, for the ground test.
-    density, viscosity, wind: the air, shared by all designs.
+    timestep: the physics step, static because it sets loop lengths; every engine steps with it
+      (``ppt.dynamics``), and ``model.opt.timestep`` is not read.
     """
 
     model: mjx.Model
     geom_fluid: jax.Array
     surface_vertices: jax.Array
-    density: jax.Array
-    viscosity: jax.Array
-    wind: jax.Array
-    designs: PlaneDesign
     batched_fields: tuple[str, ...] = struct.field(pytree_node=False, default=())
     fluid_geoms: tuple[int, ...] = struct.field(pytree_node=False, default=())
     fluid_model: str = struct.field(pytree_node=False, default="ellipsoid")
-    integrator: str = struct.field(pytree_node=False, default="rk4")
     timestep: float = struct.field(pytree_node=False, default=0.004)
+
+    @property
+    def integrator(self) -> str:
+        """The integrator's name in ``INTEGRATORS``, read from the model."""
+        return {int(v): k for k, v in INTEGRATORS.items()}[int(self.model.opt.integrator)]
 
     @property
     def num_designs(self) -> int:
@@ -171,11 +174,7 @@ class Fleet:
     def in_axes(self) -> Fleet:
         """``vmap`` axes: 0 for per-design leaves, None for shared ones."""
         model_axes = jax.tree.map(lambda _: None, self.model).replace(**{f: 0 for f in self.batched_fields})
-        return Fleet(
-            model=model_axes, geom_fluid=0, surface_vertices=0, density=None, viscosity=None, wind=None,
-            designs=PlaneDesign(vertices=0), batched_fields=self.batched_fields, fluid_geoms=self.fluid_geoms,
-            fluid_model=self.fluid_model, integrator=self.integrator, timestep=self.timestep,
-        )  # fmt: skip
+        return self.replace(model=model_axes, geom_fluid=0, surface_vertices=0)
 
     def take(self, index: jax.Array) -> Fleet:
         """The fleet of designs ``index`` (any integer shape flattened to one axis); jittable."""
@@ -200,10 +199,14 @@ def build_fleet(designs: PlaneDesign | Sequence[PlaneDesign], physics: PhysicsCo
     dtype = jnp.float64 if jax.config.x64_enabled else jnp.float32
     mj_models = [build_mj_model(PlaneDesign(vertices=v), physics) for v in vertices]
     for m in mj_models:
-        m.opt.density = 0.0  # ppt applies the fluid itself: MJX must not add its inertia box
+        m.opt.density = 0.0  # ppt applies the fluid itself: MJX must not compile in its inertia box
         m.opt.viscosity = 0.0
         m.opt.wind[:] = 0.0
     template = mjx.put_model(mj_models[0], impl="jax")
+    air = {"density": physics.density, "viscosity": physics.viscosity, "wind": np.asarray(physics.wind)}
+    template = template.replace(
+        opt=template.opt.replace(**{k: jnp.asarray(v, getattr(template.opt, k).dtype) for k, v in air.items()})
+    )
     batched = {}
     for name in _mjx_fields(template):
         values = np.stack([np.asarray(getattr(m, name)) for m in mj_models])
@@ -216,13 +219,8 @@ def build_fleet(designs: PlaneDesign | Sequence[PlaneDesign], physics: PhysicsCo
         model=template.replace(**batched),
         geom_fluid=jnp.asarray(np.stack([m.geom_fluid.reshape(m.ngeom, -1) for m in mj_models]), dtype),
         surface_vertices=jnp.asarray(surface, dtype),
-        density=jnp.asarray(physics.density, dtype),
-        viscosity=jnp.asarray(physics.viscosity, dtype),
-        wind=jnp.asarray(physics.wind, dtype),
-        designs=PlaneDesign(vertices=jnp.asarray(vertices, dtype)),
         batched_fields=tuple(sorted(batched)),
         fluid_geoms=tuple(int(g) for g in np.flatnonzero(mj_models[0].geom_fluid.reshape(-1, 12)[:, 0] > 0)),
         fluid_model=physics.fluid_model,
-        integrator=physics.integrator,
         timestep=physics.timestep,
     )

@@ -68,10 +68,6 @@ class PlaneDesign:
 
     vertices: jax.Array
 
-    @property
-    def batch_shape(self) -> tuple[int, ...]:
-        return tuple(self.vertices.shape[:-2])
-
     def __getitem__(self, index) -> PlaneDesign:
         return PlaneDesign(vertices=self.vertices[index])
 
@@ -116,23 +112,36 @@ def _default_intervals() -> dict[str, tuple[tuple[float, float], ...]]:
     return out
 
 
+RANGE_MODES = ("folded", "independent")
+_PAIRS = (("A", "A'"), ("B", "B'"), ("C", "C'"), ("M", "M'"))
+
+
 @dataclasses.dataclass(frozen=True)
 class DesignRanges:
-    """Per-vertex, per-axis intervals (metres) that randomized designs draw uniformly from.
+    """Per-vertex, per-axis intervals (metres) that randomized designs draw from, and how.
 
-    Every vertex coordinate is drawn independently, so designs are asymmetric; vertices not named
-    stay at the base design. Defaults: B/B' z in (0.04, 0.06) and C/C' z in (0.043, 0.063), as in
-    the report; B, C x and y within 5 mm of the base; M, M' within 1 cm (x) and 2 cm (y). The z of
-    M and M' is not free (they stay on the wing). ``wing_tip_z`` and ``winglet_z``, the two
-    parameters the report names, replace the z intervals of B, B' and C, C' (so they can be set
-    from the command line); ``scale`` shrinks (< 1) or widens (> 1) every interval about its
-    midpoint, for parameter-range searches.
+    ``mode="folded"`` (default): a sheet folded by hand is nearly symmetric. One uniform draw per
+    left/right pair (A/A', B/B', C/C', M/M') and axis sets both vertices, mirrored in x; every free
+    coordinate then moves by an independent uniform ``asymmetry`` (+-2 mm: how far two folds of one
+    dart differ), so a design may leave its interval by that much. ``mode="independent"``: the
+    report's draw, every vertex coordinate uniform and independent; most of those designs roll over
+    (docs/physics.md measures both).
+
+    Intervals: vertices not named stay at the base design. Defaults: B/B' z in (0.04, 0.06) and
+    C/C' z in (0.043, 0.063), as in the report; B, C x and y within 5 mm of the base; M, M' within
+    1 cm (x) and 2 cm (y). The z of M and M' is not free (they stay on the wing). ``wing_tip_z``
+    and ``winglet_z``, the two parameters the report names, replace the z intervals of B, B' and
+    C, C' (so they can be set from the command line); ``scale`` shrinks (< 1) or widens (> 1) every
+    interval, and the asymmetry, about the interval's midpoint, for parameter-range searches
+    (``scale=0`` draws the midpoints, whose winglets sit 9 mm below the base design's).
     """
 
     intervals: Mapping[str, tuple[tuple[float, float], ...]] = dataclasses.field(default_factory=_default_intervals)
     wing_tip_z: tuple[float, float] = (0.04, 0.06)
     winglet_z: tuple[float, float] = (0.043, 0.063)
     scale: float = 1.0
+    mode: str = "folded"
+    asymmetry: float = 0.002
 
     def __post_init__(self):
         for name, box in self.intervals.items():
@@ -149,6 +158,10 @@ class DesignRanges:
                 raise ValueError(f"{name} must satisfy 0.02 <= low <= high <= 0.08 m, got ({lo}, {hi})")
         if not (np.isfinite(self.scale) and 0 <= self.scale <= 3):
             raise ValueError(f"scale must be in [0, 3], got {self.scale}")
+        if self.mode not in RANGE_MODES:
+            raise ValueError(f"mode must be one of {RANGE_MODES}, got {self.mode!r}")
+        if not (np.isfinite(self.asymmetry) and 0 <= self.asymmetry <= 0.01):
+            raise ValueError(f"asymmetry must be in [0, 0.01] m, got {self.asymmetry}")
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high), each (10, 3) in ``VERTEX_NAMES`` order; unnamed vertices collapse to the base."""
@@ -165,11 +178,19 @@ class DesignRanges:
 
 
 def sample_designs(rng: jax.Array, count: int, ranges: DesignRanges = DesignRanges()) -> PlaneDesign:
-    """Draw ``count`` designs, every vertex coordinate uniform in its interval. Pure, jittable."""
+    """Draw ``count`` designs as ``ranges.mode`` says (see :class:`DesignRanges`). Pure, jittable."""
     dtype = base_design().vertices.dtype
     lo, hi = (jnp.asarray(b, dtype) for b in ranges.bounds())
-    u = jax.random.uniform(rng, (count, *lo.shape), dtype)
-    return PlaneDesign(vertices=project_mass_points(lo + u * (hi - lo)))
+    u_rng, noise_rng = jax.random.split(rng)
+    u = jax.random.uniform(u_rng, (count, *lo.shape), dtype)
+    if ranges.mode == "independent":
+        return PlaneDesign(vertices=project_mass_points(lo + u * (hi - lo)))
+    for left, right in _PAIRS:  # the right vertex takes its left's draw, mirrored in x
+        i, j = vertex_index(left), vertex_index(right)
+        u = u.at[:, j].set(u[:, i] * jnp.asarray([-1.0, 1.0, 1.0], dtype) + jnp.asarray([1.0, 0.0, 0.0], dtype))
+    half = ranges.asymmetry * ranges.scale
+    noise = jax.random.uniform(noise_rng, (count, *lo.shape), dtype, -half, half) * (hi > lo)
+    return PlaneDesign(vertices=project_mass_points(lo + u * (hi - lo) + noise))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,7 +245,8 @@ def plane_geometry(design: PlaneDesign, paper: PaperSpec = PaperSpec()) -> Plane
         raise ValueError(f"plane_geometry takes one design, vertices (10, 3); got {vertices.shape}")
     if not np.all(np.isfinite(vertices)):
         raise ValueError("design has non-finite vertices")
-    vertices = np.asarray(project_mass_points(jnp.asarray(vertices)), np.float64)
+    with jax.enable_x64(True):  # float64 whatever the caller's mode: MuJoCo C's model must not depend on it
+        vertices = np.asarray(project_mass_points(jnp.asarray(vertices, jnp.float64)), np.float64)
     idx = {n: i for i, n in enumerate(VERTEX_NAMES)}
     tris = np.stack([vertices[[idx[c] for c in corners]] for _, corners in PANELS])  # (6, 3, 3)
     cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])

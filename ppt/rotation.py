@@ -55,11 +55,12 @@ def quat_integrate(q: jax.Array, omega: jax.Array, dt: jax.Array) -> jax.Array:
     return quat_mul(normalize(q), dq)
 
 
-def rotate(q: jax.Array, v: jax.Array) -> jax.Array:
-    """Apply quaternion q (..., 4) to vector v (..., 3)."""
-    qv = jnp.concatenate([jnp.zeros_like(v[..., :1]), v], axis=-1)
-    conj = q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
-    return quat_mul(quat_mul(q, qv), conj)[..., 1:]
+def bank_angle(q: jax.Array) -> jax.Array:
+    """Roll about the nose (body +y), radians, of quaternions q (..., 4): the roll of a yaw, pitch,
+    roll decomposition, so it reads as bank at any heading and pitch below 90 degrees; positive
+    lowers the right wing (+x)."""
+    w, x, y, z = (normalize(q)[..., i] for i in range(4))
+    return jnp.arctan2(-2 * (x * z - w * y), 1 - 2 * (x * x + y * y))
 
 
 def mat_vec(m: jax.Array, v: jax.Array) -> jax.Array:

@@ -7,7 +7,7 @@ above); it leaves at ``speed`` m/s along its nose, without spin. Actions outside
 are clipped.
 
 A flight runs physics steps until the lowest corner of the paper reaches z = 0 or ``max_time``
-passes. Every physics step updates the minimal distance between the plane's COM and the target;
+is reached (then ``landed`` is False). Every physics step updates the minimal distance between the plane's COM and the target;
 every ``record_every`` steps a trajectory point of 10 numbers (position, velocity, quaternion) is
 kept, so trajectories have a fixed length with a validity mask. A non-finite state stops that
 plane: it is flagged ``diverged``, its later points are masked, and its distance and landing are
@@ -27,7 +27,7 @@ from flax import struct
 
 from ppt.dynamics import step_fn
 from ppt.model import Fleet
-from ppt.rotation import axis_angle, quat_mul, quat_to_mat
+from ppt.rotation import axis_angle, bank_angle, quat_mul, quat_to_mat
 
 TRAJECTORY_FEATURES = 10  # position (3), velocity (3), orientation quaternion (4)
 
@@ -102,8 +102,8 @@ class Flight:
     mask: (B, T) True where a point was recorded in flight (the landing point included).
     min_distance: (B,) minimal COM-target distance over every physics step, metres; NaN if diverged.
     landing_position, landing_time: where and when the lowest corner reached the ground
-      (interpolated between physics steps); the last state and max_time if it never did;
-      NaN if diverged.
+      (interpolated between physics steps); if it never did, the state at max_time (rounded to a
+      physics step) and that time, the trajectory's last points repeating it; NaN if diverged.
     landed, diverged: (B,) bool.
     """
 
@@ -149,14 +149,14 @@ class _Carry:
 def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConfig) -> Flight:
     """One plane's flight (vmapped by :func:`throw`)."""
     step = step_fn(config.engine, world.integrator)
-    dt = world.model.opt.timestep
-    every = config.record_every(world.timestep)
+    dt = world.timestep
+    every = config.record_every(dt)
     qpos = jnp.concatenate([launch.position, launch.quat])
     qvel = jnp.concatenate([launch.velocity, jnp.zeros(3, launch.velocity.dtype)])
 
     def physics_step(_, c: _Carry) -> _Carry:
         new_qpos, new_qvel = step(world, (c.qpos, c.qvel))
-        flying = ~(c.landed | c.diverged)
+        flying = ~(c.landed | c.diverged) & (c.time + 0.5 * dt < config.max_time)
         finite = jnp.all(jnp.isfinite(new_qpos)) & jnp.all(jnp.isfinite(new_qvel))
         ok = flying & finite
         low = lowest_height(world, new_qpos)
@@ -226,3 +226,10 @@ def throw(fleet: Fleet, launch: Launch, target: jax.Array, config: FlightConfig 
         )
     fly = jax.vmap(functools.partial(_fly_one, config=config), in_axes=(fleet.in_axes(), 0, 0))
     return fly(fleet, launch, jnp.broadcast_to(target, launch.position.shape))
+
+
+def upright(flight: Flight, max_bank_deg: float = 60.0) -> jax.Array:
+    """(B,) True where the wings stayed within ``max_bank_deg`` of level (roll about the nose) at
+    every valid recorded point: a flight that did not roll over. A diverged flight is not upright."""
+    bank = jnp.abs(jnp.rad2deg(bank_angle(flight.trajectory[..., 6:10])))
+    return jnp.all((bank < max_bank_deg) | ~flight.mask, axis=-1) & ~flight.diverged

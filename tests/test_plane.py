@@ -39,18 +39,40 @@ def test_default_ranges_are_the_reports():
     assert np.all(lo <= base + 1e-7) and np.all(base <= hi + 1e-7)
 
 
-def test_sampled_designs_are_asymmetric_within_ranges_and_reproducible():
-    designs = sample_designs(jax.random.PRNGKey(0), 256)
-    again = sample_designs(jax.random.PRNGKey(0), 256)
+def _free_mask(lo, hi):
+    return hi > lo  # the z of M, M' and unnamed vertices are not drawn
+
+
+def test_independent_designs_are_the_reports_draw_within_ranges_and_reproducible():
+    ranges = DesignRanges(mode="independent")
+    designs = sample_designs(jax.random.PRNGKey(0), 256, ranges)
+    again = sample_designs(jax.random.PRNGKey(0), 256, ranges)
     np.testing.assert_array_equal(designs.vertices, again.vertices)
     v = np.asarray(designs.vertices)
-    lo, hi = DesignRanges().bounds()
-    free = np.ones_like(lo, bool)
-    free[[vertex_index("M"), vertex_index("M'")], 2] = False  # z follows from x, y
+    lo, hi = ranges.bounds()
+    free = _free_mask(lo, hi)
     assert np.all((v >= lo - 1e-6) | ~free) and np.all((v <= hi + 1e-6) | ~free)
     left, right = v[:, vertex_index("C"), 2], v[:, vertex_index("C'"), 2]
     assert np.mean(np.abs(left - right)) > 0.003  # independent noise per side
     assert np.ptp(left) > 0.015  # spans most of (0.043, 0.063)
+
+
+def test_folded_designs_are_symmetric_draws_plus_millimetres_of_asymmetry():
+    ranges = DesignRanges()
+    assert ranges.mode == "folded" and ranges.asymmetry == 0.002
+    v = np.asarray(sample_designs(jax.random.PRNGKey(0), 256, ranges).vertices)
+    lo, hi = ranges.bounds()
+    free = _free_mask(lo, hi)
+    a = ranges.asymmetry
+    assert np.all((v >= lo - a - 1e-6) | ~free) and np.all((v <= hi + a + 1e-6) | ~free)
+    for left, right in (("B", "B'"), ("C", "C'"), ("M", "M'")):
+        gap = np.abs(v[:, vertex_index(left)] * [-1, 1, 1] - v[:, vertex_index(right)])[:, :2]
+        assert gap.max() <= 2 * a + 1e-6, (left, gap.max())  # mirror images within the asymmetry
+        assert gap.mean() > a / 3  # but not exact ones
+    left = v[:, vertex_index("C"), 2]
+    assert np.ptp(left) > 0.015  # the symmetric part spans the report's (0.043, 0.063)
+    exact = np.asarray(sample_designs(jax.random.PRNGKey(0), 8, DesignRanges(asymmetry=0.0)).vertices)
+    np.testing.assert_allclose(exact[:, vertex_index("C")] * [-1, 1, 1], exact[:, vertex_index("C'")], atol=1e-7)
 
 
 def test_mass_points_stay_on_their_wing():
@@ -63,10 +85,19 @@ def test_mass_points_stay_on_their_wing():
     np.testing.assert_allclose(np.einsum("ij,ij->i", m - n, normal), 0, atol=1e-9)
 
 
-def test_scale_zero_gives_the_base_design():
-    designs = sample_designs(jax.random.PRNGKey(2), 4, DesignRanges(scale=0.0))
-    lo, hi = DesignRanges().bounds()
-    np.testing.assert_allclose(designs.vertices[0], project_mass_points(jnp.asarray((lo + hi) / 2)), atol=1e-7)
+def test_scale_zero_draws_the_midpoint_design_whose_winglets_sit_below_the_base():
+    for mode in ("folded", "independent"):
+        ranges = DesignRanges(scale=0.0, mode=mode)
+        designs = np.asarray(sample_designs(jax.random.PRNGKey(2), 4, ranges).vertices)
+        lo, hi = DesignRanges().bounds()
+        midpoint = np.asarray(project_mass_points(jnp.asarray((lo + hi) / 2, jnp.float32)))
+        np.testing.assert_allclose(designs, np.broadcast_to(midpoint, designs.shape), atol=1e-7)  # no noise left
+    base = np.asarray(base_design().vertices)
+    # The midpoint is not the base design: the report's winglet range is centred 9 mm lower.
+    np.testing.assert_allclose(midpoint[vertex_index("C"), 2], 0.053, atol=1e-7)
+    assert base[vertex_index("C"), 2] - midpoint[vertex_index("C"), 2] == pytest.approx(0.009, abs=1e-6)
+    same = [n for n in ("N", "K", "A", "A'") if np.allclose(base[vertex_index(n)], midpoint[vertex_index(n)])]
+    assert same == ["N", "K", "A", "A'"]  # vertices without intervals stay at the base
 
 
 @pytest.mark.parametrize(
@@ -76,6 +107,8 @@ def test_scale_zero_gives_the_base_design():
         ({"intervals": {"B": ((0.1, 0.0), (0, 0), (0, 0))}}, "low <= high"),
         ({"intervals": {"B": ((0, 0.2), (0, 0), (0, 0))}}, "inside out"),
         ({"scale": -1.0}, "scale"),
+        ({"mode": "mirror"}, "mode"),
+        ({"asymmetry": -0.001}, "asymmetry"),
     ],
 )
 def test_bad_ranges_are_rejected(kwargs, message):

@@ -8,18 +8,18 @@ from helpers import mujoco_throw
 
 from ppt.model import PhysicsConfig, build_fleet
 from ppt.plane import base_design
-from ppt.rotation import quat_to_mat
-from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw
+from ppt.rotation import axis_angle, quat_mul, quat_to_mat
+from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw, upright
 
 LAUNCH = jnp.array([0.0, 0.0, 3.0])
 GLIDES = [[5.0, 0.0, 6.0], [5.0, 0.0, 8.0], [5.0, 0.0, 10.0], [10.0, 15.0, 8.0], [0.0, -20.0, 9.0]]
 TARGET = jnp.array([0.0, 8.0, 1.0])
 
 
-def _throw_base(actions, physics=PhysicsConfig(), config=FlightConfig()):
+def _throw_base(actions, physics=PhysicsConfig(), config=FlightConfig(), position=LAUNCH):
     actions = jnp.asarray(actions)
     fleet = build_fleet(base_design(), physics).take(jnp.zeros(len(actions), int))
-    return jax.jit(throw, static_argnums=3)(fleet, launch_from_action(actions, LAUNCH), TARGET, config)
+    return jax.jit(throw, static_argnums=3)(fleet, launch_from_action(actions, position), TARGET, config)
 
 
 def test_throw_lands_where_mujoco_c_lands_in_float64():
@@ -66,19 +66,57 @@ def test_base_dart_glides_without_tumbling():
     speeds = [6.0, 8.0, 10.0]
     flight = _throw_base([[0.0, 0.0, s] for s in speeds])
     reach = np.linalg.norm(np.asarray(flight.landing_position[:, :2]), axis=1)
-    assert np.all((reach > 5.0) & (reach < 12.0)), reach
-    assert np.all((reach / 3.0 > 3.0) & (reach / 3.0 < 6.0)), reach / 3.0  # range over launch height
+    assert np.all((reach / 3.0 > 4.0) & (reach / 3.0 < 8.0)), reach / 3.0  # range over launch height
+    assert np.all(upright(flight))  # no roll-over
     for traj, mask in zip(np.asarray(flight.trajectory), np.asarray(flight.mask)):
         points = traj[mask]
         mats = np.asarray(jax.vmap(quat_to_mat)(jnp.asarray(points[:, 6:10])))
-        assert np.all(mats[:, 2, 2] > 0.5)  # the wings' normal keeps pointing up: no roll-over
         pitch = np.degrees(np.arcsin(np.clip(mats[:, 2, 1], -1, 1)))
         assert np.all(np.abs(pitch) < 75)  # no loop, no nose dive past vertical
         # Still gliding over the second half of the flight, once the launch speed has bled off.
         half = points[len(points) // 2 :]
         run = np.linalg.norm(half[-1, :2] - half[0, :2])
         drop = half[0, 2] - half[-1, 2]
-        assert 1.8 < run / drop < 7.0, run / drop
+        assert 3.0 < run / drop < 7.0, run / drop
+
+
+def test_upright_flags_a_flight_that_banks_past_the_limit():
+    flight = _throw_base([[0.0, 0.0, 8.0]] * 2)
+    rolled = quat_mul(flight.trajectory[1, 20, 6:10], axis_angle(jnp.array([0.0, 1.0, 0.0]), jnp.deg2rad(70.0)))
+    flight = flight.replace(trajectory=flight.trajectory.at[1, 20, 6:10].set(rolled))
+    assert list(np.asarray(upright(flight))) == [True, False]
+    assert list(np.asarray(upright(flight, max_bank_deg=89.0))) == [True, True]
+    late = flight.replace(mask=flight.mask.at[1, 20:].set(False))  # a masked point does not count
+    assert bool(upright(late)[1])
+
+
+def test_mjx_engine_throws_like_the_freebody_engine():
+    physics = PhysicsConfig(integrator="euler", timestep=0.002)
+    actions = GLIDES[:2]
+    ours = _throw_base(actions, physics)
+    theirs = _throw_base(actions, physics, FlightConfig(engine="mjx"))
+    assert np.all(ours.landed) and np.all(theirs.landed)
+    np.testing.assert_array_equal(theirs.mask, ours.mask)
+    np.testing.assert_allclose(theirs.landing_position, ours.landing_position, atol=5e-3)
+    np.testing.assert_allclose(theirs.landing_time, ours.landing_time, atol=5e-3)
+
+
+def test_a_flight_that_outlasts_max_time_ends_there_unlanded():
+    config = FlightConfig(max_time=1.0, record_points=16)
+    flight = _throw_base(GLIDES[:2], config=config, position=jnp.array([0.0, 0.0, 100.0]))
+    assert not np.any(flight.landed) and not np.any(flight.diverged)
+    np.testing.assert_allclose(flight.landing_time, config.max_time, atol=1e-4)
+    assert np.all(flight.mask)  # every point was flown
+    np.testing.assert_array_equal(flight.landing_position, flight.trajectory[:, -1, :3])
+    assert np.all(flight.landing_position[:, 2] > 90.0)
+    assert np.all(np.isfinite(flight.min_distance))
+
+
+def test_unrolled_physics_steps_fly_the_same_throw():
+    once = _throw_base(GLIDES)
+    unrolled = _throw_base(GLIDES, config=FlightConfig(unroll=4))
+    for a, b in zip(jax.tree.leaves(once), jax.tree.leaves(unrolled)):
+        np.testing.assert_allclose(np.asarray(b, np.float64), np.asarray(a, np.float64), rtol=1e-5, atol=1e-5)
 
 
 def test_outputs_are_consistent():
