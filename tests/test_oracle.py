@@ -3,13 +3,38 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ppt import oracle
 from ppt.model import PhysicsConfig, build_fleet
-from ppt.oracle import action_grid, best_miss, segment_distance, usable_designs
+from ppt.oracle import SearchConfig, action_grid, best_launch, best_miss, cem, launch_miss, segment_distance
 from ppt.plane import DesignRanges, base_design
 from ppt.task import TaskConfig
 from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw
 
-FLIGHT = FlightConfig(max_time=2.0, record_points=32)
+FLIGHT = FlightConfig(max_time=1.5, record_points=16)
+# Speeds up to 16 m/s: the planted launch at 14 m/s lies outside the default bounds (12 m/s).
+BOUNDS = ActionBounds(speed=(3.0, 16.0))
+SEARCH = SearchConfig(grid=(4, 5, 4), population=16, elites=4, iterations=12, gradient_steps=2)
+TRUE = jnp.array([[10.0, 5.0, 14.0], [0.0, -20.0, 8.0]])  # on no grid point of SEARCH
+LAUNCH = jnp.array([[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]])
+DESIGN = jnp.zeros(2, jnp.int32)
+
+
+@pytest.fixture(scope="module")
+def fleet():
+    return build_fleet(base_design(), PhysicsConfig())
+
+
+@pytest.fixture(scope="module")
+def planted(fleet):
+    """Targets on the flights of the TRUE launches, so the best launch misses them by 0."""
+    flight = throw(fleet.take(DESIGN), launch_from_action(TRUE, LAUNCH, BOUNDS), jnp.zeros(3), FLIGHT)
+    assert bool(jnp.all(flight.mask[:, 8]))
+    return flight.trajectory[:, 8, :3]
+
+
+def search(fleet, target, seed=0):
+    run = jax.jit(best_launch, static_argnums=(4, 5, 6))
+    return run(fleet, DESIGN, LAUNCH, target, BOUNDS, FLIGHT, SEARCH, jax.random.PRNGKey(seed))
 
 
 def test_segment_distance_is_exact_for_a_straight_line():
@@ -20,25 +45,65 @@ def test_segment_distance_is_exact_for_a_straight_line():
     np.testing.assert_allclose(float(segment_distance(points, mask, jnp.array([3.0, 0.0, 0.0]))), 1.0, rtol=1e-6)
 
 
-def test_best_miss_finds_a_target_on_a_grid_trajectory():
-    fleet = build_fleet(base_design(), PhysicsConfig())
-    actions = action_grid(ActionBounds(), (3, 3, 3))
+def test_best_miss_throws_within_the_given_bounds(fleet):
+    actions = action_grid(BOUNDS, (2, 2, 2))  # the last one: pitch 45, yaw 45, speed 16 > 12 of the default bounds
     launch = jnp.array([0.0, 0.0, 3.0])
-    flight = throw(
-        fleet.take(jnp.zeros(1, jnp.int32)), launch_from_action(actions[13:14], launch), jnp.zeros(3), FLIGHT
-    )
+    flight = throw(fleet.take(jnp.zeros(1, jnp.int32)), launch_from_action(actions[-1:], launch, BOUNDS), jnp.zeros(3))
     on_path = flight.trajectory[0, 10, :3]
     off_path = on_path + jnp.array([0.0, 0.0, 5.0])
-    miss = np.asarray(best_miss(fleet, jnp.stack([on_path, off_path]), launch, actions, FLIGHT))
+    miss = np.asarray(best_miss(fleet, jnp.stack([on_path, off_path]), launch, actions, BOUNDS))
     assert miss.shape == (1, 2)
     assert miss[0, 0] < 1e-4 and 0.0 < miss[0, 1] <= 5.0
 
 
-def test_usable_designs_filters_by_threshold_and_is_deterministic():
+def test_best_launch_finds_planted_targets_outside_the_default_bounds(fleet, planted):
+    found = search(fleet, planted)
+    miss, grid_miss, cem_miss = (np.asarray(x) for x in (found.miss, found.grid_miss, found.cem_miss))
+    assert np.all(grid_miss > 0.1)  # the grid alone does not hit them
+    assert np.all(miss < 0.02), miss
+    assert np.all(miss <= cem_miss) and np.all(cem_miss <= grid_miss)
+    assert float(found.action[0, 2]) > 12.0  # reachable only because the config's bounds were used
+    np.testing.assert_allclose(
+        launch_miss(fleet, DESIGN, LAUNCH, planted, found.action, BOUNDS, FLIGHT), miss, atol=1e-4
+    )
+
+
+def test_best_launch_is_deterministic_in_its_rng(fleet, planted):
+    first, again, other = search(fleet, planted), search(fleet, planted), search(fleet, planted, seed=1)
+    np.testing.assert_array_equal(first.action, again.action)
+    np.testing.assert_array_equal(first.miss, again.miss)
+    assert not np.array_equal(first.cem_miss, other.cem_miss)
+
+
+def test_cem_never_returns_worse_than_its_start(fleet, planted):
+    start = jnp.stack([TRUE[0], jnp.array([40.0, 40.0, 4.0])])  # the optimum, and a poor launch
+    start_miss = launch_miss(fleet, DESIGN, LAUNCH, planted, start, BOUNDS, FLIGHT)
+    run = jax.jit(cem, static_argnums=(6, 7, 8))
+    action, miss = run(fleet, DESIGN, LAUNCH, planted, start, start_miss, BOUNDS, FLIGHT, SEARCH, jax.random.PRNGKey(0))
+    assert np.all(np.asarray(miss) <= np.asarray(start_miss))
+    np.testing.assert_allclose(action[0], TRUE[0], rtol=1e-6)  # no sample beats a miss of 0
+    assert float(miss[1]) < float(start_miss[1])
+    np.testing.assert_allclose(launch_miss(fleet, DESIGN, LAUNCH, planted, action, BOUNDS, FLIGHT), miss, atol=1e-4)
+
+
+def test_usable_designs_scores_each_design_on_its_own_targets(monkeypatch):
+    seen = []
+
+    def spy(fleet, design, launch, target, *args):  # traced: the filter jits it
+        jax.debug.callback(lambda d, t: seen.append((np.asarray(d), np.asarray(t))), design, target)
+        return grid_launch(fleet, design, launch, target, *args)
+
+    grid_launch = oracle.grid_launch
+    monkeypatch.setattr(oracle, "grid_launch", spy)
     args = (DesignRanges(), PhysicsConfig(), TaskConfig(), 100.0, (2, 2, 2))
-    designs, info = usable_designs(jax.random.PRNGKey(0), 3, *args, targets=4, candidates=4)
-    again, _ = usable_designs(jax.random.PRNGKey(0), 3, *args, targets=4, candidates=4)
+    kwargs = {"targets": 4, "candidates": 4, "flight": FLIGHT}
+    designs, info = oracle.usable_designs(jax.random.PRNGKey(0), 3, *args, **kwargs)
+    design, target = seen[0]
+    per_design = target.reshape(4, 4, 3)
+    np.testing.assert_array_equal(design, np.repeat(np.arange(4), 4))
+    assert len({tuple(t.ravel().round(6)) for t in per_design}) == 4  # no two designs share targets
     assert designs.vertices.shape == (3, 10, 3) and info["accepted"] == 4  # everything passes 100 m
+    again, _ = oracle.usable_designs(jax.random.PRNGKey(0), 3, *args, **kwargs)
     np.testing.assert_array_equal(designs.vertices, again.vertices)
     with pytest.raises(ValueError, match="reach the targets"):
-        usable_designs(jax.random.PRNGKey(0), 1, *args[:3], 1e-6, (2, 2, 2), targets=4, candidates=4, max_candidates=8)
+        oracle.usable_designs(jax.random.PRNGKey(0), 1, *args[:3], 1e-6, (2, 2, 2), max_candidates=8, **kwargs)
