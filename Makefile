@@ -27,7 +27,7 @@ format: venv
 	$(BIN)/ruff format ppt experiments tests
 	$(BIN)/ruff check --fix ppt experiments tests
 
-# ARGS passes options and overrides through, e.g. make train-onestep ARGS="history=0 seed=3"
+# ARGS passes options and overrides through to every command, e.g. make train-onestep ARGS="history=0 seed=3"
 train-multistep: venv
 	$(BIN)/python -m ppt.train --setting multistep $(ARGS)
 
@@ -47,13 +47,13 @@ bench-train: venv
 	$(BIN)/python experiments/bench_train.py $(ARGS)
 
 bench-sim: venv
-	$(BIN)/python experiments/bench_sim.py
+	$(BIN)/python experiments/bench_sim.py $(ARGS)
 
 plot-throws: venv
-	$(BIN)/python experiments/plot_throws.py
+	$(BIN)/python experiments/plot_throws.py $(ARGS)
 
 pretrain-vae: venv
-	$(BIN)/python experiments/pretrain_vae.py
+	$(BIN)/python experiments/pretrain_vae.py $(ARGS)
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache .ruff_cache

@@ -2,6 +2,9 @@
 
     python experiments/bench_train.py [--preset fast] [--seeds 16] [--json out.json] [key=value ...]
 
+Without a GPU the default is a few minutes' worth: the cpu preset with ``episodes=256`` and 2
+seeds (compile dominates there; overrides and ``--seeds`` change it).
+
 In one process, for the config's multistep setting: (1) compile time and steady wall time of
 one chunk of fused steps, as throws/s; (2) ``jax.jit(train)`` for the whole run (the paper's
 15000 episodes x 6 throws under ``fast``), compile and run timed apart and together; (3) the same
@@ -12,16 +15,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from ppt.config import PRESETS, override, preset, to_dict
+from ppt.config import PRESETS, configure, default_preset, split_overrides, to_dict
+from ppt.host import build_fleets
 from ppt.learner import make_train
-from ppt.train import build_fleets, default_preset
 from ppt.versions import versions
+
+CPU_DEFAULT = ["episodes=256"]  # before the user's overrides, which win
 
 
 def _timed(fn, *args):
@@ -38,14 +44,18 @@ def _compile(fn, *args):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("overrides", nargs="*")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value (python -m ppt.train --help lists them)")
     p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
     p.add_argument("--setting", default="multistep")
-    p.add_argument("--seeds", type=int, default=16)
+    p.add_argument("--seeds", type=int, help="seeds vmapped against one (default: 16 with a GPU, 2 without)")
     p.add_argument("--skip-full", action="store_true", help="only the fused step")
     p.add_argument("--json", type=Path)
-    args = p.parse_intermixed_args(argv)
-    config = override(preset(default_preset() if args.preset == "auto" else args.preset, args.setting), args.overrides)
+    options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = p.parse_args(options)
+    on_cpu = default_preset() == "cpu"
+    args.seeds = args.seeds or (2 if on_cpu else 16)
+    small = CPU_DEFAULT if on_cpu and args.preset == "auto" else []
+    config = configure(args.preset, args.setting, small + args.overrides + overrides)
     fleets = build_fleets(config)
     trainer = make_train(config, fleets[0])
     key = jax.random.PRNGKey(0)

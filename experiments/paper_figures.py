@@ -18,8 +18,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ppt.host import SPLITS  # noqa: E402
 from ppt.report import REWARD_LABEL, finish_figure, read_csv  # noqa: E402
-from ppt.train import SPLITS  # noqa: E402
 
 
 def _seeds(sweep: Path, name: str) -> list[dict[str, np.ndarray]]:

@@ -28,82 +28,68 @@ from pathlib import Path
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from tensorboardX import SummaryWriter
 
 from ppt import checkpoint, report
-from ppt.config import PRESETS, SETTINGS, ConfigError, TrainConfig, override, preset, to_dict
+from ppt.config import PRESETS, SETTINGS, ConfigError, TrainConfig, configure, keys_help, split_overrides, to_dict
+from ppt.host import SPLITS, RunLog, build_fleets, load_vae, run_chunks, run_keys, stage, to_host
 from ppt.learner import make_train
-from ppt.train import CSVLog, build_fleets, default_preset, eval_rows, load_vae, metric_rows, write_scalars
 from ppt.versions import versions
+
+
+def device_count(seeds: int, available: int, requested: int | None = None) -> tuple[int, str | None]:
+    """The most devices (at most ``requested``) that divide the seed count, and a warning where
+    that leaves some of them idle."""
+    wanted = min(requested or available, available)
+    count = wanted
+    while seeds % count:
+        count -= 1
+    if count == wanted:
+        return count, None
+    return count, (
+        f"warning: {seeds} seeds do not divide over {wanted} devices: using {count}; "
+        f"a multiple of {wanted} seeds would use them all"
+    )
 
 
 def seed_mesh(seeds: int, devices: int | None = None) -> Mesh:
     """A 1-D mesh over the most devices (at most ``devices``) that divide the seed count."""
     available = jax.devices()
-    count = min(devices or len(available), len(available))
-    while seeds % count:
-        count -= 1
+    count, warning = device_count(seeds, len(available), devices)
+    if warning and jax.process_index() == 0:
+        print(warning, file=sys.stderr, flush=True)
     return Mesh(np.array(available[:count]), ("seeds",))
-
-
-def _host(x) -> np.ndarray:
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-    return np.asarray(x)
 
 
 def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: int | None = None, progress=True):
     """Train ``seeds`` together, writing per-seed logs under ``out``; returns the final train states
     (stacked on a leading seed axis), the last evaluation's rewards, the wall time and the mesh."""
-    fleets = build_fleets(config)
+    process_zero = jax.process_index() == 0
+    fleets = build_fleets(config, progress=process_zero)
     trainer = make_train(config, fleets[0], load_vae(config))
     mesh = seed_mesh(len(seeds), devices)
     sharded = NamedSharding(mesh, PartitionSpec("seeds"))
     fleets = jax.device_put(fleets, NamedSharding(mesh, PartitionSpec()))  # every device holds the planes
     keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
-    init = jax.jit(jax.vmap(trainer.init), out_shardings=sharded)
-    chunk = jax.jit(jax.vmap(trainer.chunk), in_shardings=(sharded,), out_shardings=sharded, donate_argnums=0)
-    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None)), out_shardings=sharded)
-    eval_rng = jax.device_put(jax.random.PRNGKey(config.eval_seed), NamedSharding(mesh, PartitionSpec()))
-    process_zero = jax.process_index() == 0
-    csvs = {}
-    if out is not None and process_zero:
-        for s in seeds:
-            (out / f"seed_{s}").mkdir(parents=True, exist_ok=True)
-            csvs[s] = (CSVLog(out / f"seed_{s}" / "metrics.csv"), CSVLog(out / f"seed_{s}" / "eval.csv"),
-                       SummaryWriter(str(out / f"seed_{s}" / "tensorboard")))  # fmt: skip
-
-    from tqdm import tqdm
-
+    eval_rng = jax.device_put(run_keys(config).evaluation, NamedSharding(mesh, PartitionSpec()))
     started = time.perf_counter()
-    states = init(keys)
-    bar = tqdm(total=config.throws * len(seeds), unit="throw", disable=not (progress and process_zero))
-    for index in range(config.chunks):
-        states, metrics = chunk(states)
-        metrics = {k: _host(v) for k, v in metrics.items()}
-        step = (index + 1) * config.log_every
-        last = index + 1 == config.chunks
-        evals = None
-        if (index + 1) % config.eval_every == 0 or last:
-            evals = {
-                split: _host(evaluate(states, fleet, eval_rng)) for split, fleet in zip(("train", "unseen"), fleets)
-            }
-        for i, s in enumerate(seeds):
-            if s in csvs:
-                rows = metric_rows({k: v[i] for k, v in metrics.items()}, step - config.log_every, config.envs)
-                csvs[s][0].write(rows)
-                write_scalars(csvs[s][2], rows)
-                if evals is not None:
-                    csvs[s][1].write(eval_rows({k: v[i] for k, v in evals.items()}, step, config.envs))
-        bar.set_postfix({"miss_m": f"{float(np.nanmean(metrics['miss'][:, -1])):.2f}"})
-        bar.update(config.log_every * config.envs * len(seeds))
-    bar.close()
-    seconds = time.perf_counter() - started
-    for logs in csvs.values():
-        logs[2].close()
-    return states, evals, seconds, mesh
+    with stage("compiling the training step and the evaluation (cached after the first time)", process_zero):
+        states = jax.jit(jax.vmap(trainer.init), out_shardings=sharded)(keys)
+        chunk = jax.jit(jax.vmap(trainer.chunk), in_shardings=(sharded,), out_shardings=sharded, donate_argnums=0)
+        chunk = chunk.lower(states).compile()
+        evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None)), out_shardings=sharded)
+        evaluations = [evaluate.lower(states, fleet, eval_rng).compile() for fleet in fleets]
+    logs = [RunLog(out / f"seed_{s}", config.envs) for s in seeds] if out is not None and process_zero else []
+
+    def evaluate_all(states) -> dict[str, np.ndarray]:
+        return {split: to_host(e(states, f, eval_rng)) for split, e, f in zip(SPLITS, evaluations, fleets)}
+
+    try:
+        states, evals = run_chunks(config, chunk, evaluate_all, states, 0, logs, seeds=len(seeds),
+                                   progress=progress and process_zero)  # fmt: skip
+    finally:
+        for log in logs:
+            log.close()
+    return states, evals, time.perf_counter() - started, mesh
 
 
 def aggregate(config: TrainConfig, seeds: list[int], rewards: np.ndarray) -> dict:
@@ -127,8 +113,10 @@ def aggregate(config: TrainConfig, seeds: list[int], rewards: np.ndarray) -> dic
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("overrides", nargs="*")
+    p = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], epilog=keys_help(), formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("overrides", nargs="*", help="config overrides key=value, anywhere on the line (keys below)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--setting", choices=SETTINGS, default="multistep")
     p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
@@ -136,13 +124,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--distributed", action="store_true", help="jax.distributed.initialize() first (several hosts)")
     p.add_argument("--out", type=Path)
     p.add_argument("--no-progress", action="store_true")
-    args = p.parse_intermixed_args(argv)
+    options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = p.parse_args(options)
     if args.distributed:
         jax.distributed.initialize()
     try:
-        config = override(
-            preset(default_preset() if args.preset == "auto" else args.preset, args.setting), args.overrides
-        )
+        config = configure(args.preset, args.setting, args.overrides + overrides)
         if len(set(args.seeds)) != len(args.seeds):
             raise ConfigError(f"seeds must be distinct, got {args.seeds}")
     except ConfigError as err:

@@ -11,14 +11,18 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
 import math
+import re
 import types
 import typing
 from collections.abc import Mapping
 from typing import Any
 
+import jax
 import numpy as np
 
+from ppt.dynamics import step_fn
 from ppt.model import PhysicsConfig
 from ppt.plane import DesignRanges
 from ppt.sac import SACConfig
@@ -27,6 +31,7 @@ from ppt.throw import FlightConfig
 from ppt.vae import VAEConfig
 
 SETTINGS = ("onestep", "multistep")
+DESIGN_DRAWS = ("store", "fresh")
 
 
 class ConfigError(ValueError):
@@ -46,17 +51,23 @@ class TrainConfig:
     gradient_steps: SAC gradient steps per training step (G); ``learning_starts`` throws with
       uniform random actions come first.
     vae_update_every: k; the VAE takes an Adam step on every k consecutive throws' trajectories.
+    design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
+      training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
+      with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
     design_filter: keep only designs whose median best miss over random targets, by a grid of
       ``filter_grid`` launches, is below this (metres; 0: keep all); see ``ppt.oracle``.
     vae_checkpoint: a pretrained VAE (``experiments/pretrain_vae.py``'s ``vae`` folder) or "".
     eval_episodes: evaluation episodes over the ``eval_designs`` unseen planes (drawn with
-      ``eval_seed``), every ``eval_every`` chunks; ``checkpoint_every`` chunks a checkpoint.
+      ``eval_seed``), every ``eval_every`` chunks; ``checkpoint_every`` chunks a checkpoint, and
+      sooner where ``checkpoint_seconds`` of wall time would pass otherwise (0: chunks only), so
+      an interrupted run loses less than that.
     """
 
     setting: str = "multistep"
     history: int = 5
     designs: int = 10
     design_seed: int = 0
+    design_draw: str = "store"
     design_filter: float = 0.0
     filter_grid: tuple[int, int, int] = (8, 10, 7)
     envs: int = 64
@@ -73,6 +84,7 @@ class TrainConfig:
     eval_seed: int = 1
     eval_episodes: int = 300
     checkpoint_every: int = 4
+    checkpoint_seconds: float = 60.0
     keep_checkpoints: int = 3
     sac: SACConfig = SACConfig()
     vae: VAEConfig = VAEConfig(beta=0.01)
@@ -88,6 +100,12 @@ class TrainConfig:
         for name in (*positive, "checkpoint_every", "keep_checkpoints", "vae_update_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.design_draw not in DESIGN_DRAWS:
+            raise ConfigError(f"design_draw must be one of {DESIGN_DRAWS}, got {self.design_draw!r}")
+        if self.design_draw == "fresh" and self.setting == "onestep":
+            raise ConfigError(
+                "design_draw=fresh needs the multistep setting: a one-step episode would never see its plane again"
+            )
         if not (0 <= self.history <= 64):
             raise ConfigError(f"history must be in [0, 64], got {self.history}")
         if not (np.isfinite(self.design_filter) and self.design_filter >= 0):
@@ -105,6 +123,14 @@ class TrainConfig:
             raise ConfigError(
                 f"learning_starts ({self.learning_starts}) must not exceed the run's {self.throws} throws, or nothing is learned"
             )
+        if not (np.isfinite(self.checkpoint_seconds) and self.checkpoint_seconds >= 0):
+            raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
+        try:
+            step_fn(self.flight.engine, self.physics.integrator)
+        except ValueError as err:
+            raise ConfigError(
+                f"flight.engine={self.flight.engine} with physics.integrator={self.physics.integrator}: {err}"
+            ) from None
         if self.eval_episodes % self.eval_designs:
             raise ConfigError(
                 f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"
@@ -195,8 +221,13 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
+        errors = []
         for arg in (a for a in args if a is not type(None)):
-            return _convert(arg, value, key)
+            try:
+                return _convert(arg, value, key)
+            except ConfigError as err:
+                errors.append(str(err))
+        raise ConfigError(" or ".join(errors))
     if tp is bool:
         if isinstance(value, bool):
             return value
@@ -233,8 +264,7 @@ def _build(cls: type, values: Mapping, prefix: str = "") -> Any:
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(values) - names)
     if unknown:
-        key = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
-        raise ConfigError(f"unknown config key {key!r}; valid keys here: {', '.join(sorted(names))}")
+        raise _unknown(f"{prefix}.{unknown[0]}" if prefix else unknown[0])
     kwargs = {k: _convert(hints[k], v, f"{prefix}.{k}" if prefix else k) for k, v in values.items()}
     try:
         return cls(**kwargs)
@@ -265,6 +295,28 @@ def from_dict(values: Mapping) -> TrainConfig:
     return _build(TrainConfig, values)
 
 
+def config_keys(config: Any = None) -> dict[str, Any]:
+    """Every settable dotted key of a config (default: ``TrainConfig()``) and its value."""
+
+    def flat(values: Mapping, prefix: str) -> dict[str, Any]:
+        out = {}
+        for k, v in values.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, Mapping) else {f"{prefix}{k}": v})
+        return out
+
+    return flat(to_dict(TrainConfig() if config is None else config), "")
+
+
+def _unknown(key: str) -> ConfigError:
+    """An unknown key's error, naming the keys it may have meant: same last part, or close spelling."""
+    keys = list(config_keys())
+    leaf = key.rsplit(".", 1)[-1]
+    close = [k for k in keys if k.rsplit(".", 1)[-1] == leaf and k != key]
+    close += [k for k in difflib.get_close_matches(key, keys, n=3, cutoff=0.75) if k not in close]
+    hint = f"; did you mean {' or '.join(close[:3])}?" if close else "; python -m ppt.train --help lists the keys"
+    return ConfigError(f"unknown config key {key!r}{hint}")
+
+
 def _merge(base: dict, update: Mapping) -> dict:
     out = dict(base)
     for k, v in update.items():
@@ -292,12 +344,12 @@ def override(config: TrainConfig, assignments: list[str]) -> TrainConfig:
             raise ConfigError(f"override {assignment!r} must look like key=value")
         key, text = assignment.split("=", 1)
         node, parts = values, key.strip().split(".")
-        for i, part in enumerate(parts[:-1]):
+        for part in parts[:-1]:
             if not isinstance(node.get(part), Mapping):
-                raise ConfigError(f"unknown config key {'.'.join(parts[: i + 1])!r}")
+                raise _unknown(key.strip())
             node = node[part]
         if parts[-1] not in node:
-            raise ConfigError(f"unknown config key {key!r}")
+            raise _unknown(key.strip())
         node[parts[-1]] = _parse_value(text)
     return from_dict(values)
 
@@ -310,3 +362,34 @@ def preset(name: str, setting: str = "multistep") -> TrainConfig:
     if setting == "onestep":
         values = _merge(values, ONESTEP.get(name, {}))
     return from_dict(values)
+
+
+def default_preset() -> str:
+    """``fast`` where JAX sees a GPU, ``cpu`` otherwise."""
+    return "fast" if jax.default_backend() == "gpu" else "cpu"
+
+
+def configure(preset_name: str, setting: str, overrides: list[str]) -> TrainConfig:
+    """A preset (``auto``: ``default_preset()``) with overrides applied, its per-setting sizes those
+    of the setting the overrides end on (``setting=onestep`` counts as much as ``--setting``)."""
+    for assignment in overrides:
+        key, _, text = assignment.partition("=")
+        if key.strip() == "setting":
+            setting = _parse_value(text)
+    return override(preset(default_preset() if preset_name == "auto" else preset_name, setting), overrides)
+
+
+OVERRIDE = re.compile(r"^[A-Za-z_][\w.]*=")
+
+
+def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
+    """(options, key=value overrides) of a command line, so overrides may come anywhere, even
+    after an option that takes several values (``--seeds 11 12 history=5``)."""
+    return [a for a in argv if not OVERRIDE.match(a)], [a for a in argv if OVERRIDE.match(a)]
+
+
+def keys_help() -> str:
+    """The config keys and their defaults, for ``--help``."""
+    return "config keys (key=value; defaults before a preset's changes):\n" + "\n".join(
+        f"  {k} = {v}" for k, v in config_keys().items()
+    )

@@ -7,15 +7,15 @@ state every ``checkpoint_every`` chunks (``checkpoints/step_*``, orbax). A run f
 ``config.json`` (resolved), ``versions.json``, those files, ``figures/`` and, at the end,
 ``evaluation.md``/``evaluation.json``.
 
-``--resume RUN_DIR`` restores the latest checkpoint (or ``--from-step``), drops the metric rows
-written after it, and continues; on CPU the result is identical to an uninterrupted run. Wall
-times go to ``timing.csv`` so that ``metrics.csv`` stays exactly reproducible.
+``--resume RUN_DIR`` restores the latest checkpoint (or ``--from-step``; a run stopped before its
+first checkpoint starts again from step 0), drops the log rows and TensorBoard events written
+after it, and continues; on CPU the result is identical to an uninterrupted run. Wall times go to
+``timing.csv`` so that ``metrics.csv`` stays exactly reproducible.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import re
 import shutil
@@ -27,56 +27,39 @@ import jax
 import numpy as np
 
 from ppt import checkpoint, report
-from ppt import vae as vae_lib
-from ppt.config import PRESETS, SETTINGS, ConfigError, TrainConfig, from_dict, override, preset, to_dict
+from ppt.config import (
+    PRESETS,
+    SETTINGS,
+    ConfigError,
+    TrainConfig,
+    configure,
+    default_preset,
+    from_dict,
+    keys_help,
+    split_overrides,
+    to_dict,
+)
+from ppt.host import (
+    SPLITS,
+    CSVLog,
+    RunLog,
+    build_fleets,
+    load_vae,
+    run_chunks,
+    run_keys,
+    sample_plane_sets,
+    stage,
+    truncate_csv,
+)
 from ppt.learner import Trainer, TrainState, make_train
-from ppt.model import Fleet, build_fleet
-from ppt.oracle import usable_designs
-from ppt.plane import PlaneDesign, sample_designs
+from ppt.model import Fleet
 from ppt.versions import versions
 
+# The library functions that moved to ppt.host and ppt.config stay importable from here.
+__all__ = ["SPLITS", "Runner", "build_fleets", "checkpoints", "default_preset", "load_vae", "main", "sample_plane_sets"]
+
 CHECKPOINT = re.compile(r"^step_(\d+)$")
-SPLITS = {"train": 0, "unseen": 1}
-
-
-def default_preset() -> str:
-    """``fast`` where JAX sees a GPU, ``cpu`` otherwise."""
-    return "fast" if jax.default_backend() == "gpu" else "cpu"
-
-
-def sample_plane_sets(config: TrainConfig) -> tuple[PlaneDesign, PlaneDesign, dict]:
-    """The training designs (``design_seed``) and the unseen ones (``eval_seed``), same ranges,
-    both through the same reachability filter when ``design_filter`` > 0."""
-    sets, info = [], {}
-    for name, seed, count in (
-        ("train", config.design_seed, config.designs),
-        ("unseen", config.eval_seed, config.eval_designs),
-    ):
-        rng = jax.random.PRNGKey(seed)
-        if config.design_filter > 0:
-            designs, seen = usable_designs(
-                rng, count, config.ranges, config.physics, config.task, config.design_filter, config.filter_grid
-            )
-            info[name] = {k: v for k, v in seen.items() if k != "median_best_miss"}
-        else:
-            designs = sample_designs(rng, count, config.ranges)
-        sets.append(designs)
-    return sets[0], sets[1], info
-
-
-def build_fleets(config: TrainConfig) -> tuple[Fleet, Fleet]:
-    train, unseen, _ = sample_plane_sets(config)
-    return build_fleet(train, config.physics), build_fleet(unseen, config.physics)
-
-
-def load_vae(config: TrainConfig) -> vae_lib.VAEState | None:
-    """The pretrained VAE named by the config, or None; a missing or mismatched one is an error."""
-    if not config.vae_checkpoint:
-        return None
-    points = config.flight.record_points
-    dummy = np.zeros((1, points, config.vae.features), np.float32)
-    like = vae_lib.init(jax.random.PRNGKey(0), dummy, np.ones((1, points), bool), config.vae)
-    return checkpoint.load(config.vae_checkpoint, like)
+LOGS = ("metrics.csv", "eval.csv", "timing.csv")
 
 
 def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
@@ -86,88 +69,12 @@ def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-def _truncate_csv(path: Path, last_step: int) -> None:
-    """Keep the header and the rows of steps <= last_step (rows written after a checkpoint)."""
-    if not path.exists():
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows:
-        return
-    step = rows[0].index("step")
-    with open(path, "w", newline="") as f:
-        csv.writer(f).writerows([rows[0], *(r for r in rows[1:] if int(r[step]) <= last_step)])
-
-
-class CSVLog:
-    """Appends rows to a CSV file, writing the header once."""
-
-    def __init__(self, path: Path):
-        self.path = path
-
-    def write(self, rows: list[dict]) -> None:
-        if not rows:
-            return
-        new = not self.path.exists() or self.path.stat().st_size == 0
-        with open(self.path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            if new:
-                writer.writeheader()
-            writer.writerows(rows)
-
-
-def metric_rows(metrics: dict, first_step: int, envs: int) -> list[dict]:
-    host = {k: np.asarray(v) for k, v in metrics.items()}
-    count = len(next(iter(host.values())))
-    rows = []
-    for i in range(count):
-        step = first_step + i + 1
-        row = {"step": step, "throws": step * envs}
-        row.update({k: repr(float(v[i])) if v.dtype.kind == "f" else int(v[i]) for k, v in sorted(host.items())})
-        rows.append(row)
-    return rows
-
-
-def write_scalars(writer, rows: list[dict]) -> None:
-    """Metric rows to TensorBoard, by throws; NaN (no update yet) is left out."""
-    for row in rows:
-        for key, value in row.items():
-            if key not in ("step", "throws") and np.isfinite(float(value)):
-                writer.add_scalar(f"train/{key}", float(value), row["throws"])
-
-
-def eval_rows(rewards: dict[str, np.ndarray], step: int, envs: int) -> list[dict]:
-    rows = []
-    for split, r in rewards.items():
-        for t, s in report.summarize(r).items():
-            rows.append({
-                "step": step, "throws": step * envs, "split": SPLITS[split], "throw_number": t,
-                "mean": repr(s["mean"]), "std": repr(s["std"]),
-            })  # fmt: skip
-    return rows
-
-
 class Runner:
-    """One run folder and the jitted programs that advance it."""
+    """One run folder and the compiled programs that advance it."""
 
     def __init__(self, config: TrainConfig, run_dir: Path, trainer: Trainer, fleets: tuple[Fleet, Fleet]):
-        self.config, self.run_dir, self.trainer = config, Path(run_dir), trainer
-        self.train_fleet, self.unseen_fleet = fleets
-        self.chunk = jax.jit(trainer.chunk, donate_argnums=0)
-        self.evaluate = jax.jit(trainer.evaluate)
-        self.eval_rng = jax.random.PRNGKey(config.eval_seed)
-        self.metrics = CSVLog(self.run_dir / "metrics.csv")
-        self.evals = CSVLog(self.run_dir / "eval.csv")
-        self.timing = CSVLog(self.run_dir / "timing.csv")
-
-    def abstract_state(self):
-        return jax.eval_shape(self.trainer.init, jax.random.PRNGKey(0))
-
-    def evaluate_all(self, state: TrainState) -> dict[str, np.ndarray]:
-        return {
-            "train": np.asarray(self.evaluate(state, self.train_fleet, self.eval_rng)),
-            "unseen": np.asarray(self.evaluate(state, self.unseen_fleet, self.eval_rng)),
-        }
+        self.config, self.run_dir, self.trainer, self.fleets = config, Path(run_dir), trainer, fleets
+        self.eval_rng = run_keys(config).evaluation
 
     def save(self, state: TrainState, step: int) -> None:
         folder = self.run_dir / "checkpoints"
@@ -176,68 +83,67 @@ class Runner:
         for _, old in checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
             shutil.rmtree(old)
 
-    def restore(self, from_step: int | None = None) -> tuple[TrainState, int]:
+    def restore(self, from_step: int | None = None) -> tuple[TrainState | None, int]:
+        """The checkpointed state to continue from and its step; (None, 0) where the run stopped
+        before its first checkpoint. Later checkpoints and log rows are dropped."""
         found = checkpoints(self.run_dir)
-        if not found:
-            raise ConfigError(f"no checkpoint in {self.run_dir / 'checkpoints'}: nothing to resume")
         if from_step is not None:
             found = [c for c in found if c[0] == from_step]
             if not found:
                 raise ConfigError(f"no checkpoint of step {from_step} in {self.run_dir / 'checkpoints'}")
-        step, path = found[-1]
-        try:
-            state = checkpoint.load(path, self.abstract_state())
-        except ValueError as err:
-            earlier = [s for s, _ in checkpoints(self.run_dir) if s < step]
-            hint = f"; earlier checkpoints: steps {earlier}, resume one with --from-step" if earlier else ""
-            raise ConfigError(f"{str(err).splitlines()[0][:300]}{hint}") from err
-        for later, stale in checkpoints(self.run_dir):
-            if later > step:  # the resumed run rewrites them (a corrupt one among them)
-                print(f"removing checkpoint {stale.name}, after the restored step {step}", flush=True)
+        if not found:
+            print(f"no checkpoint in {self.run_dir}: starting again from step 0", flush=True)
+            state, step = None, 0
+        else:
+            step, path = found[-1]
+            try:
+                state = checkpoint.load(path, jax.eval_shape(self.trainer.init, jax.random.PRNGKey(0)))
+            except checkpoint.CheckpointError as err:
+                earlier = [s for s, _ in checkpoints(self.run_dir) if s < step]
+                hint = f"; earlier checkpoints: steps {earlier}, resume one with --from-step" if earlier else ""
+                raise ConfigError(f"{err}{hint}") from err
+        later = [(s, p) for s, p in checkpoints(self.run_dir) if s > step]
+        if later:  # the resumed run rewrites them (a corrupt one among them)
+            names = ", ".join(f"step {s}" for s, _ in later)
+            print(f"resuming from step {step} deletes the later checkpoints ({names})", flush=True)
+            for _, stale in later:
                 shutil.rmtree(stale)
-        _truncate_csv(self.run_dir / "metrics.csv", step)
-        _truncate_csv(self.run_dir / "eval.csv", step)
+        for name in LOGS:
+            truncate_csv(self.run_dir / name, step)
         return state, step
 
-    def run(self, state: TrainState, start_step: int, progress: bool = True) -> TrainState:
-        from tensorboardX import SummaryWriter
-        from tqdm import tqdm
+    def compile(self, state: TrainState | None) -> tuple[TrainState, dict]:
+        """The initial state where none was restored, and the compiled chunk and evaluations."""
+        with stage("compiling the training step and the evaluation (cached after the first time)"):
+            if state is None:
+                state = jax.jit(self.trainer.init)(jax.random.PRNGKey(self.config.seed))
+            evaluate = jax.jit(self.trainer.evaluate)
+            programs = {
+                "chunk": jax.jit(self.trainer.chunk, donate_argnums=0).lower(state).compile(),
+                **{
+                    split: evaluate.lower(state, fleet, self.eval_rng).compile()
+                    for split, fleet in zip(SPLITS, self.fleets)
+                },
+            }
+        return state, programs
 
-        c = self.config
-        writer = SummaryWriter(str(self.run_dir / "tensorboard"))
-        bar = tqdm(total=c.throws, initial=start_step * c.envs, unit="throw", disable=not progress, dynamic_ncols=True)
-        step = start_step
+    def run(self, state: TrainState, step: int, programs: dict, resumed: bool, progress: bool = True):
+        """Train from ``step`` to the end; returns the final state and its evaluation rewards."""
+        log = RunLog(self.run_dir, self.config.envs, resumed_at=step if resumed else None)
+
+        def evaluate(s: TrainState) -> dict:
+            return {
+                split: np.asarray(programs[split](s, fleet, self.eval_rng)) for split, fleet in zip(SPLITS, self.fleets)
+            }
+
         try:
-            for index in range(start_step // c.log_every, c.chunks):
-                started = time.perf_counter()
-                state, metrics = self.chunk(state)
-                rows = metric_rows(metrics, step, c.envs)
-                elapsed = time.perf_counter() - started
-                step += c.log_every
-                self.metrics.write(rows)
-                self.timing.write(
-                    [{"step": step, "seconds": repr(elapsed), "throws_per_s": repr(c.log_every * c.envs / elapsed)}]
-                )
-                write_scalars(writer, rows)
-                last = index + 1 == c.chunks
-                if (index + 1) % c.eval_every == 0 or last:
-                    rewards = self.evaluate_all(state)
-                    self.evals.write(eval_rows(rewards, step, c.envs))
-                    for split, r in rewards.items():
-                        writer.add_scalar(f"eval/{split}_reward", float(r[:, -1].mean()), step * c.envs)
-                if (index + 1) % c.checkpoint_every == 0 or last:
-                    self.save(state, step)
-                miss = np.nanmean([float(r["miss"]) for r in rows])
-                bar.set_postfix({"miss_m": f"{miss:.2f}", "throws/s": f"{c.log_every * c.envs / elapsed:.0f}"})
-                bar.update(c.log_every * c.envs)
+            return run_chunks(self.config, programs["chunk"], evaluate, state, step, [log], save=self.save,
+                              timing=CSVLog(self.run_dir / "timing.csv"), progress=progress)  # fmt: skip
         finally:
-            bar.close()
-            writer.close()
-        return state
+            log.close()
 
-    def finish(self, state: TrainState) -> dict:
-        """Final evaluation tables and figures."""
-        rewards = self.evaluate_all(state)
+    def finish(self, rewards: dict) -> dict:
+        """The final evaluation's tables and the run's figures."""
         summary = {split: report.summarize(r) for split, r in rewards.items()}
         table = report.evaluation_table(self.config.setting, self.config.history, summary["unseen"])
         (self.run_dir / "evaluation.json").write_text(json.dumps(summary, indent=2))
@@ -252,19 +158,33 @@ class Runner:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m ppt.train", description=__doc__.splitlines()[0])
-    p.add_argument("overrides", nargs="*", help="config overrides key=value (dotted keys: sac.learning_rate=1e-3)")
-    p.add_argument("--setting", choices=SETTINGS, default="multistep")
+    p = argparse.ArgumentParser(
+        prog="python -m ppt.train", description=__doc__.splitlines()[0], epilog=keys_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    p.add_argument("overrides", nargs="*", help="config overrides key=value, anywhere on the line (keys below)")
+    p.add_argument("--setting", choices=SETTINGS, default="multistep", help="or setting=...; sizes follow the last")
     p.add_argument("--preset", choices=("auto", *PRESETS), default="auto", help="auto: fast with a GPU, cpu without")
     p.add_argument("--run-dir", type=Path, help="where the run folder goes (default runs/<setting>-<time>)")
     p.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue the run in RUN_DIR")
-    p.add_argument("--from-step", type=int, help="with --resume: the checkpoint step to restore")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--from-step", type=int, help="with --resume: the checkpoint step to restore (later ones are deleted)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="a line per chunk instead of a progress bar")
     return p
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = _parser().parse_args(options)
+    args.overrides += overrides
+    return args
 
 
 def resolve(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """The run's config and folder, validated; nothing is compiled yet."""
+    if args.from_step is not None and not args.resume:
+        raise ConfigError("--from-step picks the checkpoint to resume: it needs --resume RUN_DIR")
     if args.resume:
         if args.overrides:
             raise ConfigError("--resume continues a run with its own config; overrides are not allowed")
@@ -272,49 +192,58 @@ def resolve(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
         if not config_path.exists():
             raise ConfigError(f"{args.resume} is not a run folder (no config.json)")
         return from_dict(json.loads(config_path.read_text())), args.resume
-    config = override(preset(default_preset() if args.preset == "auto" else args.preset, args.setting), args.overrides)
+    config = configure(args.preset, args.setting, args.overrides)
     run_dir = args.run_dir or Path("runs") / f"{config.setting}-{time.strftime('%Y%m%d-%H%M%S')}"
     if (run_dir / "config.json").exists():
         raise ConfigError(f"{run_dir} already holds a run; resume it with --resume {run_dir}")
     return config, run_dir
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_intermixed_args(argv)
-    try:
-        config, run_dir = resolve(args)
-        vae_state = load_vae(config)
-    except (ConfigError, FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    run_dir.mkdir(parents=True, exist_ok=True)
+def interrupted(run_dir: Path | None) -> str:
+    """Where a run stopped by Ctrl-C stands, in one line."""
+    if run_dir is None or not (run_dir / "config.json").exists():
+        return "interrupted before the run folder was written; nothing to resume"
+    done = checkpoints(run_dir)
+    where = f"from step {done[-1][0]}" if done else "from step 0 (no checkpoint yet)"
+    return f"interrupted; continue {where} with: python -m ppt.train --resume {run_dir}"
+
+
+def train(args: argparse.Namespace) -> int:
+    config, run_dir = resolve(args)
+    vae_state = load_vae(config)
     if not args.resume:
+        run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(to_dict(config), indent=2))
         (run_dir / "versions.json").write_text(json.dumps(versions(), indent=2))
     print(f"run folder: {run_dir}  ({config.setting}, {config.throws} throws, {jax.default_backend()})", flush=True)
-    fleets = build_fleets(config)
+    fleets = build_fleets(config, progress=True)
     runner = Runner(config, run_dir, make_train(config, fleets[0], vae_state), fleets)
-    try:
-        if args.resume:
-            state, step = runner.restore(args.from_step)
-            print(f"resumed from step {step}", flush=True)
-        else:
-            state, step = jax.jit(runner.trainer.init)(jax.random.PRNGKey(config.seed)), 0
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    try:
-        state = runner.run(state, step, progress=not args.no_progress)
-    except KeyboardInterrupt:
-        done = checkpoints(run_dir)
-        where = f"step {done[-1][0]}" if done else "the start (no checkpoint yet)"
-        print(f"\ninterrupted; continue from {where} with: python -m ppt.train --resume {run_dir}", file=sys.stderr)
-        return 130
-    summary = runner.finish(state)
+    state, step = runner.restore(args.from_step) if args.resume else (None, 0)
+    if state is not None:
+        print(f"resumed from step {step}", flush=True)
+    state, programs = runner.compile(state)
+    state, rewards = runner.run(state, step, programs, resumed=bool(args.resume), progress=not args.no_progress)
+    if rewards is None:  # a finished run resumed: its final evaluation again
+        rewards = {
+            split: np.asarray(programs[split](state, fleet, runner.eval_rng)) for split, fleet in zip(SPLITS, fleets)
+        }
+    summary = runner.finish(rewards)
     print((run_dir / "evaluation.md").read_text())
     last = summary["unseen"][max(summary["unseen"])]
     print(f"unseen planes, last throw: mean miss {-last['mean']:.3f} m; run folder {run_dir}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        return train(args)
+    except (ConfigError, checkpoint.CheckpointError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\n{interrupted(args.resume or args.run_dir)}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -7,7 +7,11 @@ import platform
 import subprocess
 from pathlib import Path
 
-PACKAGES = ("ppt", "jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "orbax-checkpoint", "numpy")
+# The CUDA plugins say which toolkit a GPU number ran on (None on a CPU-only install).
+PACKAGES = (
+    "ppt", "jax", "jaxlib", "jax-cuda12-plugin", "jax-cuda13-plugin", "mujoco", "mujoco-mjx", "flax", "optax",
+    "orbax-checkpoint", "numpy",
+)  # fmt: skip
 
 
 def git_commit() -> str | None:

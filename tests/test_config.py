@@ -1,8 +1,22 @@
 import json
+import re
+import tomllib
+from pathlib import Path
 
 import pytest
 
-from ppt.config import ConfigError, TrainConfig, from_dict, override, preset, to_dict
+from ppt.config import (
+    ConfigError,
+    TrainConfig,
+    _convert,
+    configure,
+    from_dict,
+    override,
+    preset,
+    split_overrides,
+    to_dict,
+)
+from ppt.host import checkpoint_due
 from ppt.train import main
 
 
@@ -30,8 +44,11 @@ def test_overrides_are_typed_and_nested():
 @pytest.mark.parametrize(
     "assignment, message",
     [
-        ("envz=3", "unknown config key 'envz'"),
+        ("envz=3", "unknown config key 'envz'; did you mean envs?"),
         ("sac.lr=3", "unknown config key 'sac.lr'"),
+        ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate?"),
+        ("flight.engine=mjx", "flight.engine=mjx with physics.integrator=rk4: engine 'mjx' injects"),
+        ("checkpoint_seconds=-1", "checkpoint_seconds must be >= 0"),
         ("envs=abc", "envs must be an integer"),
         ("envs=0", "envs must be >= 1"),
         ("sac.tau=2", "tau must be in (0, 1]"),
@@ -60,3 +77,45 @@ def test_cli_rejects_unknown_preset_and_missing_vae(capsys, tmp_path):
         main(["--preset", "nope"])
     assert main(["--preset", "tiny", "--run-dir", str(tmp_path / "r"), f"vae_checkpoint={tmp_path / 'none'}"]) == 2
     assert "no checkpoint at" in capsys.readouterr().err
+
+
+def test_mjx_engine_with_euler_is_a_valid_config():
+    assert override(TrainConfig(), ["flight.engine=mjx", "physics.integrator=euler"]).flight.engine == "mjx"
+
+
+def test_a_union_tries_each_member():
+    assert _convert(int | str, "abc", "k") == "abc" and _convert(int | str, 3, "k") == 3
+    assert _convert(tuple[int, int] | float, 2.5, "k") == 2.5 and _convert(float | None, None, "k") is None
+    with pytest.raises(ConfigError, match="k must be an integer, got 'x' or k must be a number"):
+        _convert(int | float, "x", "k")
+
+
+def test_the_final_setting_picks_the_preset_sizes():
+    assert configure("cpu", "multistep", ["setting=onestep"]) == preset("cpu", "onestep")
+    assert configure("cpu", "onestep", ["setting=multistep", "history=2"]) == override(preset("cpu"), ["history=2"])
+
+
+def test_overrides_may_come_anywhere():
+    argv = ["--seeds", "11", "12", "history=5", "--out", "runs/a=b", "sac.tau=0.1"]
+    assert split_overrides(argv) == (["--seeds", "11", "12", "--out", "runs/a=b"], ["history=5", "sac.tau=0.1"])
+
+
+def test_checkpoints_come_before_checkpoint_seconds_pass():
+    c = override(TrainConfig(), ["checkpoint_every=4", "checkpoint_seconds=60", "episodes=1536"])  # 12 chunks
+    assert [checkpoint_due(c, i, 0.0, 1.0) for i in range(c.chunks)] == [i % 4 == 3 or i == 11 for i in range(12)]
+    assert checkpoint_due(c, 0, 30.0, 31.0) and not checkpoint_due(c, 0, 30.0, 29.0)
+    assert not checkpoint_due(override(c, ["checkpoint_seconds=0"]), 0, 1e9, 1e9)
+
+
+def test_help_lists_the_config_keys_with_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert "sac.learning_rate = 0.0003" in out and "physics.integrator = rk4" in out and "history = 5" in out
+
+
+def test_the_cuda_extra_installs_the_pinned_jax():
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    pins = dict(re.match(r"([\w\[\]-]+)==(\S+)", d).groups() for d in project["dependencies"] if "==" in d)
+    (cuda,) = project["optional-dependencies"]["cuda"]
+    assert re.match(r"jax\[cuda\d+\]==(\S+)", cuda).group(1) == pins["jax"] == pins["jaxlib"]

@@ -9,12 +9,22 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from sweep import device_count  # noqa: E402
+
+
+def test_seeds_that_do_not_divide_the_devices_are_warned_of():
+    assert device_count(4, 4) == (4, None) and device_count(4, 8, 2) == (2, None)
+    count, warning = device_count(6, 4)
+    assert count == 3 and "6 seeds do not divide over 4 devices: using 3" in warning
 
 
 def _sweep(out: Path, devices: int) -> None:
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    # The override right after --seeds: overrides may come anywhere.
     cmd = [sys.executable, str(ROOT / "experiments" / "sweep.py"), "--preset", "tiny", "--seeds", "0", "1", "2", "3",
-           "--devices", str(devices), "--out", str(out), "--no-progress", "episodes=8"]  # fmt: skip
+           "episodes=8", "--devices", str(devices), "--out", str(out), "--no-progress"]  # fmt: skip
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
 

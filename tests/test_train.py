@@ -1,18 +1,27 @@
-"""Run folders, resume exactness (also after SIGKILL) and checkpoint errors, on the tiny preset."""
+"""Run folders, resume exactness (after SIGKILL, after Ctrl-C before any checkpoint), checkpoint
+errors in one line, and quiet commands, on the tiny preset."""
 
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
+from ppt.config import override, preset
+from ppt.host import run_keys
 from ppt.train import checkpoints, main
 
+ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--no-progress", "episodes=12"]  # 18 steps: 9 chunks, a checkpoint each
+CLI = [sys.executable, "-m", "ppt.train"]
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
+WARP = "Failed to import warp"
 
 
 def _run(args):
@@ -35,6 +44,24 @@ def test_run_folder_has_everything(straight):
     assert "paper reward" in (straight / "evaluation.md").read_text()
 
 
+def _scalar_steps(folder: Path) -> list[tuple[str, int]]:
+    """(tag, step) of every scalar TensorBoard shows: event files in order, each purge (a
+    SessionLog START at step p) hiding the earlier files' events at steps >= p."""
+    from tensorboardX.proto.event_pb2 import Event, SessionLog
+
+    shown = []
+    for path in sorted(folder.glob("events.out.tfevents.*"), key=lambda p: int(p.name.split(".")[3])):
+        data, offset = path.read_bytes(), 0
+        while offset < len(data):  # TFRecord: length, its CRC, the record, its CRC
+            (length,) = struct.unpack("<Q", data[offset : offset + 8])
+            event = Event.FromString(data[offset + 12 : offset + 12 + length])
+            offset += 16 + length
+            if event.session_log.status == SessionLog.START:
+                shown = [(tag, step) for tag, step in shown if step < event.step]
+            shown += [(v.tag, event.step) for v in event.summary.value]
+    return shown
+
+
 def test_resume_from_an_earlier_checkpoint_reproduces_the_run(straight, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(straight, run)
@@ -43,52 +70,90 @@ def test_resume_from_an_earlier_checkpoint_reproduces_the_run(straight, tmp_path
     _run(["--resume", str(run), "--no-progress"])
     assert (run / "metrics.csv").read_text() == (straight / "metrics.csv").read_text()
     assert (run / "eval.csv").read_text() == (straight / "eval.csv").read_text()
+    timing = [line.split(",")[0] for line in (run / "timing.csv").read_text().splitlines()[1:]]
+    assert timing == [str(s) for s in range(2, 19, 2)]  # no chunk twice
+    shown = _scalar_steps(run / "tensorboard")
+    assert len(shown) == len(set(shown)) and set(shown) == set(_scalar_steps(straight / "tensorboard"))
 
 
-def test_corrupt_checkpoint_gives_a_clear_error_and_earlier_ones_still_work(straight, tmp_path, capsys):
+@pytest.mark.parametrize("part", ["arrays", "metadata"])
+def test_corrupt_checkpoint_gives_one_line_and_earlier_ones_still_work(straight, tmp_path, capsys, part):
     run = tmp_path / "run"
     shutil.copytree(straight, run)
     latest = checkpoints(run)[-1][1]
     for f in latest.rglob("*"):
-        if f.is_file() and f.stat().st_size > 0:
+        if f.is_file() and f.stat().st_size > 0 and (part == "metadata") != (f.parent.name == "d"):
             f.write_bytes(b"garbage")
     assert main(["--resume", str(run), "--no-progress"]) == 2
-    err = capsys.readouterr().err
-    assert "corrupt" in err and "--from-step" in err and "[14, 16]" in err
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and len(err.splitlines()) == 1, err
+    assert f"corrupt: its {part} cannot be read" in err and "--from-step" in err and "[14, 16]" in err
     _run(["--resume", str(run), "--from-step", "16", "--no-progress"])
+    assert "deletes the later checkpoints (step 18)" in capsys.readouterr().out
     assert (run / "metrics.csv").read_text() == (straight / "metrics.csv").read_text()
 
 
-def test_resume_needs_a_run_folder_with_checkpoints(tmp_path, capsys):
+def test_resume_needs_a_run_folder(tmp_path, capsys):
     assert main(["--resume", str(tmp_path), "--no-progress"]) == 2
     assert "not a run folder" in capsys.readouterr().err
+    assert main([*TINY, "--from-step", "4"]) == 2
+    assert "needs --resume" in capsys.readouterr().err
+
+
+def test_ctrl_c_before_the_first_checkpoint_says_one_line_and_resume_completes(straight, tmp_path):
+    run = tmp_path / "run"
+    cmd = [*CLI, *TINY, "--run-dir", str(run), "checkpoint_every=9", "checkpoint_seconds=0"]  # one, at the end
+    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out = []
+    for line in proc.stdout:  # blocks until the child says it compiles: Ctrl-C lands before any checkpoint
+        out.append(line)
+        if line.startswith("compiling"):
+            proc.send_signal(signal.SIGINT)
+            break
+    out += proc.stdout.read()
+    err = proc.stderr.read().strip()
+    assert proc.wait() == 130 and not checkpoints(run)
+    assert err.splitlines() == [
+        f"interrupted; continue from step 0 (no checkpoint yet) with: python -m ppt.train --resume {run}"
+    ]
+    assert WARP not in "".join(out) + err
+    _run(["--resume", str(run), "--no-progress"])
+    assert (run / "metrics.csv").read_text() == (straight / "metrics.csv").read_text()
 
 
 def test_sigkill_then_resume_gives_the_uninterrupted_metrics(straight, tmp_path):
     run = tmp_path / "run"
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    cmd = [sys.executable, "-m", "ppt.train", *TINY, "--run-dir", str(run)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while time.time() < deadline and not [s for s, _ in checkpoints(run) if s >= 4]:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
+    proc = subprocess.Popen([*CLI, *TINY, "--run-dir", str(run)], env=ENV, stdout=subprocess.PIPE, text=True)
+    for line in proc.stdout:  # the child's line for step 4 comes after that step's checkpoint is on disk
+        if line.startswith("step 4/18") and "checkpoint saved" in line:
+            proc.send_signal(signal.SIGKILL)
+            break
     proc.wait()
     killed_at = checkpoints(run)[-1][0]
-    assert killed_at < 18, "the run finished before it could be killed"
-    resumed = subprocess.run([sys.executable, "-m", "ppt.train", "--resume", str(run), "--no-progress"], env=env,
-                             capture_output=True, text=True)  # fmt: skip
+    assert 4 <= killed_at < 18, "the run finished before it could be killed"
+    resumed = subprocess.run([*CLI, "--resume", str(run), "--no-progress"], env=ENV, capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert (run / "metrics.csv").read_text() == (Path(straight) / "metrics.csv").read_text()
 
 
-def test_pretrained_vae_is_loaded_and_a_mismatched_one_is_refused(tmp_path, capsys):
-    import jax
-    import numpy as np
+def test_no_command_prints_the_warp_probe():
+    scripts = [["-m", "ppt.train"], *([str(p)] for p in sorted((ROOT / "experiments").glob("*.py")))]
+    procs = [subprocess.Popen([sys.executable, *s, "--help"], env=ENV, cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for s in scripts]  # fmt: skip
+    for script, proc in zip(scripts, procs):
+        out = proc.communicate()[0]
+        assert proc.returncode == 0 and "usage" in out and WARP not in out, (script, out[-2000:])
 
+
+def test_each_draw_has_its_own_key():
+    config = override(preset("tiny"), ["seed=1", "design_seed=1", "eval_seed=1"])
+    keys = [np.asarray(k).tobytes() for k in (*run_keys(config), jax.random.PRNGKey(config.seed))]
+    assert len(set(keys)) == len(keys)
+
+
+def test_pretrained_vae_is_loaded_and_a_mismatched_one_is_refused(tmp_path, capsys):
     from ppt import checkpoint, vae
-    from ppt.config import override, preset
-    from ppt.train import load_vae
+    from ppt.host import load_vae
 
     config = preset("tiny")
     points = config.flight.record_points
@@ -100,4 +165,5 @@ def test_pretrained_vae_is_loaded_and_a_mismatched_one_is_refused(tmp_path, caps
         np.testing.assert_array_equal(a, b)
     wrong = [f"vae_checkpoint={tmp_path / 'vae'}", "vae.latent=3"]
     assert main([*TINY, "--run-dir", str(tmp_path / "run"), *wrong]) == 2
-    assert "does not match" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "has vae.latent=4, this run vae.latent=3" in err, err

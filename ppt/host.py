@@ -1,0 +1,286 @@
+"""The host side of training, written once for ``ppt.train`` (one run folder) and
+``experiments/sweep.py`` (many seeds in one program): the plane sets and their fleets, a
+pretrained VAE, the keys a run draws with, and the loop that advances the jitted chunks and
+logs, evaluates and checkpoints between them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import time
+import typing
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from ppt import checkpoint, report
+from ppt import vae as vae_lib
+from ppt.config import ConfigError, TrainConfig
+from ppt.model import Fleet, build_fleet
+from ppt.oracle import usable_designs
+from ppt.plane import PlaneDesign, sample_designs
+
+SPLITS = {"train": 0, "unseen": 1}
+
+
+class RunKeys(NamedTuple):
+    """The keys of what a run draws besides the agent (whose key is ``PRNGKey(seed)``): each
+    folded from its seed with its own tag, so no two uses share a key even where seeds coincide."""
+
+    train_designs: jax.Array
+    unseen_designs: jax.Array
+    evaluation: jax.Array  # the evaluation's launches and targets (``ppt.learner.evaluation_tasks``)
+
+
+def run_keys(config: TrainConfig) -> RunKeys:
+    return RunKeys(
+        jax.random.fold_in(jax.random.PRNGKey(config.design_seed), 1),
+        jax.random.fold_in(jax.random.PRNGKey(config.eval_seed), 2),
+        jax.random.fold_in(jax.random.PRNGKey(config.eval_seed), 3),
+    )
+
+
+@contextlib.contextmanager
+def stage(message: str, show: bool = True) -> Iterator[None]:
+    """Say what a slow step does before it starts and how long it took after."""
+    if show:
+        print(f"{message}...", flush=True)
+    started = time.perf_counter()
+    yield
+    if show:
+        print(f"  done in {time.perf_counter() - started:.1f} s", flush=True)
+
+
+def sample_plane_sets(config: TrainConfig, progress: bool = False) -> tuple[PlaneDesign, PlaneDesign, dict]:
+    """The training designs (``design_seed``) and the unseen ones (``eval_seed``), same ranges,
+    both through the same reachability filter when ``design_filter`` > 0."""
+    keys = run_keys(config)
+    sets, info = [], {}
+    for name, rng, count in (
+        ("train", keys.train_designs, config.designs),
+        ("unseen", keys.unseen_designs, config.eval_designs),
+    ):
+        if config.design_filter > 0:
+            message = f"keeping {count} {name} designs that reach the targets within {config.design_filter} m"
+            with stage(message, progress):
+                try:
+                    designs, seen = usable_designs(
+                        rng, count, config.ranges, config.physics, config.task, config.design_filter,
+                        config.filter_grid, progress=progress,
+                    )  # fmt: skip
+                except ValueError as err:
+                    raise ConfigError(f"design_filter: {err}") from err
+            info[name] = {k: v for k, v in seen.items() if k != "median_best_miss"}
+        else:
+            designs = sample_designs(rng, count, config.ranges)
+        sets.append(designs)
+    return sets[0], sets[1], info
+
+
+def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fleet]:
+    """The training and the unseen planes as batched ``mjx.Model`` fleets."""
+    train, unseen, _ = sample_plane_sets(config, progress)
+    with stage(f"building the MuJoCo models of {config.designs} + {config.eval_designs} planes", progress):
+        return build_fleet(train, config.physics), build_fleet(unseen, config.physics)
+
+
+def _vae_like(config: vae_lib.VAEConfig, points: int) -> Any:
+    dummy = np.zeros((1, points, config.features), np.float32)
+    return jax.eval_shape(lambda: vae_lib.init(jax.random.PRNGKey(0), dummy, np.ones((1, points), bool), config))
+
+
+def _differing_field(config: TrainConfig, stored: checkpoint.Arrays) -> str | None:
+    """The one ``vae.*`` size with which the config would match the stored VAE, as ``key=value``."""
+    sizes = sorted({d for shape, _ in stored.values() for d in shape})
+    hints = typing.get_type_hints(vae_lib.VAEConfig)
+    for field in dataclasses.fields(vae_lib.VAEConfig):
+        for value in sizes if hints[field.name] is int else ():
+            try:
+                candidate = dataclasses.replace(config.vae, **{field.name: value})
+            except ValueError:
+                continue
+            if value != getattr(config.vae, field.name) and not checkpoint.differences(
+                stored, _vae_like(candidate, config.flight.record_points)
+            ):
+                return f"vae.{field.name}={value}"
+    return None
+
+
+def load_vae(config: TrainConfig) -> vae_lib.VAEState | None:
+    """The pretrained VAE named by the config, or None; a missing or mismatched one is an error
+    that names the config field to change."""
+    if not config.vae_checkpoint:
+        return None
+    try:
+        return checkpoint.load(config.vae_checkpoint, _vae_like(config.vae, config.flight.record_points))
+    except checkpoint.MismatchError as err:
+        field = _differing_field(config, err.stored)
+        if field is None:
+            raise
+        key = field.split("=")[0]
+        current = getattr(config.vae, key.split(".")[1])
+        raise ConfigError(
+            f"the pretrained VAE {config.vae_checkpoint} has {field}, this run {key}={current}: set {field} "
+            "or choose another vae_checkpoint"
+        ) from None
+
+
+def to_host(x) -> np.ndarray:
+    """A (possibly sharded over several hosts) array, whole, on this host."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+class CSVLog:
+    """Appends rows to a CSV file, writing the header once."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def write(self, rows: list[dict]) -> None:
+        if not rows:
+            return
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        with open(self.path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            if new:
+                writer.writeheader()
+            writer.writerows(rows)
+
+
+def truncate_csv(path: Path, last_step: int) -> None:
+    """Keep the header and the rows of steps <= last_step (rows written after a checkpoint)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    step = rows[0].index("step")
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows([rows[0], *(r for r in rows[1:] if int(r[step]) <= last_step)])
+
+
+def metric_rows(metrics: dict, first_step: int, envs: int) -> list[dict]:
+    host = {k: np.asarray(v) for k, v in metrics.items()}
+    count = len(next(iter(host.values())))
+    rows = []
+    for i in range(count):
+        step = first_step + i + 1
+        row = {"step": step, "throws": step * envs}
+        row.update({k: repr(float(v[i])) if v.dtype.kind == "f" else int(v[i]) for k, v in sorted(host.items())})
+        rows.append(row)
+    return rows
+
+
+def eval_rows(rewards: dict[str, np.ndarray], step: int, envs: int) -> list[dict]:
+    rows = []
+    for split, r in rewards.items():
+        for t, s in report.summarize(r).items():
+            rows.append({
+                "step": step, "throws": step * envs, "split": SPLITS[split], "throw_number": t,
+                "mean": repr(s["mean"]), "std": repr(s["std"]),
+            })  # fmt: skip
+    return rows
+
+
+class RunLog:
+    """One run's logs in ``folder``: metrics.csv, eval.csv and TensorBoard (x axis: throws). A run
+    resumed after step ``resumed_at`` purges TensorBoard's later events, so no step shows twice."""
+
+    def __init__(self, folder: Path, envs: int, resumed_at: int | None = None):
+        from tensorboardX import SummaryWriter
+
+        folder.mkdir(parents=True, exist_ok=True)
+        self.envs = envs
+        self.metrics, self.evals = CSVLog(folder / "metrics.csv"), CSVLog(folder / "eval.csv")
+        purge = None if resumed_at is None else resumed_at * envs + 1
+        self.writer = SummaryWriter(str(folder / "tensorboard"), purge_step=purge)
+
+    def chunk(self, metrics: dict, first_step: int) -> None:
+        rows = metric_rows(metrics, first_step, self.envs)
+        self.metrics.write(rows)
+        for row in rows:  # NaN (no update yet) is left out
+            for key, value in row.items():
+                if key not in ("step", "throws") and np.isfinite(float(value)):
+                    self.writer.add_scalar(f"train/{key}", float(value), row["throws"])
+
+    def evaluation(self, rewards: dict[str, np.ndarray], step: int) -> None:
+        self.evals.write(eval_rows(rewards, step, self.envs))
+        for split, r in rewards.items():
+            self.writer.add_scalar(f"eval/{split}_reward", float(r[:, -1].mean()), step * self.envs)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def checkpoint_due(config: TrainConfig, index: int, since_save: float, chunk_seconds: float) -> bool:
+    """After chunk ``index``: every ``checkpoint_every`` chunks, at the end, and whenever waiting
+    for the next chunk would let ``checkpoint_seconds`` pass without a checkpoint."""
+    timed = config.checkpoint_seconds > 0 and since_save + chunk_seconds > config.checkpoint_seconds
+    return (index + 1) % config.checkpoint_every == 0 or index + 1 == config.chunks or timed
+
+
+def run_chunks(
+    config: TrainConfig,
+    chunk: Callable,
+    evaluate: Callable[[Any], dict[str, np.ndarray]],
+    state: Any,
+    start_step: int,
+    logs: list[RunLog],
+    save: Callable[[Any, int], None] | None = None,
+    timing: CSVLog | None = None,
+    seeds: int | None = None,
+    progress: bool = True,
+) -> tuple[Any, dict[str, np.ndarray] | None]:
+    """Advance ``state`` from ``start_step`` to the end of the run, chunk by chunk, logging each
+    chunk's metrics into ``logs``, evaluating (``evaluate``: state -> rewards per split) every
+    ``eval_every`` chunks and at the end, and calling ``save`` when a checkpoint is due.
+
+    seeds: the size of a leading seed axis of the metrics and rewards (one log per seed), or None.
+    progress: a progress bar; otherwise a line per chunk. Returns the state and the last rewards.
+    """
+    from tqdm import tqdm
+
+    c, per_chunk = config, config.log_every * config.envs * (seeds or 1)
+    split = (lambda tree, i: {k: v[i] for k, v in tree.items()}) if seeds else (lambda tree, i: tree)
+    bar = tqdm(total=c.throws * (seeds or 1), initial=start_step * c.envs * (seeds or 1), unit="throw",
+               disable=not progress, dynamic_ncols=True)  # fmt: skip
+    step, rewards, saved_at = start_step, None, time.perf_counter()
+    try:
+        for index in range(start_step // c.log_every, c.chunks):
+            started = time.perf_counter()
+            state, metrics = chunk(state)
+            metrics = {k: to_host(v) for k, v in metrics.items()}
+            elapsed = time.perf_counter() - started
+            for i, log in enumerate(logs):
+                log.chunk(split(metrics, i), step)
+            step += c.log_every
+            if timing is not None:
+                timing.write([{"step": step, "seconds": repr(elapsed), "throws_per_s": repr(per_chunk / elapsed)}])
+            if (index + 1) % c.eval_every == 0 or index + 1 == c.chunks:
+                rewards = evaluate(state)
+                for i, log in enumerate(logs):
+                    log.evaluation(split(rewards, i), step)
+            saved = save is not None and checkpoint_due(c, index, time.perf_counter() - saved_at, elapsed)
+            if saved:
+                save(state, step)
+                saved_at = time.perf_counter()
+            status = {"miss_m": f"{float(np.nanmean(metrics['miss'])):.2f}", "throws/s": f"{per_chunk / elapsed:.0f}"}
+            if progress:
+                bar.set_postfix(status)
+                bar.update(per_chunk)
+            else:
+                print(f"step {step}/{c.steps}: miss {status['miss_m']} m, {status['throws/s']} throws/s"
+                      + (", checkpoint saved" if saved else ""), flush=True)  # fmt: skip
+    finally:
+        bar.close()
+    return state, rewards
