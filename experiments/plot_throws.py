@@ -1,15 +1,17 @@
 """3D trajectories of random designs and of the report's reference throw, with and without lift.
 
-Writes a PNG (default docs/figures/throws.png) and prints the reference throw's glide distance
-with MuJoCo's ellipsoid model (lift) and with its inertia-box model (drag only).
+Writes throws.png to a run folder (default runs/throws-<time>; ``--docs``: the committed
+docs/figures/throws.png) and prints the reference throw's glide distance with MuJoCo's ellipsoid
+model (lift) and with its inertia-box model (drag only).
 
-    python experiments/plot_throws.py [--designs 8] [--out docs/figures/throws.png]
+    python experiments/plot_throws.py [--designs 8] [--seed 0] [--mode folded] [--out DIR | --docs]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 from pathlib import Path
 
 import jax
@@ -21,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ppt.model import PhysicsConfig, build_fleet  # noqa: E402
-from ppt.plane import base_design, sample_designs, vertex_index  # noqa: E402
+from ppt.plane import RANGE_MODES, DesignRanges, base_design, sample_designs, vertex_index  # noqa: E402
 from ppt.rotation import axis_angle  # noqa: E402
 from ppt.throw import Flight, Launch, launch_from_action, throw  # noqa: E402
 
@@ -49,22 +51,34 @@ def _draw(ax, flight: Flight, colors, labels) -> None:
         ax.scatter(*p[-1], color=color, s=12)
 
 
-def main() -> None:
+def _lateral_limits(ax, *flights: Flight, least: float = 2.0) -> None:
+    """x limits of at least +-``least`` m: left alone, matplotlib stretches a symmetric dart's
+    float32 drift of 1e-5 m over the whole x axis."""
+    x = np.concatenate([np.asarray(f.trajectory)[..., 0][np.asarray(f.mask)] for f in flights])
+    half = max(least, float(np.abs(x).max()) * 1.05)
+    ax.set_xlim(-half, half)
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--designs", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="docs/figures/throws.png")
-    args = parser.parse_args()
+    parser.add_argument("--mode", choices=RANGE_MODES, default=DesignRanges().mode, help="how designs are drawn")
+    parser.add_argument("--out", type=Path, help="run folder (default runs/throws-<time>)")
+    parser.add_argument("--docs", action="store_true", help="write docs/figures/throws.png")
+    args = parser.parse_args(argv)
+    out = (
+        Path("docs/figures") if args.docs else args.out or Path(f"runs/throws-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+    )
 
     lift = PhysicsConfig()
     drag_only = dataclasses.replace(lift, fluid_model="inertia_box")
     with_lift, without_lift = reference_flight(lift), reference_flight(drag_only)
     reach = [float(np.linalg.norm(np.asarray(f.landing_position[0, :2]))) for f in (with_lift, without_lift)]
-    print(
-        f"reference throw, base design: {reach[0]:.2f} m with lift (ellipsoid model), {reach[1]:.2f} m drag only (inertia box)"
-    )
+    print(f"reference throw, base design: {reach[0]:.2f} m with lift (ellipsoid model), "
+          f"{reach[1]:.2f} m drag only (inertia box)")  # fmt: skip
 
-    designs = sample_designs(jax.random.PRNGKey(args.seed), args.designs)
+    designs = sample_designs(jax.random.PRNGKey(args.seed), args.designs, DesignRanges(mode=args.mode))
     fleet = build_fleet(designs, lift)
     actions = jnp.tile(jnp.array([0.0, 0.0, 8.0]), (args.designs, 1))
     random_flights = jax.jit(throw)(fleet, launch_from_action(actions, jnp.array([0.0, 0.0, 3.0])), jnp.zeros(3))
@@ -76,24 +90,29 @@ def main() -> None:
     _draw(ax, without_lift, ["tab:red"], [f"inertia box (drag only): {reach[1]:.1f} m"])
     ax.set_title("Reference throw, base design\n(0, 0, 3) m, 10 m/s along +y, pitched 40 deg")
     ax.legend(loc="upper left", fontsize=8)
-    ax.set_xlim(-2, 2)
+    _lateral_limits(ax, with_lift, without_lift)
     ax2 = fig.add_subplot(1, 2, 2, projection="3d")
     cmap = plt.get_cmap("viridis")
     span = np.ptp(winglet) or 1.0
     colors = [cmap((w - winglet.min()) / span) for w in winglet]
     _draw(ax2, random_flights, colors, [f"winglet z {w * 1000:.1f} mm" for w in winglet])
-    ax2.set_title(f"{args.designs} random designs, 8 m/s level launch\n(colour: mean winglet tip height C/C' z)")
+    ax2.set_title(
+        f"{args.designs} random designs ({args.mode} ranges), 8 m/s level launch\n"
+        "(colour: mean winglet tip height C/C' z)"
+    )
     ax2.legend(loc="upper left", fontsize=7)
+    _lateral_limits(ax2, random_flights)
     for a in (ax, ax2):
         a.set_xlabel("x [m]")
         a.set_ylabel("y [m]")
         a.set_zlabel("z [m]")
         a.set_zlim(0, 4)
     fig.tight_layout()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
-    print(f"wrote {args.out}")
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "throws.png", dpi=110)
+    print(f"wrote {out / 'throws.png'}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,6 +1,9 @@
 """Sensitivity study (the paper's appendix A.3): how much each design parameter moves a throw.
 
-    python experiments/sensitivity.py [--levels 100] [--out docs/figures/sensitivity.png]
+    python experiments/sensitivity.py [--levels 100] [--out DIR | --docs]
+
+Writes sensitivity.png and sensitivity.json to a run folder (default runs/sensitivity-<time>);
+``--docs`` writes the committed docs/figures/sensitivity.png and docs/sensitivity.json instead.
 
 Per parameter (M x, M y, C x, C y, C z, B x, B y, B z), ``levels`` designs that move only that
 coordinate of the vertex and its mirror image (x mirrored, y and z equal, so the plane stays
@@ -12,6 +15,7 @@ differences (SSD) of the positions against the base design's trajectory, point b
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import time
 from pathlib import Path
@@ -63,9 +67,14 @@ def reference_launch(count: int) -> Launch:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--levels", type=int, default=100)
-    p.add_argument("--out", type=Path, default=Path("docs/figures/sensitivity.png"))
-    p.add_argument("--json", type=Path, default=Path("docs/sensitivity.json"))
+    p.add_argument("--out", type=Path, help="run folder (default runs/sensitivity-<time>)")
+    p.add_argument("--docs", action="store_true", help="write docs/figures/sensitivity.png and docs/sensitivity.json")
     args = p.parse_args(argv)
+    if args.docs:
+        figure, summary_path = Path("docs/figures/sensitivity.png"), Path("docs/sensitivity.json")
+    else:
+        out = args.out or Path(f"runs/sensitivity-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+        figure, summary_path = out / "sensitivity.png", out / "sensitivity.json"
     started = time.perf_counter()
     vertices, values = sweep_designs(args.levels, DesignRanges())
     fleet = build_fleet(PlaneDesign(vertices=jnp.asarray(vertices, jnp.float32)), PhysicsConfig())
@@ -88,15 +97,16 @@ def main(argv: list[str] | None = None) -> int:
         ax.set_ylabel("SSD vs base trajectory (m^2)")
     fig.suptitle("reference throw: trajectory change per design parameter (dashed: base design)")
     fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
+    for path in (figure, summary_path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(figure, dpi=110)
     summary = {f"{n} {'xyz'[a]}": {"max_ssd": float(s.max()), "range_mm": [float(v[0] * 1000), float(v[-1] * 1000)]}
                for (n, a), v, s in zip(PARAMETERS, values, ssd)}  # fmt: skip
-    args.json.write_text(json.dumps({"levels": args.levels, "seconds": seconds, "device": str(jax.devices()[0]),
+    summary_path.write_text(json.dumps({"levels": args.levels, "seconds": seconds, "device": str(jax.devices()[0]),
                                      "parameters": summary, "versions": versions()}, indent=2))  # fmt: skip
     for k, v in sorted(summary.items(), key=lambda kv: -kv[1]["max_ssd"]):
         print(f"{k}: max SSD {v['max_ssd']:.3g} m^2 over {v['range_mm'][0]:.1f}..{v['range_mm'][1]:.1f} mm")
-    print(f"{count} throws in {seconds:.1f} s; wrote {args.out}")
+    print(f"{count} throws in {seconds:.1f} s; wrote {figure} and {summary_path}")
     return 0
 
 
