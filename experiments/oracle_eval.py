@@ -1,39 +1,36 @@
-"""The best a grid of launches does on a config's evaluation: a floor for any agent's table.
+"""The best launch on a config's evaluation: the miss an agent could achieve on the same throws.
 
-    python experiments/oracle_eval.py --setting onestep --preset fast [--grid 14 19 13] [key=value ...]
+    python experiments/oracle_eval.py --setting onestep --preset fast [--search thorough] [--json PATH] [key=value ...]
 
-Rebuilds the evaluation's unseen planes and its exact targets (the same seeds as
-``ppt.learner``'s ``evaluate``), and for every episode's throw reports the best miss over the grid
-(``ppt.oracle``): mean +- std per throw number, the same table layout as an agent's evaluation.
+Rebuilds the evaluation's planes and its exact launches and targets (``ppt.learner.evaluation_tasks``
+with the run's evaluation key, as training's ``evaluate`` draws them) and searches the best launch
+of every throw (``ppt.oracle.best_launch``: grid, CEM, gradient steps, scored like the reward). The
+result is achievable, so it bounds the best miss from above; it is no floor for an agent, which
+may do better only where the search fell short. Prints the per-throw table beside the paper's and
+writes a JSON artefact (``--json``): the per-throw mean best-launch miss, the fraction of targets
+within 0.10 m, each search stage's means, and the versions.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ppt import report, task
-from ppt.config import PRESETS, SETTINGS, override, preset
-from ppt.oracle import action_grid, best_miss
-from ppt.train import build_fleets, default_preset
+from ppt import report
+from ppt.config import PRESETS, SETTINGS, default_preset, override, preset
+from ppt.host import build_fleets, run_keys
+from ppt.learner import evaluation_tasks
+from ppt.oracle import CHEAP, THOROUGH, best_launch_episodes
 from ppt.versions import versions
 
-
-def evaluation_targets(config, designs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Launches and targets (throws, episodes, 3) and each episode's design, as ``evaluate`` draws them."""
-    episodes = config.eval_episodes
-    design = np.tile(np.arange(designs), episodes // designs)
-    launches, targets = [], []
-    for key in jax.random.split(jax.random.PRNGKey(config.eval_seed), config.history + 1):
-        l_rng, t_rng = jax.random.split(key)
-        launches.append(np.asarray(task.sample_launches(l_rng, episodes, config.task)))
-        targets.append(np.asarray(task.sample_targets(t_rng, episodes, config.task)))
-    return np.stack(launches), np.stack(targets), design
+SEARCHES = {"cheap": CHEAP, "thorough": THOROUGH}
+WITHIN = 0.10  # metres
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,26 +38,38 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("overrides", nargs="*")
     p.add_argument("--setting", choices=SETTINGS, default="onestep")
     p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
-    p.add_argument("--grid", type=int, nargs=3, default=(14, 19, 13))
+    p.add_argument("--split", choices=("unseen", "train"), default="unseen", help="which planes to evaluate")
+    p.add_argument("--search", choices=("auto", *SEARCHES), default="auto", help="auto: thorough on a GPU")
+    p.add_argument("--seed", type=int, default=0, help="the search's (CEM's) seed")
     p.add_argument("--json", type=Path)
     args = p.parse_intermixed_args(argv)
     config = override(preset(default_preset() if args.preset == "auto" else args.preset, args.setting), args.overrides)
-    _, unseen = build_fleets(config)
-    launches, targets, design = evaluation_targets(config, unseen.num_designs)
-    if np.ptp(launches[..., 2]) > 0:
-        raise SystemExit("the oracle throws from one launch height; this config varies it")
-    actions = action_grid(config.task.bounds, tuple(args.grid))
-    score = jax.jit(best_miss, static_argnums=(4, 5))
-    flat = jnp.asarray(targets.reshape(-1, 3))
-    miss = np.asarray(score(unseen, flat, jnp.asarray(launches[0, 0]), actions, config.flight, 1))  # (D, throws*E)
-    per_throw = miss.reshape(unseen.num_designs, *targets.shape[:2])[design, :, np.arange(len(design))]
-    summary = report.summarize(-per_throw)  # (episodes, throws) rewards
-    table = report.evaluation_table(config.setting, config.history, summary, label=f"best of a {args.grid} grid")
-    print(table)
+    search_name = args.search if args.search != "auto" else ("thorough" if jax.default_backend() == "gpu" else "cheap")
+    search = SEARCHES[search_name]
+    train, unseen = build_fleets(config, progress=True)
+    fleet = unseen if args.split == "unseen" else train
+    tasks = evaluation_tasks(config, fleet.num_designs, run_keys(config).evaluation)
+    started = time.perf_counter()
+    found = jax.jit(best_launch_episodes, static_argnums=(4, 5, 6))(
+        fleet, tasks.design, tasks.launch, tasks.target, config.task.bounds, config.flight, search,
+        jax.random.PRNGKey(args.seed),
+    )  # fmt: skip
+    miss = np.asarray(found.miss).T  # (E, T)
+    seconds = time.perf_counter() - started
+    summary = report.summarize(-miss)  # rewards, as the agent's evaluation reports them
+    print(report.evaluation_table(config.setting, config.history, summary, label=f"best launch ({search_name})"))
+    stage = lambda x: np.asarray(x).mean(axis=1).tolist()  # noqa: E731
+    result = {
+        "setting": config.setting, "preset": args.preset, "split": args.split, "search": search_name,
+        "search_config": dataclasses.asdict(search), "episodes": miss.shape[0], "throws": miss.shape[1],
+        "mean_best_launch_miss": stage(found.miss), "mean_grid_miss": stage(found.grid_miss),
+        "mean_cem_miss": stage(found.cem_miss), "fraction_within_0.10m": float(np.mean(miss < WITHIN)),
+        "seconds": seconds, "device": str(jax.devices()[0]), "versions": versions(),
+    }  # fmt: skip
+    print(json.dumps({k: v for k, v in result.items() if k != "versions"}, indent=2))
     if args.json:
-        args.json.write_text(
-            json.dumps({"grid": list(args.grid), "summary": summary, "versions": versions()}, indent=2)
-        )
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
     return 0
 
 

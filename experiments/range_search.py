@@ -1,18 +1,25 @@
-"""Parameter-range search: which designs can hit the task's targets at all?
+"""Parameter-range search: which designs can reach the task's targets at all?
 
 The paper trained an agent per design (130 designs) to find the designs that can be learned.
-This asks the question the agent's success depends on directly: for each random design from
-the report's ranges, the best miss of a grid of launch actions (``ppt.oracle``) over random
-targets. It reports that miss against each design parameter, and the winglet-z range whose
-designs reach the targets (median best miss below ``--threshold``).
+This asks the question the agent's success depends on directly: for each random design from the
+default ranges, the best launch's miss (``ppt.oracle.best_launch``: grid, CEM, gradient steps,
+scored like the reward) on targets drawn afresh for that design from the task's distribution.
+That miss is achievable, an upper bound on the best one. It reports the miss against each design
+parameter, the fraction of targets within 0.10 m, and the winglet-z range whose designs reach the
+targets (median miss below ``--threshold``).
 
-    python experiments/range_search.py [--designs 130] [--targets 64] [--out runs/range-search]
+    python experiments/range_search.py [--designs 130] [--targets 64] [--search thorough] [--out runs/range-search]
+
+Without a GPU the default is a few minutes' search on two cores (``--cpu``: 16 designs, 16
+targets each, the cheap search); a line per batch of designs goes to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -26,10 +33,13 @@ import numpy as np  # noqa: E402
 
 from ppt import task  # noqa: E402
 from ppt.model import PhysicsConfig, build_fleet  # noqa: E402
-from ppt.oracle import action_grid, best_miss  # noqa: E402
+from ppt.oracle import CHEAP, THOROUGH, best_launch  # noqa: E402
 from ppt.plane import DesignRanges, sample_designs, vertex_index  # noqa: E402
 from ppt.throw import FlightConfig  # noqa: E402
 from ppt.versions import versions  # noqa: E402
+
+SEARCHES = {"cheap": CHEAP, "thorough": THOROUGH}
+WITHIN = 0.10  # metres
 
 
 def design_parameters(vertices: np.ndarray) -> dict[str, np.ndarray]:
@@ -41,32 +51,43 @@ def design_parameters(vertices: np.ndarray) -> dict[str, np.ndarray]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--designs", type=int, default=130)
-    p.add_argument("--targets", type=int, default=64)
-    p.add_argument("--grid", type=int, nargs=3, default=(14, 19, 13), metavar=("PITCH", "YAW", "SPEED"))
-    p.add_argument("--threshold", type=float, default=0.3, help="median best miss (m) of a usable design")
-    p.add_argument("--group", type=int, default=1, help="designs thrown per batch (16 suits a GPU)")
+    p.add_argument("--cpu", action=argparse.BooleanOptionalAction, default=None,
+                   help="the small CPU size (default: when JAX sees no GPU)")  # fmt: skip
+    p.add_argument("--designs", type=int, help="default 130, 16 with --cpu")
+    p.add_argument("--targets", type=int, help="targets per design, default 64, 16 with --cpu")
+    p.add_argument("--search", choices=SEARCHES, help="default thorough, cheap with --cpu")
+    p.add_argument("--batch", type=int, default=8, help="designs searched per batch (one line of progress each)")
+    p.add_argument("--threshold", type=float, default=0.3, help="median miss (m) of a usable design")
     p.add_argument("--seed", type=int, default=42)
     p.add_argument("--out", type=Path, default=Path("runs/range-search"))
     args = p.parse_args(argv)
+    cpu = jax.default_backend() != "gpu" if args.cpu is None else args.cpu
+    designs_count = args.designs or (16 if cpu else 130)
+    targets = args.targets or (16 if cpu else 64)
+    search_name = args.search or ("cheap" if cpu else "thorough")
+    batches = -(-designs_count // args.batch)
     args.out.mkdir(parents=True, exist_ok=True)
 
-    ranges = DesignRanges()  # the report's ranges
-    designs = sample_designs(jax.random.PRNGKey(args.seed), args.designs, ranges)
-    started = time.perf_counter()
-    fleet = build_fleet(designs, PhysicsConfig())
-    task_config = task.TaskConfig()
-    targets = task.sample_targets(jax.random.PRNGKey(args.seed + 1), args.targets, task_config)
-    actions = action_grid(task_config.bounds, tuple(args.grid))
-    launch = jnp.array([0.0, 0.0, task_config.launch_height[0]])
-    miss = np.asarray(
-        jax.jit(best_miss, static_argnums=(4, 5))(
-            fleet, targets, launch, actions, FlightConfig(record_points=128), args.group
-        )
-    )
+    ranges, task_config, flight = DesignRanges(), task.TaskConfig(), FlightConfig(record_points=128)
+    design_rng, task_rng, search_rng = jax.random.split(jax.random.PRNGKey(args.seed), 3)
+    designs = sample_designs(design_rng, batches * args.batch, ranges)
+    search = jax.jit(best_launch, static_argnums=(4, 5, 6))
+    design = jnp.repeat(jnp.arange(args.batch), targets)
+    started, misses = time.perf_counter(), []
+    for b in range(batches):
+        keys = jax.random.split(jax.random.fold_in(task_rng, b), 3)
+        pairs = args.batch * targets  # fresh launches and targets for every design
+        launch = task.sample_launches(keys[0], pairs, task_config)
+        target = task.sample_targets(keys[1], pairs, task_config)
+        fleet = build_fleet(designs[b * args.batch : (b + 1) * args.batch], PhysicsConfig())
+        found = search(fleet, design, launch, target, task_config.bounds, flight, SEARCHES[search_name], keys[2])
+        misses.append(np.asarray(found.miss).reshape(args.batch, targets))
+        print(f"range search: {min((b + 1) * args.batch, designs_count)}/{designs_count} designs, "
+              f"{time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)  # fmt: skip
+    miss = np.concatenate(misses)[:designs_count]
     seconds = time.perf_counter() - started
     median = np.median(miss, axis=1)
-    params = design_parameters(np.asarray(designs.vertices))
+    params = design_parameters(np.asarray(designs.vertices)[:designs_count])
 
     # The usable winglet range: the lowest min-C-z bin edge above which designs' median miss is low.
     cz = params["min C z"]
@@ -75,13 +96,15 @@ def main(argv: list[str] | None = None) -> int:
     for lo, hi in zip(edges[:-1], edges[1:]):
         sel = (cz >= lo) & (cz < hi + 1e-12)
         bins.append({"low": lo, "high": hi, "designs": int(sel.sum()),
-                     "median_best_miss": float(np.median(median[sel])) if sel.any() else None})  # fmt: skip
+                     "median_best_launch_miss": float(np.median(median[sel])) if sel.any() else None})  # fmt: skip
     usable_low = next((b["low"] for i, b in enumerate(bins)
-                       if all(c["median_best_miss"] is not None and c["median_best_miss"] < args.threshold
+                       if all(c["median_best_launch_miss"] is not None and c["median_best_launch_miss"] < args.threshold
                               for c in bins[i:])), None)  # fmt: skip
     result = {
-        "designs": args.designs, "targets": args.targets, "grid": list(args.grid), "seconds": seconds,
-        "device": str(jax.devices()[0]), "median_best_miss_all": float(np.median(median)),
+        "designs": designs_count, "targets_per_design": targets, "search": search_name,
+        "search_config": dataclasses.asdict(SEARCHES[search_name]), "seconds": seconds,
+        "device": str(jax.devices()[0]), "median_best_launch_miss_all": float(np.median(median)),
+        "fraction_within_0.10m": float(np.mean(miss < WITHIN)),
         "fraction_usable": float(np.mean(median < args.threshold)), "threshold": args.threshold,
         "winglet_bins": bins, "usable_winglet_z": [usable_low, ranges.winglet_z[1]] if usable_low else None,
         "spearman": {k: float(_spearman(v, median)) for k, v in params.items()}, "versions": versions(),
@@ -93,8 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         ax.scatter(values * 1000, median, s=10)
         ax.set_xlabel(f"{name} (mm)")
         ax.axhline(args.threshold, color="grey", lw=0.8, ls="--")
-    axes[0].set_ylabel("median best miss over targets (m)")
-    fig.suptitle(f"{args.designs} designs from the report's ranges: what a grid of launches can reach")
+    axes[0].set_ylabel("median best-launch miss over targets (m)")
+    fig.suptitle(f"{designs_count} designs from the default ranges: the miss their best launch achieves")
     fig.tight_layout()
     fig.savefig(args.out / "range_search.png", dpi=110)
     print(json.dumps({k: v for k, v in result.items() if k not in ("versions", "winglet_bins")}, indent=2))

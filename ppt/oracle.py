@@ -271,6 +271,25 @@ def best_launch(
     return BestLaunch(miss=miss, action=action, grid_miss=grid_miss, cem_miss=cem_miss)
 
 
+def best_launch_episodes(
+    fleet: Fleet,
+    design: jax.Array,
+    launch: jax.Array,
+    target: jax.Array,
+    bounds: ActionBounds,
+    flight: FlightConfig,
+    config: SearchConfig,
+    rng: jax.Array,
+) -> BestLaunch:
+    """``best_launch`` of evaluation episodes: design (E,), launch and target (T, E, 3) -> fields
+    (T, E, ...), every throw of every episode as one search (``ppt.learner.evaluation_tasks``)."""
+    throws = launch.shape[0]
+    found = best_launch(
+        fleet, jnp.tile(design, throws), launch.reshape(-1, 3), target.reshape(-1, 3), bounds, flight, config, rng
+    )
+    return jax.tree.map(lambda x: x.reshape(throws, -1, *x.shape[1:]), found)
+
+
 def usable_designs(
     rng: jax.Array,
     count: int,
