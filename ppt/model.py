@@ -38,6 +38,8 @@ class PhysicsConfig:
     Kutta lift, Magnus lift). MuJoCo's defaults (0.5, 0.25, 1.5, 1.0, 1.0) suit insects, not
     paper (see docs/physics.md): its blunt drag uses nearly the whole face area of a thin plate
     at any angle of attack, and its slender drag is a skin friction about fifty times paper's.
+    Blunt drag 0.011 calibrates the base dart to a paper dart's steady glide ratio of 4.5
+    (``experiments/glide_polar.py``).
     """
 
     fluid_model: str = "ellipsoid"

@@ -132,8 +132,8 @@ class DesignRanges:
     1 cm (x) and 2 cm (y). The z of M and M' is not free (they stay on the wing). ``wing_tip_z``
     and ``winglet_z``, the two parameters the report names, replace the z intervals of B, B' and
     C, C' (so they can be set from the command line); ``scale`` shrinks (< 1) or widens (> 1) every
-    interval, and the asymmetry, about the interval's midpoint, for parameter-range searches
-    (``scale=0`` draws the midpoints, whose winglets sit 9 mm below the base design's).
+    interval about its midpoint, for parameter-range searches (``scale=0`` draws the midpoints,
+    whose winglets sit 9 mm below the base design's; a collapsed interval gets no asymmetry).
     """
 
     intervals: Mapping[str, tuple[tuple[float, float], ...]] = dataclasses.field(default_factory=_default_intervals)
@@ -188,8 +188,8 @@ def sample_designs(rng: jax.Array, count: int, ranges: DesignRanges = DesignRang
     for left, right in _PAIRS:  # the right vertex takes its left's draw, mirrored in x
         i, j = vertex_index(left), vertex_index(right)
         u = u.at[:, j].set(u[:, i] * jnp.asarray([-1.0, 1.0, 1.0], dtype) + jnp.asarray([1.0, 0.0, 0.0], dtype))
-    half = ranges.asymmetry * ranges.scale
-    noise = jax.random.uniform(noise_rng, (count, *lo.shape), dtype, -half, half) * (hi > lo)
+    a = ranges.asymmetry
+    noise = jax.random.uniform(noise_rng, (count, *lo.shape), dtype, -a, a) * (hi > lo)  # free coordinates only
     return PlaneDesign(vertices=project_mass_points(lo + u * (hi - lo) + noise))
 
 
