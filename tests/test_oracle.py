@@ -5,7 +5,16 @@ import pytest
 
 from ppt import oracle
 from ppt.model import PhysicsConfig, build_fleet
-from ppt.oracle import SearchConfig, action_grid, best_launch, best_miss, cem, launch_miss, segment_distance
+from ppt.oracle import (
+    SearchConfig,
+    action_grid,
+    best_launch,
+    best_miss,
+    cem,
+    gradient_descent,
+    launch_miss,
+    segment_distance,
+)
 from ppt.plane import DesignRanges, base_design
 from ppt.task import TaskConfig
 from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw
@@ -84,6 +93,20 @@ def test_cem_never_returns_worse_than_its_start(fleet, planted):
     np.testing.assert_allclose(action[0], TRUE[0], rtol=1e-6)  # no sample beats a miss of 0
     assert float(miss[1]) < float(start_miss[1])
     np.testing.assert_allclose(launch_miss(fleet, DESIGN, LAUNCH, planted, action, BOUNDS, FLIGHT), miss, atol=1e-4)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="ppt.fluid's jnp.linalg.norm(mom_visc) has a NaN derivative at zero spin, so every launch's gradient is NaN",
+)
+def test_gradient_steps_approach_a_planted_target(fleet, planted):
+    start = TRUE + jnp.array([[1.0, -1.0, 0.3], [-1.0, 1.0, -0.3]])
+    start_miss = launch_miss(fleet, DESIGN, LAUNCH, planted, start, BOUNDS, FLIGHT)
+    steps = SearchConfig(gradient_steps=8, learning_rate=0.01)
+    run = jax.jit(gradient_descent, static_argnums=(6, 7, 8))
+    action, miss = run(fleet, DESIGN, LAUNCH, planted, start, start_miss, BOUNDS, FLIGHT, steps)
+    assert np.all(np.asarray(miss) <= np.asarray(start_miss))
+    assert np.all(np.asarray(miss) < 0.5 * np.asarray(start_miss)), (start_miss, miss)
 
 
 def test_usable_designs_scores_each_design_on_its_own_targets(monkeypatch):
