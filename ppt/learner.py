@@ -1,21 +1,26 @@
-"""The pure training program: one train state, one fused step, ``make_train(config)``.
+"""The pure training program: one train state, one fused step, ``make_train(config, fleet)``.
 
 A training step, all inside one ``jit``: encode each environment's previous throws with the
 current VAE -> act -> throw ``envs`` planes in MJX -> store the throws -> G SAC gradient steps
 (``lax.scan``; each samples transitions and encodes their histories with the current VAE) ->
-VAE Adam steps on the newest k trajectories when due. ``make_train`` returns pure functions;
-the host loop (``ppt.train``) only logs, evaluates, checkpoints and draws, and
-``jax.jit(jax.vmap(trainer.train))`` trains many seeds at once.
+VAE Adam steps on the newest k trajectories when due. Each stage is a module-level pure function
+(``env_step``, ``sac_batch``, ``sac_updates``, ``vae_update_ids``, ``vae_updates``, ``evaluate``);
+``make_train`` only binds them to a config and a fleet. The host loop (``ppt.train``) logs,
+evaluates, checkpoints and draws, and ``jax.jit(jax.vmap(trainer.train))`` trains many seeds at once.
 
 The two settings differ only in where the history comes from: ``onestep`` reads it from the
 plane store (per design, the ids of its last n throws, kept across episodes); ``multistep``
 keeps it per environment and empties it when an episode of ``history + 1`` throws begins.
 All environments run their episodes in lockstep, so every step has one throw number.
+Evaluation throws each plane n + 1 times from an empty history through the same replay and
+history code as training, so what the agent sees at throw t is built the same way in both.
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -25,9 +30,10 @@ from ppt import replay as rb
 from ppt import sac, task, vae
 from ppt.config import TrainConfig
 from ppt.model import Fleet
-from ppt.throw import TRAJECTORY_FEATURES, launch_from_action, throw
+from ppt.throw import TRAJECTORY_FEATURES, Flight, launch_from_action, throw
 
 ACTION_DIM = 3
+SAC_METRICS = ("critic_loss", "actor_loss", "temperature", "entropy", "q", "temperature_loss")
 
 
 @struct.dataclass
@@ -35,7 +41,7 @@ class Envs:
     """The parallel environments, (B, ...) each."""
 
     design: jax.Array  # (B,) int32 index into the training fleet
-    history: jax.Array  # (B, n) int32 throw ids (multistep; unused in onestep)
+    history: jax.Array  # (B, n) int32 throw ids, oldest first (multistep; unused in onestep)
     launch: jax.Array  # (B, 3)
     target: jax.Array  # (B, 3)
 
@@ -54,29 +60,45 @@ class TrainState:
     vae_updates: jax.Array  # () int32
 
 
+@struct.dataclass
+class EvalTasks:
+    """What an evaluation throws: E episodes of T = n + 1 throws, one design per episode."""
+
+    design: jax.Array  # (E,) int32 index into the evaluated fleet
+    launch: jax.Array  # (T, E, 3)
+    target: jax.Array  # (T, E, 3)
+
+
 class Trainer(NamedTuple):
-    """Pure functions of one run (see the module doc)."""
+    """Pure functions of one run, bound to its config and training fleet."""
 
-    init: Any  # rng -> TrainState
-    chunk: Any  # TrainState -> (TrainState, metrics (log_every,) each)
-    evaluate: Any  # (TrainState, Fleet, rng) -> rewards (episodes, throws)
-    train: Any  # rng -> (TrainState, metrics (steps,) each)
-
-
-def latents(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig) -> jax.Array:
-    """VAE means (..., latent) of throws ``ids`` (...); zero where a throw is missing."""
-    if ids.size == 0:
-        return jnp.zeros((*ids.shape, config.vae.latent), jnp.float32)
-    trajectory, mask, available = rb.lookup(replay, ids)
-    return _encode(vae_state, trajectory, mask, available, config)
+    init: Callable  # rng -> TrainState
+    chunk: Callable  # TrainState -> (TrainState, metrics (log_every,) each)
+    evaluate: Callable  # (TrainState, Fleet, rng) -> rewards (episodes, throws)
+    train: Callable  # rng -> (TrainState, metrics (steps,) each)
 
 
-def _encode(vae_state, trajectory, mask, available, config: TrainConfig) -> jax.Array:
+def obs_dim(config: TrainConfig) -> int:
+    return task.TASK_FEATURES + config.history * config.vae.latent
+
+
+# --- the agent's view of previous throws ---------------------------------------------------------
+
+
+def encode_available(vae_state: vae.VAEState, trajectory, mask, available, config: TrainConfig) -> jax.Array:
+    """VAE means (..., latent) of trajectories (..., T, F); zero where ``available`` (...) is False."""
     shape = available.shape
+    if available.size == 0:
+        return jnp.zeros((*shape, config.vae.latent), jnp.float32)
     flat = lambda x: x.reshape(-1, *x.shape[len(shape) :])  # noqa: E731
     mu, _ = vae.encode(vae_state, flat(trajectory), flat(mask), config.vae)
     mu = jax.lax.stop_gradient(mu.reshape(*shape, -1))
     return jnp.where(available[..., None], mu, 0.0)
+
+
+def latents(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig) -> jax.Array:
+    """VAE means (..., latent) of throws ``ids`` (...); zero where a throw is missing or overwritten."""
+    return encode_available(vae_state, *rb.lookup(replay, ids), config)
 
 
 def push_store(store: jax.Array, design: jax.Array, ids: jax.Array) -> jax.Array:
@@ -94,197 +116,287 @@ def push_store(store: jax.Array, design: jax.Array, ids: jax.Array) -> jax.Array
     return kept.at[design, position].set(ids, mode="drop")
 
 
-def _metrics_nan(keys) -> dict:
+def acting_history(state: TrainState, config: TrainConfig) -> jax.Array:
+    """(B, n) ids of the throws each environment's agent sees now."""
+    return state.plane_store[state.envs.design] if config.setting == "onestep" else state.envs.history
+
+
+def transition_histories(history: jax.Array, ids: jax.Array, setting: str) -> tuple[jax.Array, jax.Array]:
+    """The throw ids behind a stored transition's state and next state, (N, n) each.
+
+    history: (N, n) the ids the agent saw when it threw ``ids`` (N,). A multistep next state sees
+    this throw's history shifted by one with the throw itself last; a one-step transition is
+    terminal, so its next state is never bootstrapped and reuses the state's history.
+    """
+    if setting == "onestep":
+        return history, history
+    return history, rb.shift_in(history, ids)
+
+
+def fresh_weight(history: jax.Array, available: jax.Array) -> jax.Array:
+    """(N,) 1 where every throw a state refers to is still held, 0 where the replay overwrote one.
+
+    history: (N, n) ids (MISSING where the agent saw no throw); available: (N, n) from ``rb.lookup``.
+    """
+    return jnp.all(available | (history == rb.MISSING), axis=-1).astype(jnp.float32)
+
+
+def sac_batch(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig) -> sac.Transitions:
+    """Transitions of throws ``ids`` (N,), their histories encoded with the current VAE."""
+    n = config.history
+    slots = ids % replay.capacity
+    history = replay.history[slots]
+    obs_ids, next_ids = transition_histories(history, ids, config.setting)
+    # One encoder call for both states: multistep's next state shares n - 1 throws with the state.
+    wanted = obs_ids if config.setting == "onestep" else jnp.concatenate([obs_ids, next_ids[:, -1:]], axis=1)
+    trajectory, mask, available = rb.lookup(replay, wanted)
+    z = encode_available(vae_state, trajectory, mask, available, config)
+    obs = task.observation(replay.task[slots], z[:, :n])
+    next_obs = obs if config.setting == "onestep" else task.observation(replay.next_task[slots], z[:, 1:])
+    return sac.Transitions(
+        obs=obs, action=replay.action[slots], reward=replay.reward[slots], next_obs=next_obs,
+        done=replay.done[slots], weight=fresh_weight(history, available[:, :n]),
+    )  # fmt: skip
+
+
+# --- updates -------------------------------------------------------------------------------------
+
+
+def _nan_metrics(keys) -> dict:
     return {k: jnp.full((), jnp.nan, jnp.float32) for k in keys}
 
 
-SAC_METRICS = ("critic_loss", "actor_loss", "temperature", "entropy", "q", "temperature_loss")
+def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[sac.SACState, dict]:
+    """G SAC gradient steps on uniform replay samples, once ``learning_starts`` throws are held.
+
+    Metrics are the means over the G steps, NaN when no step ran.
+    """
+
+    def one(agent, key):
+        s_rng, u_rng = jax.random.split(key)
+        ids = rb.sample(state.replay, s_rng, config.sac.batch_size)
+        return sac.update(agent, sac_batch(state.vae, state.replay, ids, config), u_rng, config.sac)
+
+    def run(agent):
+        agent, m = jax.lax.scan(one, agent, jax.random.split(rng, config.gradient_steps))
+        return agent, jax.tree.map(jnp.mean, m)
+
+    def skip(agent):
+        return agent, _nan_metrics(SAC_METRICS)
+
+    if config.gradient_steps == 0:
+        return skip(state.sac)
+    return jax.lax.cond(state.replay.count >= config.learning_starts, run, skip, state.sac)
+
+
+def vae_update_ids(count: jax.Array, envs: int, every: int) -> tuple[jax.Array, jax.Array]:
+    """Which throws the VAE learns from after a step that brought the replay to ``count`` throws.
+
+    The VAE takes one Adam step per run of ``every`` consecutive throws, on each run completed by
+    the step's ``envs`` throws: envs // every runs when every divides envs, else (every a multiple
+    of envs) one run on the steps where count is a multiple of every.
+    Returns (due () bool, ids (runs, every) int32).
+    """
+    runs = max(1, envs // every)
+    due = jnp.asarray(True) if every <= envs else (count % every == 0)
+    ids = count - (runs - jnp.arange(runs)[:, None]) * every + jnp.arange(every)[None]
+    return due, ids.astype(jnp.int32)
+
+
+def vae_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[vae.VAEState, jax.Array, dict]:
+    """The VAE after this step's due Adam steps, the updated step counter, and the mean loss."""
+    due, ids = vae_update_ids(state.replay.count, config.envs, config.vae_update_every)
+
+    def one(v, run):
+        j, run_ids = run
+        trajectory, mask, _ = rb.lookup(state.replay, run_ids)
+        v, m = vae.update(v, trajectory, mask, jax.random.fold_in(rng, j), config.vae)
+        return v, m["loss"]
+
+    def run(v):
+        v, losses = jax.lax.scan(one, v, (jnp.arange(ids.shape[0]), ids))
+        return v, jnp.mean(losses)
+
+    v, loss = jax.lax.cond(due, run, lambda v: (v, jnp.full((), jnp.nan, jnp.float32)), state.vae)
+    return v, state.vae_updates + jnp.where(due, ids.shape[0], 0), {"vae_loss": loss}
+
+
+# --- environments --------------------------------------------------------------------------------
+
+
+def episode_designs(rng: jax.Array, episode: jax.Array, config: TrainConfig) -> jax.Array:
+    """(B,) training designs of the ``episode``-th round of episodes: random ones from the store,
+    or (``design_draw=fresh``) the next B of the pool in turn."""
+    B = config.envs
+    if config.design_draw == "fresh":
+        return ((episode * B + jnp.arange(B)) % config.designs).astype(jnp.int32)
+    return jax.random.randint(rng, (B,), 0, config.designs)
+
+
+def new_envs(rng: jax.Array, config: TrainConfig, episode: jax.Array | int = 0) -> Envs:
+    """Environments at the start of round ``episode``: its designs, empty histories, new tasks."""
+    d_rng, l_rng, t_rng = jax.random.split(rng, 3)
+    B = config.envs
+    return Envs(
+        design=episode_designs(d_rng, jnp.asarray(episode), config),
+        history=jnp.full((B, config.history), rb.MISSING, jnp.int32),
+        launch=task.sample_launches(l_rng, B, config.task),
+        target=task.sample_targets(t_rng, B, config.task),
+    )
+
+
+def advance_envs(envs: Envs, ids: jax.Array, done: jax.Array, fresh: Envs) -> Envs:
+    """The environments after throws ``ids`` (B,): a new task each throw; at an episode's end
+    (``done``, scalar) a new design and an empty history from ``fresh``, else the throw joins the history."""
+    return Envs(
+        design=jnp.where(done, fresh.design, envs.design),
+        history=jnp.where(done, fresh.history, rb.shift_in(envs.history, ids)),
+        launch=fresh.launch,
+        target=fresh.target,
+    )
+
+
+def fly(fleet: Fleet, design, action, launch, target, config: TrainConfig) -> Flight:
+    """Throw designs ``design`` (B,) of ``fleet`` with policy actions in [-1, 1] (B, 3)."""
+    bounds = config.task.bounds
+    physical = task.scale_action(action, bounds)
+    return throw(fleet.take(design), launch_from_action(physical, launch, bounds), target, config.flight)
+
+
+def env_step(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig) -> tuple[TrainState, dict]:
+    """Act in every environment, throw, store the throws; the agent and the VAE are not updated."""
+    act_rng, random_rng, env_rng = jax.random.split(rng, 3)
+    envs, B = state.envs, config.envs
+    throw_number = state.step % config.episode_throws
+    history = acting_history(state, config)
+    features = task.task_features(envs.launch, envs.target)
+    obs = task.observation(features, latents(state.vae, state.replay, history, config))
+    random = jax.random.uniform(random_rng, (B, ACTION_DIM), minval=-1.0, maxval=1.0)
+    policy = sac.act(state.sac, obs, act_rng, config.sac)
+    action = jnp.where(state.replay.count >= config.learning_starts, policy, random)
+    flight = fly(fleet, envs.design, action, envs.launch, envs.target, config)
+    reward = task.reward(flight, features)
+
+    done = throw_number == config.episode_throws - 1
+    fresh = new_envs(env_rng, config, (state.step + 1) // config.episode_throws)
+    next_features = task.task_features(fresh.launch, fresh.target)
+    replay, ids = rb.add(
+        state.replay, features, next_features, action, reward, jnp.broadcast_to(done, (B,)),
+        history, flight.trajectory, flight.mask,
+    )  # fmt: skip
+    store = push_store(state.plane_store, envs.design, ids) if config.setting == "onestep" else state.plane_store
+    state = state.replace(
+        replay=replay, plane_store=store, envs=advance_envs(envs, ids, done, fresh), step=state.step + 1
+    )
+    metrics = {
+        "reward": jnp.mean(reward),
+        "miss": jnp.mean(-reward),
+        "throw_number": throw_number + 1,
+        "diverged": jnp.mean(flight.diverged.astype(jnp.float32)),
+        "landed": jnp.mean(flight.landed.astype(jnp.float32)),
+        "history_filled": jnp.mean(jnp.sum(history >= 0, axis=-1)) if config.history else jnp.zeros(()),
+    }
+    return state, metrics
+
+
+def train_step(state: TrainState, fleet: Fleet, config: TrainConfig) -> tuple[TrainState, dict]:
+    """One fused training step: throw and store, then SAC and VAE updates on the new replay."""
+    rng, env_rng, sac_rng, vae_rng = jax.random.split(state.rng, 4)
+    state, metrics = env_step(state.replace(rng=rng), fleet, env_rng, config)
+    agent, sac_metrics = sac_updates(state, sac_rng, config)
+    vae_state, vae_count, vae_metrics = vae_updates(state, vae_rng, config)
+    state = state.replace(sac=agent, vae=vae_state, vae_updates=vae_count)
+    return state, {**metrics, **sac_metrics, **vae_metrics}
+
+
+def init_state(rng: jax.Array, fleet: Fleet, config: TrainConfig, vae_init: vae.VAEState | None = None) -> TrainState:
+    """A fresh run. Without ``vae_init`` the VAE starts fresh, its normalization fitted to a first
+    batch of random throws of the training designs."""
+    sac_rng, vae_rng, env_rng, probe_rng, action_rng, state_rng = jax.random.split(rng, 6)
+    if vae_init is None:
+        probe = new_envs(probe_rng, config)
+        action = jax.random.uniform(action_rng, (config.envs, ACTION_DIM), minval=-1.0, maxval=1.0)
+        flight = fly(fleet, probe.design, action, probe.launch, probe.target, config)
+        vae_state = vae.init(vae_rng, flight.trajectory, flight.mask, config.vae)
+    else:
+        vae_state = vae_init
+    n = config.history
+    return TrainState(
+        sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac),
+        vae=vae_state,
+        replay=rb.init(config.replay_capacity, n, ACTION_DIM, config.flight.record_points, TRAJECTORY_FEATURES),
+        plane_store=jnp.full((config.designs, n), rb.MISSING, jnp.int32),
+        envs=new_envs(env_rng, config),
+        rng=state_rng,
+        step=jnp.zeros((), jnp.int32),
+        vae_updates=jnp.zeros((), jnp.int32),
+    )
+
+
+# --- evaluation ----------------------------------------------------------------------------------
+
+
+def evaluation_tasks(config: TrainConfig, num_designs: int, rng: jax.Array) -> EvalTasks:
+    """The episodes an evaluation throws: ``eval_episodes`` over the designs in turn, each of
+    ``history + 1`` throws at fresh targets. Deterministic in ``rng``; the best-launch search
+    (``ppt.oracle``) scores exactly these."""
+    per_design = config.eval_episodes // num_designs
+    design = jnp.tile(jnp.arange(num_designs, dtype=jnp.int32), per_design)
+    E = design.shape[0]
+
+    def draw(key):
+        l_rng, t_rng = jax.random.split(key)
+        return task.sample_launches(l_rng, E, config.task), task.sample_targets(t_rng, E, config.task)
+
+    launch, target = jax.vmap(draw)(jax.random.split(rng, config.history + 1))
+    return EvalTasks(design=design, launch=launch, target=target)
+
+
+def evaluate(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig) -> jax.Array:
+    """Deterministic-policy rewards (E, n + 1) on the episodes of ``evaluation_tasks``; the
+    history of each episode starts empty and fills throw by throw, through a replay of its own."""
+    tasks = evaluation_tasks(config, fleet.num_designs, rng)
+    E, throws, n = tasks.design.shape[0], config.history + 1, config.history
+    replay = rb.init(E * throws, n, ACTION_DIM, config.flight.record_points, TRAJECTORY_FEATURES)
+    history = jnp.full((E, n), rb.MISSING, jnp.int32)
+
+    def one_throw(carry, launch_target):
+        replay, history = carry
+        launch, target = launch_target
+        features = task.task_features(launch, target)
+        obs = task.observation(features, latents(state.vae, replay, history, config))
+        action = sac.act(state.sac, obs, None, config.sac)
+        flight = fly(fleet, tasks.design, action, launch, target, config)
+        reward = task.reward(flight, features)
+        replay, ids = rb.add(
+            replay, features, features, action, reward, jnp.zeros(E, bool), history, flight.trajectory, flight.mask
+        )
+        return (replay, rb.shift_in(history, ids)), reward
+
+    _, rewards = jax.lax.scan(one_throw, (replay, history), (tasks.launch, tasks.target))
+    return rewards.T
+
+
+# --- assembly ------------------------------------------------------------------------------------
+
+
+def run_chunk(state: TrainState, fleet: Fleet, config: TrainConfig) -> tuple[TrainState, dict]:
+    """``log_every`` training steps; metrics (log_every,) each."""
+    return jax.lax.scan(lambda s, _: train_step(s, fleet, config), state, None, length=config.log_every)
 
 
 def make_train(config: TrainConfig, fleet: Fleet, vae_init: vae.VAEState | None = None) -> Trainer:
-    """Pure training functions for ``config`` on the training designs ``fleet``.
+    """The pure training functions of ``config`` on the training designs ``fleet``.
 
-    vae_init: a pretrained VAE; without one the VAE starts fresh, its normalization fitted to a
-      first batch of random throws.
+    vae_init: a pretrained VAE; without one the VAE starts fresh (see ``init_state``).
     """
     if fleet.num_designs != config.designs:
         raise ValueError(f"the fleet has {fleet.num_designs} designs, the config {config.designs}")
-    B, n, G = config.envs, config.history, config.gradient_steps
-    k, episode = config.vae_update_every, config.episode_throws
-    bounds = config.task.bounds
-    obs_dim = task.TASK_FEATURES + n * config.vae.latent
-    onestep = config.setting == "onestep"
-
-    def fly(fleet_: Fleet, design, action, launch, target):
-        physical = task.scale_action(action, bounds)
-        return throw(fleet_.take(design), launch_from_action(physical, launch, bounds), target, config.flight)
-
-    def new_envs(rng) -> Envs:
-        d_rng, l_rng, t_rng = jax.random.split(rng, 3)
-        return Envs(
-            design=jax.random.randint(d_rng, (B,), 0, config.designs),
-            history=jnp.full((B, n), rb.MISSING, jnp.int32),
-            launch=task.sample_launches(l_rng, B, config.task),
-            target=task.sample_targets(t_rng, B, config.task),
-        )
-
-    def init(rng) -> TrainState:
-        sac_rng, vae_rng, env_rng, probe_rng, state_rng = jax.random.split(rng, 5)
-        if vae_init is None:
-            probe = new_envs(probe_rng)
-            action = jax.random.uniform(probe_rng, (B, ACTION_DIM), minval=-1.0, maxval=1.0)
-            flight = fly(fleet, probe.design, action, probe.launch, probe.target)
-            vae_state = vae.init(vae_rng, flight.trajectory, flight.mask, config.vae)
-        else:
-            vae_state = vae_init
-        return TrainState(
-            sac=sac.init(sac_rng, obs_dim, ACTION_DIM, config.sac),
-            vae=vae_state,
-            replay=rb.init(config.replay_capacity, n, ACTION_DIM, config.flight.record_points, TRAJECTORY_FEATURES),
-            plane_store=jnp.full((config.designs, n), rb.MISSING, jnp.int32),
-            envs=new_envs(env_rng),
-            rng=state_rng,
-            step=jnp.zeros((), jnp.int32),
-            vae_updates=jnp.zeros((), jnp.int32),
-        )
-
-    def sac_batch(state: TrainState, ids: jax.Array) -> sac.Transitions:
-        r = state.replay
-        slots = ids % r.capacity
-        history = r.history[slots]  # (N, n)
-        # Multistep also needs the next state's history: this one shifted, with the throw itself last.
-        wanted = history if onestep else jnp.concatenate([history, ids[:, None]], axis=1)
-        trajectory, mask, available = rb.lookup(r, wanted)
-        z = _encode(state.vae, trajectory, mask, available, config) if n else jnp.zeros((*wanted.shape, 0))
-        obs = task.observation(r.task[slots], z[:, :n])
-        next_obs = obs if onestep else task.observation(r.next_task[slots], z[:, 1:])
-        fresh = jnp.all(available[:, :n] | (history == rb.MISSING), axis=1)
-        return sac.Transitions(
-            obs=obs, action=r.action[slots], reward=r.reward[slots], next_obs=next_obs,
-            done=r.done[slots], weight=fresh.astype(jnp.float32),
-        )  # fmt: skip
-
-    def sac_updates(state: TrainState, rng) -> tuple[sac.SACState, dict]:
-        def one(agent, key):
-            s_rng, u_rng = jax.random.split(key)
-            ids = rb.sample(state.replay, s_rng, config.sac.batch_size)
-            return sac.update(agent, sac_batch(state, ids), u_rng, config.sac)
-
-        def run(agent):
-            agent, m = jax.lax.scan(one, agent, jax.random.split(rng, G))
-            return agent, jax.tree.map(jnp.mean, m)
-
-        def skip(agent):
-            return agent, _metrics_nan(SAC_METRICS)
-
-        if G == 0:
-            return skip(state.sac)
-        return jax.lax.cond(state.replay.count >= config.learning_starts, run, skip, state.sac)
-
-    def vae_updates(state: TrainState, rng) -> tuple[vae.VAEState, jax.Array, dict]:
-        """Adam steps on consecutive runs of k throws completed by this step's batch."""
-        count = state.replay.count
-        runs = max(1, B // k)
-        due = jnp.asarray(True) if k <= B else (count % k == 0)
-
-        def one(v, j):
-            ids = count - (runs - j) * k + jnp.arange(k)
-            trajectory, mask, _ = rb.lookup(state.replay, ids)
-            v, m = vae.update(v, trajectory, mask, jax.random.fold_in(rng, j), config.vae)
-            return v, m["loss"]
-
-        def run(v):
-            v, losses = jax.lax.scan(one, v, jnp.arange(runs))
-            return v, jnp.mean(losses)
-
-        v, loss = jax.lax.cond(due, run, lambda v: (v, jnp.full((), jnp.nan, jnp.float32)), state.vae)
-        return v, state.vae_updates + jnp.where(due, runs, 0), {"vae_loss": loss}
-
-    def step(state: TrainState, _) -> tuple[TrainState, dict]:
-        rng, act_rng, random_rng, env_rng, sac_rng, vae_rng = jax.random.split(state.rng, 6)
-        envs = state.envs
-        throw_number = state.step % episode
-        history = state.plane_store[envs.design] if onestep else envs.history
-        features = task.task_features(envs.launch, envs.target)
-        obs = task.observation(features, latents(state.vae, state.replay, history, config))
-        random = jax.random.uniform(random_rng, (B, ACTION_DIM), minval=-1.0, maxval=1.0)
-        policy = sac.act(state.sac, obs, act_rng, config.sac)
-        action = jnp.where(state.replay.count >= config.learning_starts, policy, random)
-        flight = fly(fleet, envs.design, action, envs.launch, envs.target)
-        reward = task.reward(flight, features)
-
-        done = throw_number == episode - 1
-        fresh = new_envs(env_rng)
-        next_launch, next_target = fresh.launch, fresh.target
-        next_features = task.task_features(next_launch, next_target)
-        replay, ids = rb.add(
-            state.replay, features, next_features, action, reward, jnp.broadcast_to(done, (B,)),
-            history, flight.trajectory, flight.mask,
-        )  # fmt: skip
-        next_history = jnp.where(done, fresh.history, rb.shift_in(envs.history, ids))
-        next_envs = Envs(
-            design=jnp.where(done, fresh.design, envs.design),
-            history=next_history,
-            launch=next_launch,
-            target=next_target,
-        )
-        store = push_store(state.plane_store, envs.design, ids) if onestep else state.plane_store
-        state = state.replace(replay=replay, plane_store=store, envs=next_envs, rng=rng, step=state.step + 1)
-        agent, sac_metrics = sac_updates(state, sac_rng)
-        vae_state, vae_count, vae_metrics = vae_updates(state, vae_rng)
-        state = state.replace(sac=agent, vae=vae_state, vae_updates=vae_count)
-        metrics = {
-            "reward": jnp.mean(reward),
-            "miss": jnp.mean(-reward),
-            "throw_number": throw_number + 1,
-            "diverged": jnp.mean(flight.diverged.astype(jnp.float32)),
-            "landed": jnp.mean(flight.landed.astype(jnp.float32)),
-            "history_filled": jnp.mean(jnp.sum(history >= 0, axis=-1)) if n else jnp.zeros(()),
-            **sac_metrics,
-            **vae_metrics,
-        }
-        return state, metrics
-
-    def chunk(state: TrainState) -> tuple[TrainState, dict]:
-        return jax.lax.scan(step, state, None, length=config.log_every)
-
-    def evaluate(state: TrainState, eval_fleet: Fleet, rng) -> jax.Array:
-        """Deterministic-policy rewards (episodes, n + 1) on ``eval_fleet``: each episode throws one
-        plane n + 1 times at fresh targets, its history filled throw by throw from empty."""
-        designs = eval_fleet.num_designs
-        per_design = config.eval_episodes // designs
-        design = jnp.tile(jnp.arange(designs), per_design)
-        E = design.shape[0]
-        points = config.flight.record_points
-        buffer = (
-            jnp.zeros((E, n, points, TRAJECTORY_FEATURES)),
-            jnp.zeros((E, n, points), bool),
-            jnp.zeros((E, n), bool),
-        )
-
-        def one_throw(carry, key):
-            trajectory, mask, available = carry
-            l_rng, t_rng = jax.random.split(key)
-            launch = task.sample_launches(l_rng, E, config.task)
-            target = task.sample_targets(t_rng, E, config.task)
-            features = task.task_features(launch, target)
-            z = _encode(state.vae, trajectory, mask, available, config) if n else jnp.zeros((E, 0, 0))
-            action = sac.act(state.sac, task.observation(features, z), None, config.sac)
-            flight = fly(eval_fleet, design, action, launch, target)
-            shift = lambda old, new: jnp.concatenate([old[:, 1:], new[:, None]], axis=1)  # noqa: E731
-            carry = (
-                (shift(trajectory, flight.trajectory), shift(mask, flight.mask), shift(available, jnp.ones(E, bool)))
-                if n
-                else carry
-            )
-            return carry, task.reward(flight, features)
-
-        _, rewards = jax.lax.scan(one_throw, buffer, jax.random.split(rng, n + 1))
-        return rewards.T
+    init = functools.partial(init_state, fleet=fleet, config=config, vae_init=vae_init)
+    chunk = functools.partial(run_chunk, fleet=fleet, config=config)
 
     def train(rng) -> tuple[TrainState, dict]:
-        state = init(rng)
-        state, metrics = jax.lax.scan(lambda s, _: chunk(s), state, None, length=config.chunks)
+        state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(rng), None, length=config.chunks)
         return state, jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), metrics)
 
-    return Trainer(init=init, chunk=chunk, evaluate=evaluate, train=train)
+    return Trainer(init=init, chunk=chunk, evaluate=functools.partial(evaluate, config=config), train=train)

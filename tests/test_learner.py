@@ -1,3 +1,9 @@
+"""The learner's pieces against plain-Python references, and the assembled program on the tiny preset.
+
+The unit tests build replays by hand (no simulator), so they say exactly which throws each state
+refers to; the end-to-end tests fly tiny planes for a few steps.
+"""
+
 import functools
 
 import jax
@@ -5,10 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ppt import learner, sac, task, vae
 from ppt import replay as rb
 from ppt.config import override, preset
 from ppt.learner import make_train, push_store
-from ppt.train import build_fleets
+from ppt.host import build_fleets
+
+POINTS, LATENT = 8, 4
 
 
 @functools.cache
@@ -18,16 +27,186 @@ def tiny(setting: str, *overrides: str):
     return config, fleets, make_train(config, fleets[0])
 
 
-@functools.cache
-def trained(setting: str):
-    config, fleets, trainer = tiny(setting)
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+def run(trainer, config, key=0):
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(key))
     chunk = jax.jit(trainer.chunk)
     metrics = []
     for _ in range(config.chunks):
         state, m = chunk(state)
         metrics.append(jax.tree.map(np.asarray, m))
     return state, {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
+
+
+@functools.cache
+def trained(setting: str, *overrides: str):
+    config, _, trainer = tiny(setting, *overrides)
+    return run(trainer, config)
+
+
+# --- hand-built replays --------------------------------------------------------------------------
+
+
+def _config(setting, history=2, **extra):
+    args = [f"history={history}", f"vae.latent={LATENT}", f"flight.record_points={POINTS}"]
+    return override(preset("tiny", setting), args + [f"{k}={v}" for k, v in extra.items()])
+
+
+def _trajectory(i):
+    """A distinct, recognisable trajectory per throw id (T, 10), its mask valid up to a length."""
+    t = np.linspace(0, 1, POINTS)
+    traj = np.stack([np.sin(t * (i + 1) + k) for k in range(10)], axis=-1).astype(np.float32)
+    mask = np.arange(POINTS) < 3 + i % (POINTS - 3)
+    return traj, mask
+
+
+def _replay(capacity, histories):
+    """A replay holding throws 0, 1, ... whose stored histories are ``histories`` (N, n)."""
+    histories = np.asarray(histories, np.int32)
+    N, n = histories.shape
+    r = rb.init(capacity, n, 3, POINTS, 10)
+    trajs, masks = zip(*(_trajectory(i) for i in range(N)))
+    return rb.add(
+        r, jnp.arange(N * 6, dtype=jnp.float32).reshape(N, 6), -jnp.arange(N * 6, dtype=jnp.float32).reshape(N, 6),
+        jnp.zeros((N, 3)), -jnp.arange(N, dtype=jnp.float32), jnp.zeros(N, bool), jnp.asarray(histories),
+        jnp.asarray(np.stack(trajs)), jnp.asarray(np.stack(masks)),
+    )[0]  # fmt: skip
+
+
+def _vae(config):
+    trajs, masks = zip(*(_trajectory(i) for i in range(16)))
+    return vae.init(jax.random.PRNGKey(0), jnp.asarray(np.stack(trajs)), jnp.asarray(np.stack(masks)), config.vae)
+
+
+def _encode_ids(v, r, ids, config):
+    """Plain reference: encode each listed id on its own; zeros for MISSING or overwritten ids."""
+    out = np.zeros((len(ids), LATENT), np.float32)
+    for j, i in enumerate(ids):
+        if i >= 0 and int(r.slot_id[i % r.capacity]) == i:
+            traj, mask = _trajectory(i)
+            out[j] = np.asarray(vae.encode(v, traj[None], mask[None], config.vae)[0][0])
+    return out
+
+
+EPISODE_HISTORIES = [[-1, -1], [-1, 0], [0, 1], [-1, -1], [-1, 3], [3, 4]]  # two multistep episodes of 3
+
+
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_sac_batch_states_see_the_referenced_throws(setting):
+    config = _config(setting)
+    r, v = _replay(16, EPISODE_HISTORIES), _vae(config)
+    ids = jnp.array([0, 1, 2, 4, 5], jnp.int32)
+    batch = jax.jit(lambda r, ids: learner.sac_batch(v, r, ids, config))(r, ids)
+    for row, i in enumerate(np.asarray(ids)):
+        history = EPISODE_HISTORIES[i]
+        # a multistep next state: the history shifted by one, this throw last; one-step: terminal.
+        next_history = [*history[1:], int(i)] if setting == "multistep" else history
+        obs_latents = np.asarray(batch.obs[row, task.TASK_FEATURES :]).reshape(2, LATENT)
+        next_latents = np.asarray(batch.next_obs[row, task.TASK_FEATURES :]).reshape(2, LATENT)
+        np.testing.assert_allclose(obs_latents, _encode_ids(v, r, history, config), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(next_latents, _encode_ids(v, r, next_history, config), rtol=1e-4, atol=1e-5)
+        np.testing.assert_array_equal(batch.obs[row, : task.TASK_FEATURES], np.arange(6) + 6 * i)
+        next_task = -np.arange(6) - 6 * i if setting == "multistep" else np.arange(6) + 6 * i
+        np.testing.assert_array_equal(batch.next_obs[row, : task.TASK_FEATURES], next_task)
+    np.testing.assert_array_equal(batch.reward, -np.asarray(ids, np.float32))
+    assert np.abs(np.asarray(batch.obs[:, task.TASK_FEATURES :])).sum() > 0  # latents are not all zero
+
+
+def test_transitions_whose_history_was_overwritten_get_weight_zero():
+    # Capacity 4, six throws: ids 0 and 1 are overwritten by 4 and 5.
+    histories = [[-1, -1], [-1, 0], [0, 1], [-1, 2], [2, 3], [3, 4]]
+    config = _config("multistep")
+    r, v = _replay(4, histories), _vae(config)
+    ids = jnp.array([2, 3, 4, 5], jnp.int32)
+    batch = learner.sac_batch(v, r, ids, config)
+    held = set(range(2, 6))
+    expected = [float(all(h == -1 or h in held for h in histories[i])) for i in (2, 3, 4, 5)]
+    np.testing.assert_array_equal(batch.weight, expected)
+    assert expected == [0.0, 1.0, 1.0, 1.0]
+
+
+def test_fresh_weight_needs_every_referenced_throw():
+    history = jnp.array([[-1, -1], [-1, 7], [3, 7], [3, 7]])
+    available = jnp.array([[False, False], [False, True], [True, True], [False, True]])
+    np.testing.assert_array_equal(learner.fresh_weight(history, available), [1, 1, 1, 0])
+
+
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_transition_histories(setting):
+    history = jnp.array([[-1, -1, 4], [1, 2, 3]])
+    obs, nxt = learner.transition_histories(history, jnp.array([5, 9]), setting)
+    np.testing.assert_array_equal(obs, history)
+    np.testing.assert_array_equal(nxt, [[-1, 4, 5], [2, 3, 9]] if setting == "multistep" else history)
+
+
+def _reference_vae_runs(envs, every, steps):
+    """Plain reference: consecutive blocks of ``every`` throws, each learned from once, in the
+    step that completes it."""
+    due = {}
+    for s in range(steps):
+        count = envs * (s + 1)
+        due[s] = [list(range(end - every, end)) for end in range(every, count + 1, every) if end > count - envs]
+    return due
+
+
+@pytest.mark.parametrize("envs, every", [(8, 2), (8, 8), (4, 8), (1, 6)])
+def test_vae_learns_from_every_block_of_k_throws_once(envs, every):
+    expected = _reference_vae_runs(envs, every, 12)
+    for s in range(12):
+        is_due, ids = learner.vae_update_ids(jnp.asarray(envs * (s + 1)), envs, every)
+        got = np.asarray(ids).tolist() if bool(is_due) else []
+        assert got == expected[s], (s, got, expected[s])
+
+
+def _state_for_vae(config, count):
+    histories = np.full((count, config.history), -1)
+    r = _replay(max(count, 8), histories)
+    return learner.TrainState(
+        sac=None, vae=_vae(config), replay=r, plane_store=None, envs=None, rng=None,
+        step=jnp.zeros((), jnp.int32), vae_updates=jnp.zeros((), jnp.int32),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("envs, every, count, due", [(4, 8, 8, True), (4, 8, 12, False), (4, 2, 8, True)])
+def test_vae_update_applies_adam_steps_on_the_due_throws(envs, every, count, due):
+    config = _config("multistep", envs=envs, vae_update_every=every)
+    state = _state_for_vae(config, count)
+    rng = jax.random.PRNGKey(3)
+    new, updates, metrics = learner.vae_updates(state, rng, config)
+    runs = max(1, envs // every)
+    assert int(updates) == (runs if due else 0) and np.isfinite(float(metrics["vae_loss"])) == due
+    # The loss of each run is the loss of the expected throws under the expected key: it pins
+    # both. (Parameters are not compared one by one: Adam's first step is about +-lr for every
+    # parameter, so rounding flips the sign of near-zero gradients.)
+    expected, losses = state.vae, []
+    for j in range(runs if due else 0):
+        ids = np.arange(count - (runs - j) * every, count - (runs - j - 1) * every)
+        traj, mask, _ = rb.lookup(state.replay, jnp.asarray(ids))
+        expected, m = vae.update(expected, traj, mask, jax.random.fold_in(rng, j), config.vae)
+        losses.append(float(m["loss"]))
+    if due:
+        np.testing.assert_allclose(float(metrics["vae_loss"]), np.mean(losses), rtol=1e-3)
+    changed = any(
+        not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(state.vae.params))
+    )
+    assert changed == due
+
+
+def test_episode_end_resets_design_and_history():
+    envs = learner.Envs(
+        design=jnp.array([1, 2]), history=jnp.array([[-1, 3], [4, 5]]),
+        launch=jnp.zeros((2, 3)), target=jnp.zeros((2, 3)),
+    )  # fmt: skip
+    fresh = learner.Envs(
+        design=jnp.array([7, 8]), history=jnp.full((2, 2), -1), launch=jnp.ones((2, 3)), target=2 * jnp.ones((2, 3))
+    )
+    ids = jnp.array([10, 11])
+    going = learner.advance_envs(envs, ids, jnp.asarray(False), fresh)
+    np.testing.assert_array_equal(going.design, [1, 2])
+    np.testing.assert_array_equal(going.history, [[3, 10], [5, 11]])
+    np.testing.assert_array_equal(going.target, fresh.target)
+    ended = learner.advance_envs(envs, ids, jnp.asarray(True), fresh)
+    np.testing.assert_array_equal(ended.design, [7, 8])
+    np.testing.assert_array_equal(ended.history, -np.ones((2, 2)))
 
 
 def _reference_push(store, design, ids):
@@ -50,6 +229,9 @@ def test_plane_store_keeps_each_designs_last_throws_in_order():
         count += batch
 
 
+# --- the assembled program -----------------------------------------------------------------------
+
+
 @pytest.mark.parametrize("setting", ["onestep", "multistep"])
 def test_fused_step_runs_and_fills_replay(setting):
     config, _, _ = tiny(setting)
@@ -59,7 +241,19 @@ def test_fused_step_runs_and_fills_replay(setting):
     learning = np.arange(1, config.steps + 1) * config.envs >= config.learning_starts
     assert np.all(np.isfinite(metrics["critic_loss"][learning])) and np.all(np.isnan(metrics["critic_loss"][~learning]))
     assert int(state.vae_updates) == config.throws // config.vae_update_every
-    assert np.all(np.isfinite(metrics["vae_loss"]))
+
+
+def test_vae_learns_when_k_exceeds_the_parallel_throws():
+    """The paper preset's path: one plane per step, a VAE step every k > envs throws."""
+    config, _, trainer = tiny("multistep", "vae_update_every=8")
+    state, metrics = trained("multistep", "vae_update_every=8")
+    assert config.vae_update_every > config.envs
+    assert int(state.vae_updates) == config.throws // 8 > 0
+    assert np.isfinite(metrics["vae_loss"]).sum() == config.throws // 8
+    start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    assert any(
+        not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state.vae.params), jax.tree.leaves(start.vae.params))
+    )
 
 
 def test_multistep_history_fills_throw_by_throw_and_resets():
@@ -70,11 +264,22 @@ def test_multistep_history_fills_throw_by_throw_and_resets():
     np.testing.assert_array_equal(metrics["history_filled"], np.arange(config.steps) % episode)
 
 
+def test_multistep_replay_histories_are_the_episodes_earlier_throws():
+    config, _, _ = tiny("multistep")
+    state, _ = trained("multistep")
+    B, episode, n = config.envs, config.episode_throws, config.history
+    history = np.asarray(state.replay.history)
+    for i in range(config.throws):
+        step, env = divmod(i, B)
+        t = step % episode  # throw number within the episode
+        earlier = [(step - t + k) * B + env for k in range(t)][-n:]
+        expected = [-1] * (n - len(earlier)) + earlier
+        np.testing.assert_array_equal(history[i % state.replay.capacity], expected, err_msg=f"throw {i}")
+
+
 def test_onestep_plane_store_holds_each_throw_once_oldest_first():
     config, _, trainer = tiny("onestep", "episodes=24")
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(3))
-    for _ in range(config.chunks):
-        state, _ = jax.jit(trainer.chunk)(state)
+    state, _ = run(trainer, config, key=3)
     store = np.asarray(state.plane_store)
     held = store[store >= 0]
     assert len(held) >= config.history and len(set(held.tolist())) == len(held)
@@ -94,20 +299,114 @@ def test_vmapped_seeds_match_single_seeds():
     assert not np.allclose(batched["reward"][0], batched["reward"][1])
 
 
-def test_same_seed_same_result():
-    _, _, trainer = tiny("onestep")
-    a = jax.jit(trainer.train)(jax.random.PRNGKey(1))[1]
-    b = jax.jit(trainer.train)(jax.random.PRNGKey(1))[1]
+def test_same_seed_same_result_from_independently_built_programs():
+    config = override(preset("tiny", "onestep"), [])
+    a = jax.jit(make_train(config, build_fleets(config)[0]).train)(jax.random.PRNGKey(1))[1]
+    b = jax.jit(make_train(config, build_fleets(config)[0]).train)(jax.random.PRNGKey(1))[1]
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
 
 
-def test_evaluation_has_one_column_per_throw_and_is_deterministic():
+def _reference_evaluation(state, fleet, config, rng):
+    """Plain loop: each episode's previous trajectories kept in a Python list, encoded one by one."""
+    tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
+    E, n = tasks.design.shape[0], config.history
+    previous = [[] for _ in range(E)]
+    fly = jax.jit(lambda a, launch, target: learner.fly(fleet, tasks.design, a, launch, target, config))
+    rewards = []
+    for t in range(n + 1):
+        launch, target = tasks.launch[t], tasks.target[t]
+        features = task.task_features(launch, target)
+        z = np.zeros((E, n, config.vae.latent), np.float32)
+        for e in range(E):
+            for slot, (traj, mask) in enumerate(previous[e][::-1][:n]):
+                z[e, n - 1 - slot] = np.asarray(vae.encode(state.vae, traj[None], mask[None], config.vae)[0][0])
+        action = sac.act(state.sac, task.observation(features, jnp.asarray(z)), None, config.sac)
+        flight = fly(action, launch, target)
+        for e in range(E):
+            previous[e].append((flight.trajectory[e], flight.mask[e]))
+        rewards.append(np.asarray(task.reward(flight, features)))
+    return np.stack(rewards, axis=1)
+
+
+def test_evaluation_history_is_built_as_a_plain_loop_builds_it():
     config, fleets, trainer = tiny("multistep")
     state, _ = trained("multistep")
-    evaluate = jax.jit(trainer.evaluate)
-    r1 = np.asarray(evaluate(state, fleets[1], jax.random.PRNGKey(0)))
-    r2 = np.asarray(evaluate(state, fleets[1], jax.random.PRNGKey(0)))
-    assert r1.shape == (config.eval_episodes, config.history + 1)
+    rng = jax.random.PRNGKey(5)
+    got = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], rng))
+    np.testing.assert_allclose(got, _reference_evaluation(state, fleets[1], config, rng), rtol=1e-4, atol=1e-4)
+    assert got.shape == (config.eval_episodes, config.history + 1)
+
+
+def test_evaluation_is_deterministic_across_programs():
+    config, fleets, trainer = tiny("multistep")
+    state, _ = trained("multistep")
+    r1 = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
+    other = make_train(config, fleets[0])
+    r2 = np.asarray(jax.jit(other.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
     np.testing.assert_array_equal(r1, r2)
     assert np.all(np.isfinite(r1)) and np.all(r1 <= 0)
+
+
+def test_evaluation_tasks_cycle_the_designs_and_draw_fresh_targets_per_throw():
+    config = _config("multistep", eval_episodes=6, eval_designs=3)
+    tasks = learner.evaluation_tasks(config, 3, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(tasks.design, [0, 1, 2, 0, 1, 2])
+    assert tasks.target.shape == (3, 6, 3) and tasks.launch.shape == (3, 6, 3)
+    assert len({tuple(np.round(t, 6)) for t in np.asarray(tasks.target).reshape(-1, 3)}) == 18
+
+
+# --- paths -----------------------------------------------------------------------------------------
+
+
+def test_history_zero_trains_and_evaluates():
+    """The paper's n = 0 row: no latents in the state, one throw per evaluation episode."""
+    config, fleets, trainer = tiny("onestep", "history=0")
+    state, metrics = trained("onestep", "history=0")
+    assert learner.obs_dim(config) == task.TASK_FEATURES and state.replay.history.shape[1] == 0
+    assert np.isfinite(metrics["critic_loss"][-1])
+    rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
+    assert rewards.shape == (config.eval_episodes, 1) and np.all(np.isfinite(rewards))
+
+
+def test_zero_gradient_steps_leave_the_agent_untouched():
+    config, _, trainer = tiny("multistep", "gradient_steps=0")
+    state, metrics = trained("multistep", "gradient_steps=0")
+    start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    for a, b in zip(jax.tree.leaves(state.sac), jax.tree.leaves(start.sac)):
+        np.testing.assert_array_equal(a, b)
+    assert np.all(np.isnan(metrics["critic_loss"])) and int(state.replay.count) == config.throws
+
+
+def test_a_pretrained_vae_is_where_training_starts():
+    config, fleets, _ = tiny("multistep")
+    pretrained = _vae(config)
+    trainer = make_train(config, fleets[0], pretrained)
+    start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    for a, b in zip(jax.tree.leaves(start.vae), jax.tree.leaves(pretrained)):
+        np.testing.assert_array_equal(a, b)
+    fresh = jax.jit(tiny("multistep")[2].init)(jax.random.PRNGKey(0))
+    assert not np.array_equal(np.asarray(fresh.vae.normalizer.mean), np.asarray(pretrained.normalizer.mean))
+
+
+def test_fleet_size_must_match_the_config():
+    config, fleets, _ = tiny("multistep")
+    with pytest.raises(ValueError, match="designs"):
+        make_train(config, fleets[1])
+
+
+def test_fresh_designs_walk_the_pool_one_episode_each():
+    config = _config("multistep", designs=10, envs=4, design_draw="fresh")
+    rounds = [np.asarray(learner.episode_designs(jax.random.PRNGKey(e), jnp.asarray(e), config)) for e in range(5)]
+    np.testing.assert_array_equal(np.concatenate(rounds)[:10], np.arange(10))  # no design twice before the pool ends
+    store = _config("multistep", designs=10, envs=4)
+    drawn = np.asarray(learner.episode_designs(jax.random.PRNGKey(0), jnp.asarray(0), store))
+    assert drawn.min() >= 0 and drawn.max() < 10
+
+
+def test_fresh_design_mode_trains():
+    config, _, _ = tiny("multistep", "design_draw=fresh", "designs=8")
+    state, metrics = trained("multistep", "design_draw=fresh", "designs=8")
+    rounds = config.steps // config.episode_throws
+    np.testing.assert_array_equal(state.envs.design, (rounds * config.envs + np.arange(config.envs)) % 8)
+    assert np.all(np.isfinite(metrics["reward"]))
