@@ -14,8 +14,8 @@ import pytest
 from ppt import learner, sac, task, vae
 from ppt import replay as rb
 from ppt.config import override, preset
-from ppt.learner import make_train, push_store
 from ppt.host import build_fleets
+from ppt.learner import make_train, push_store
 
 POINTS, LATENT = 8, 4
 
