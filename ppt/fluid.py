@@ -24,6 +24,13 @@ MINVAL = 1e-15  # MuJoCo's mjMINVAL
 PLANE_BODY = 1  # body 0 is the world
 
 
+def _norm(v: jax.Array) -> jax.Array:
+    """||v||_2 with a zero (not NaN) derivative at v = 0: a launch has no spin, and gradients
+    through the simulator start there. Same value as ``jnp.linalg.norm``."""
+    sq = jnp.sum(v * v)
+    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+
 def _ellipsoid_local_force(
     ang: jax.Array, lin: jax.Array, size: jax.Array, coef: jax.Array, density: jax.Array, viscosity: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
@@ -56,7 +63,7 @@ def _ellipsoid_local_force(
     proj_num = jnp.sum((pair * lin) ** 2)
     a_proj = jnp.pi * jnp.sqrt(proj_denom / jnp.maximum(MINVAL, proj_num))
     norm = pair**2 * lin
-    speed = jnp.linalg.norm(lin)
+    speed = _norm(lin)
     # MuJoCo 3.17 divides without the mjMINVAL floor here: for a thin plate moving edge-on,
     # speed * proj_denom is far below 1e-15 and the floor would cut the lift (checked in tests).
     denom = speed * proj_denom
@@ -74,7 +81,7 @@ def _ellipsoid_local_force(
     mom_visc = ang * (ang_drag * ii + slender * (i_max - ii))
 
     drag_lin_coef = viscosity * lin_visc_force_coef + density * speed * (a_proj * blunt + slender * (a_max - a_proj))
-    drag_ang_coef = viscosity * lin_visc_torq_coef + density * jnp.linalg.norm(mom_visc)
+    drag_ang_coef = viscosity * lin_visc_torq_coef + density * _norm(mom_visc)
 
     torque = torque - drag_ang_coef * ang
     force = force + magnus_force + kutta_force - drag_lin_coef * lin

@@ -64,3 +64,15 @@ def test_a_still_plane_in_still_air_feels_no_fluid_force():
     qpos = jnp.array([[0.0, 0.0, 3.0, 1.0, 0.0, 0.0, 0.0]])
     out = jax.vmap(fluid_qfrc, in_axes=(world.in_axes(), 0, 0))(world, qpos, jnp.zeros((1, 6)))
     np.testing.assert_array_equal(out, 0.0)
+
+
+def test_fluid_force_has_finite_gradients_at_a_launch_without_spin():
+    world = build_fleet(sample_designs(jax.random.PRNGKey(0), 1)).take(jnp.array([0]))
+    qpos = jnp.array([[0.0, 0.0, 3.0, 1.0, 0.0, 0.0, 0.0]])
+    qvel = jnp.array([[0.0, 8.0, 1.0, 0.0, 0.0, 0.0]])  # a launch: moving, not spinning
+
+    def total(v):
+        return jnp.sum(jax.vmap(fluid_qfrc, in_axes=(world.in_axes(), 0, 0))(world, qpos, v))
+
+    grad = jax.grad(total)(qvel)
+    assert np.all(np.isfinite(grad)) and np.any(grad != 0)
