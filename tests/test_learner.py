@@ -410,3 +410,12 @@ def test_fresh_design_mode_trains():
     rounds = config.steps // config.episode_throws
     np.testing.assert_array_equal(state.envs.design, (rounds * config.envs + np.arange(config.envs)) % 8)
     assert np.all(np.isfinite(metrics["reward"]))
+
+
+def test_missing_and_overwritten_throws_have_zero_latents():
+    config = _config("multistep")
+    r, v = _replay(4, [[-1, -1]] * 6), _vae(config)  # capacity 4: ids 0, 1 overwritten
+    z = np.asarray(learner.latents(v, r, jnp.array([[-1, 0], [1, 5], [3, 4]]), config))
+    assert np.all(z[0] == 0) and np.all(z[1, 0] == 0)
+    assert np.all(np.abs(z[1, 1]) > 0) and np.all(np.abs(z[2]) > 0)
+    np.testing.assert_allclose(z[2], _encode_ids(v, r, [3, 4], config), rtol=1e-4, atol=1e-5)

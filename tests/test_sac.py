@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ppt import sac
-from ppt.networks import sample_tanh_gaussian
+from ppt.networks import Critics, sample_tanh_gaussian
 
 CONFIG = sac.SACConfig(hidden=(64, 64), batch_size=128, learning_rate=1e-3)
 
@@ -59,13 +59,18 @@ def test_targets_track_critics_by_tau_and_zero_weight_changes_nothing_in_the_cri
         np.testing.assert_array_equal(a, b)
 
 
-def test_bootstrap_uses_gamma_only_for_non_terminal_transitions():
+def test_terminal_transitions_regress_on_the_reward_alone():
+    """With done, the critic's target is the reward: the loss is computable by hand. An inverted
+    done mask would bootstrap the terminal transitions and move the loss away from it."""
     config = sac.SACConfig(hidden=(8,), learning_rate=1e-9)
     state = sac.init(jax.random.PRNGKey(0), 3, 3, config)
     batch = _bandit_batch(jax.random.PRNGKey(1), 16)
+    q = Critics(config.hidden).apply({"params": state.critic}, batch.obs, batch.action)  # (2, 16)
+    by_hand = 0.5 * float(jnp.sum(jnp.mean((q - batch.reward) ** 2, axis=1)))
     _, done_metrics = sac.update(state, batch, jax.random.PRNGKey(2), config)
+    np.testing.assert_allclose(float(done_metrics["critic_loss"]), by_hand, rtol=1e-5)
     _, open_metrics = sac.update(state, batch.replace(done=jnp.zeros(16, bool)), jax.random.PRNGKey(2), config)
-    assert float(done_metrics["critic_loss"]) != float(open_metrics["critic_loss"])
+    assert abs(float(open_metrics["critic_loss"]) - by_hand) > 1e-3 * by_hand
 
 
 @pytest.mark.parametrize(

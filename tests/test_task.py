@@ -27,12 +27,15 @@ def test_task_features_normalize_direction_by_l1():
     assert np.isclose(np.abs(f[3:]).sum(), 1.0)
 
 
-def test_observation_zero_fills_missing_latents():
-    features = jnp.ones((2, task.TASK_FEATURES))
-    latents = jnp.zeros((2, 5, 8)).at[0, 4].set(1.0)
-    obs = task.observation(features, latents)
+def test_observation_appends_the_latents_oldest_first():
+    """(Missing throws' latents are zeroed where they are encoded: tests/test_learner.py.)"""
+    features = jnp.arange(2 * task.TASK_FEATURES, dtype=jnp.float32).reshape(2, task.TASK_FEATURES)
+    latents = jnp.arange(2 * 5 * 8, dtype=jnp.float32).reshape(2, 5, 8) + 100
+    obs = np.asarray(task.observation(features, latents))
     assert obs.shape == (2, 6 + 40)
-    assert float(obs[0, -8:].sum()) == 8.0 and float(obs[1, 6:].sum()) == 0.0
+    np.testing.assert_array_equal(obs[:, :6], features)
+    np.testing.assert_array_equal(obs[1, 6:14], latents[1, 0])  # the oldest throw first
+    np.testing.assert_array_equal(obs[1, -8:], latents[1, 4])
 
 
 def test_scale_action_maps_the_unit_box_onto_the_bounds():
