@@ -81,12 +81,13 @@ def test_base_dart_glides_without_tumbling():
 
 
 def test_upright_flags_a_flight_that_banks_past_the_limit():
-    flight = _throw_base([[0.0, 0.0, 8.0]] * 2)
-    rolled = quat_mul(flight.trajectory[1, 20, 6:10], axis_angle(jnp.array([0.0, 1.0, 0.0]), jnp.deg2rad(70.0)))
-    flight = flight.replace(trajectory=flight.trajectory.at[1, 20, 6:10].set(rolled))
-    assert list(np.asarray(upright(flight))) == [True, False]
-    assert list(np.asarray(upright(flight, max_bank_deg=89.0))) == [True, True]
-    late = flight.replace(mask=flight.mask.at[1, 20:].set(False))  # a masked point does not count
+    flight = _throw_base(GLIDES)  # the compiled program of the tests above
+    assert np.all(upright(flight))
+    rolled = quat_mul(flight.trajectory[1, 10, 6:10], axis_angle(jnp.array([0.0, 1.0, 0.0]), jnp.deg2rad(70.0)))
+    flight = flight.replace(trajectory=flight.trajectory.at[1, 10, 6:10].set(rolled))
+    assert list(np.asarray(upright(flight))) == [True, False, True, True, True]
+    assert np.all(upright(flight, max_bank_deg=89.0))
+    late = flight.replace(mask=flight.mask.at[1, 10:].set(False))  # a masked point does not count
     assert bool(upright(late)[1])
 
 
