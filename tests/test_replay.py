@@ -42,3 +42,13 @@ def test_shift_in_drops_the_oldest_and_appends_the_newest():
     h = jnp.array([[-1, -1, 3], [1, 2, 3]])
     np.testing.assert_array_equal(rb.shift_in(h, jnp.array([7, 8])), [[-1, 3, 7], [2, 3, 8]])
     assert rb.shift_in(jnp.zeros((2, 0), jnp.int32), jnp.array([1, 2])).shape == (2, 0)
+
+
+def test_the_first_throw_is_found_and_missing_is_never_a_throw():
+    r = rb.init(capacity=4, history=2, action_dim=3, points=4, features=10)
+    assert rb.MISSING < 0  # ids count from 0: an empty slot must never name a throw
+    r, ids = _add(r, 0, 2, jnp.full((2, 2), rb.MISSING, jnp.int32))
+    traj, mask, available = rb.lookup(r, jnp.array([0, 1, rb.MISSING]))
+    np.testing.assert_array_equal(available, [True, True, False])
+    assert mask[0].all() and not mask[2].any() and float(traj[0, 0, 0]) == 0.0
+    np.testing.assert_array_equal(r.history[:2], np.full((2, 2), rb.MISSING))
