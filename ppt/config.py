@@ -87,7 +87,7 @@ class TrainConfig:
     checkpoint_seconds: float = 60.0
     keep_checkpoints: int = 3
     sac: SACConfig = SACConfig()
-    vae: VAEConfig = VAEConfig(beta=0.01)
+    vae: VAEConfig = VAEConfig()
     task: TaskConfig = TaskConfig()
     flight: FlightConfig = FlightConfig()
     physics: PhysicsConfig = PhysicsConfig()

@@ -1,9 +1,10 @@
 """Train an agent: ``python -m ppt.train [--setting S] [--preset P] [key=value ...]``.
 
-The host loop around ``ppt.learner``: it builds the fleets, runs jitted chunks of training
-steps, and per chunk appends metrics (``metrics.csv``, TensorBoard), evaluates on the training
-and the unseen planes every ``eval_every`` chunks (``eval.csv``), and checkpoints the whole train
-state every ``checkpoint_every`` chunks (``checkpoints/step_*``, orbax). A run folder holds
+The command line around ``ppt.host``'s loop: it builds the fleets, runs compiled chunks of
+training steps, and per chunk appends metrics (``metrics.csv``, TensorBoard), evaluates on the
+training and the unseen planes every ``eval_every`` chunks (``eval.csv``), and checkpoints the
+whole train state every ``checkpoint_every`` chunks and before ``checkpoint_seconds`` pass
+without one (``checkpoints/step_*``, orbax). A run folder holds
 ``config.json`` (resolved), ``versions.json``, those files, ``figures/`` and, at the end,
 ``evaluation.md``/``evaluation.json``.
 
@@ -16,6 +17,7 @@ after it, and continues; on CPU the result is identical to an uninterrupted run.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import re
 import shutil
@@ -127,15 +129,16 @@ class Runner:
             }
         return state, programs
 
+    def evaluate(self, programs: dict, state: TrainState) -> dict[str, np.ndarray]:
+        """Rewards (episodes, throws) on the training and the unseen planes."""
+        return {
+            split: np.asarray(programs[split](state, fleet, self.eval_rng)) for split, fleet in zip(SPLITS, self.fleets)
+        }
+
     def run(self, state: TrainState, step: int, programs: dict, resumed: bool, progress: bool = True):
         """Train from ``step`` to the end; returns the final state and its evaluation rewards."""
         log = RunLog(self.run_dir, self.config.envs, resumed_at=step if resumed else None)
-
-        def evaluate(s: TrainState) -> dict:
-            return {
-                split: np.asarray(programs[split](s, fleet, self.eval_rng)) for split, fleet in zip(SPLITS, self.fleets)
-            }
-
+        evaluate = functools.partial(self.evaluate, programs)
         try:
             return run_chunks(self.config, programs["chunk"], evaluate, state, step, [log], save=self.save,
                               timing=CSVLog(self.run_dir / "timing.csv"), progress=progress)  # fmt: skip
@@ -208,8 +211,7 @@ def interrupted(run_dir: Path | None) -> str:
     return f"interrupted; continue {where} with: python -m ppt.train --resume {run_dir}"
 
 
-def train(args: argparse.Namespace) -> int:
-    config, run_dir = resolve(args)
+def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     vae_state = load_vae(config)
     if not args.resume:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -224,9 +226,7 @@ def train(args: argparse.Namespace) -> int:
     state, programs = runner.compile(state)
     state, rewards = runner.run(state, step, programs, resumed=bool(args.resume), progress=not args.no_progress)
     if rewards is None:  # a finished run resumed: its final evaluation again
-        rewards = {
-            split: np.asarray(programs[split](state, fleet, runner.eval_rng)) for split, fleet in zip(SPLITS, fleets)
-        }
+        rewards = runner.evaluate(programs, state)
     summary = runner.finish(rewards)
     print((run_dir / "evaluation.md").read_text())
     last = summary["unseen"][max(summary["unseen"])]
@@ -236,13 +236,15 @@ def train(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    run_dir = None
     try:
-        return train(args)
+        config, run_dir = resolve(args)
+        return train(config, run_dir, args)
     except (ConfigError, checkpoint.CheckpointError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"\n{interrupted(args.resume or args.run_dir)}", file=sys.stderr)
+        print(f"\n{interrupted(run_dir)}", file=sys.stderr)
         return 130
 
 

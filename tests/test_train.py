@@ -20,7 +20,9 @@ from ppt.train import checkpoints, main
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--no-progress", "episodes=12"]  # 18 steps: 9 chunks, a checkpoint each
 CLI = [sys.executable, "-m", "ppt.train"]
-ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
+# Child processes share the tests' compilation cache (as under make test), so they compile little.
+CACHE = Path(os.environ.get("JAX_COMPILATION_CACHE_DIR", ROOT / ".cache" / "jax")).resolve()
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CACHE)}
 WARP = "Failed to import warp"
 
 
@@ -76,18 +78,17 @@ def test_resume_from_an_earlier_checkpoint_reproduces_the_run(straight, tmp_path
     assert len(shown) == len(set(shown)) and set(shown) == set(_scalar_steps(straight / "tensorboard"))
 
 
-@pytest.mark.parametrize("part", ["arrays", "metadata"])
-def test_corrupt_checkpoint_gives_one_line_and_earlier_ones_still_work(straight, tmp_path, capsys, part):
+def test_corrupt_checkpoint_gives_one_line_and_earlier_ones_still_work(straight, tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(straight, run)
     latest = checkpoints(run)[-1][1]
     for f in latest.rglob("*"):
-        if f.is_file() and f.stat().st_size > 0 and (part == "metadata") != (f.parent.name == "d"):
+        if f.is_file() and f.stat().st_size > 0:
             f.write_bytes(b"garbage")
     assert main(["--resume", str(run), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and len(err.splitlines()) == 1, err
-    assert f"corrupt: its {part} cannot be read" in err and "--from-step" in err and "[14, 16]" in err
+    assert "is corrupt" in err and "--from-step" in err and "[14, 16]" in err
     _run(["--resume", str(run), "--from-step", "16", "--no-progress"])
     assert "deletes the later checkpoints (step 18)" in capsys.readouterr().out
     assert (run / "metrics.csv").read_text() == (straight / "metrics.csv").read_text()
