@@ -57,10 +57,13 @@ def test_segment_distance_is_exact_for_a_straight_line():
 def test_best_miss_throws_within_the_given_bounds(fleet):
     actions = action_grid(BOUNDS, (2, 2, 2))  # the last one: pitch 45, yaw 45, speed 16 > 12 of the default bounds
     launch = jnp.array([0.0, 0.0, 3.0])
-    flight = throw(fleet.take(jnp.zeros(1, jnp.int32)), launch_from_action(actions[-1:], launch, BOUNDS), jnp.zeros(3))
-    on_path = flight.trajectory[0, 10, :3]
+    flight = throw(
+        fleet.take(jnp.zeros(1, jnp.int32)), launch_from_action(actions[-1:], launch, BOUNDS), jnp.zeros(3), FLIGHT
+    )
+    assert bool(flight.mask[0, 8])
+    on_path = flight.trajectory[0, 8, :3]
     off_path = on_path + jnp.array([0.0, 0.0, 5.0])
-    miss = np.asarray(best_miss(fleet, jnp.stack([on_path, off_path]), launch, actions, BOUNDS))
+    miss = np.asarray(best_miss(fleet, jnp.stack([on_path, off_path]), launch, actions, BOUNDS, FLIGHT))
     assert miss.shape == (1, 2)
     assert miss[0, 0] < 1e-4 and 0.0 < miss[0, 1] <= 5.0
 
@@ -95,10 +98,6 @@ def test_cem_never_returns_worse_than_its_start(fleet, planted):
     np.testing.assert_allclose(launch_miss(fleet, DESIGN, LAUNCH, planted, action, BOUNDS, FLIGHT), miss, atol=1e-4)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="ppt.fluid's jnp.linalg.norm(mom_visc) has a NaN derivative at zero spin, so every launch's gradient is NaN",
-)
 def test_gradient_steps_approach_a_planted_target(fleet, planted):
     start = TRUE + jnp.array([[1.0, -1.0, 0.3], [-1.0, 1.0, -0.3]])
     start_miss = launch_miss(fleet, DESIGN, LAUNCH, planted, start, BOUNDS, FLIGHT)
