@@ -70,7 +70,7 @@ class SearchConfig:
             raise ValueError("spread and learning_rate must be > 0")
 
 
-# The CPU's evaluation (20 designs x 1,800 pairs): about 12,500 throws, a minute on 2 cores.
+# The CPU's evaluation (20 designs x 1,800 pairs): about 12,500 throws; 115 s on 2 shared cores (load 5).
 CHEAP = SearchConfig(grid=(5, 7, 5), population=4, elites=1, iterations=1)
 THOROUGH = SearchConfig(grid=(14, 19, 13), population=64, elites=8, iterations=6, gradient_steps=8)  # a GPU
 
