@@ -71,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     ranges, task_config, flight = DesignRanges(), task.TaskConfig(), FlightConfig(record_points=128)
     design_rng, task_rng, search_rng = jax.random.split(jax.random.PRNGKey(args.seed), 3)
     designs = sample_designs(design_rng, batches * args.batch, ranges)
+    every = build_fleet(designs, PhysicsConfig())  # once: a fleet built anew would compile the search anew
     search = jax.jit(best_launch, static_argnums=(4, 5, 6))
     design = jnp.repeat(jnp.arange(args.batch), targets)
     started, misses = time.perf_counter(), []
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         pairs = args.batch * targets  # fresh launches and targets for every design
         launch = task.sample_launches(keys[0], pairs, task_config)
         target = task.sample_targets(keys[1], pairs, task_config)
-        fleet = build_fleet(designs[b * args.batch : (b + 1) * args.batch], PhysicsConfig())
+        fleet = every.take(jnp.arange(b * args.batch, (b + 1) * args.batch))
         found = search(fleet, design, launch, target, task_config.bounds, flight, SEARCHES[search_name], keys[2])
         misses.append(np.asarray(found.miss).reshape(args.batch, targets))
         print(f"range search: {min((b + 1) * args.batch, designs_count)}/{designs_count} designs, "
