@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 export PYTHONUNBUFFERED := 1
 
-.PHONY: venv test lint format train-multistep train-onestep sweep pretrain-vae range-search sensitivity bench-sim bench-train plot-throws clean
+.PHONY: venv test lint format train-multistep train-onestep sweep pretrain-vae range-search sensitivity bench-sim bench-train plot-throws results mutation clean
 
 venv: $(STAMP)
 
@@ -54,6 +54,16 @@ plot-throws: venv
 
 pretrain-vae: venv
 	$(BIN)/python experiments/pretrain_vae.py $(ARGS)
+
+# Several training seeds on several sets of unseen planes, beside the best launch, e.g.
+# make results ARGS="--name onestep_n5 --setting onestep history=5 --json runs/onestep_n5.json"
+results: venv
+	$(BIN)/python experiments/results.py $(ARGS)
+
+# Tens of minutes on two cores; not part of make test. Survivors: docs/testing.md.
+mutation: venv
+	$(BIN)/pip install --quiet -e '.[dev,mutation]'
+	$(BIN)/python tools/mutation.py $(ARGS)
 
 clean:
 	rm -rf $(VENV) .cache .pytest_cache .ruff_cache

@@ -46,7 +46,10 @@ def design_parameters(vertices: np.ndarray) -> dict[str, np.ndarray]:
     c, c2 = vertices[:, vertex_index("C"), 2], vertices[:, vertex_index("C'"), 2]
     b, b2 = vertices[:, vertex_index("B"), 2], vertices[:, vertex_index("B'"), 2]
     m, m2 = vertices[:, vertex_index("M"), 1], vertices[:, vertex_index("M'"), 1]
-    return {"min C z": np.minimum(c, c2), "C z - C' z": c - c2, "B z (mean)": (b + b2) / 2, "M y (mean)": (m + m2) / 2}
+    return {
+        "min C z": np.minimum(c, c2), "C z - C' z": c - c2, "B z (mean)": (b + b2) / 2, "M y (mean)": (m + m2) / 2,
+        "C z - B z (mean)": (c + c2 - b - b2) / 2,  # how far the winglets stand above the wing tips
+    }  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         "fraction_usable": float(np.mean(median < args.threshold)), "threshold": args.threshold,
         "winglet_bins": bins, "usable_winglet_z": [usable_low, ranges.winglet_z[1]] if usable_low else None,
         "spearman": {k: float(_spearman(v, median)) for k, v in params.items()}, "versions": versions(),
+        "per_design": {"median_best_launch_miss": median.tolist(), "within_0.10m": np.mean(miss < WITHIN, axis=1).tolist(),
+                       **{k: np.asarray(v).tolist() for k, v in params.items()}},
     }  # fmt: skip
     (args.out / "range_search.json").write_text(json.dumps(result, indent=2))
 
@@ -121,7 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     fig.suptitle(f"{designs_count} designs from the default ranges: the miss their best launch achieves")
     fig.tight_layout()
     fig.savefig(args.out / "range_search.png", dpi=110)
-    print(json.dumps({k: v for k, v in result.items() if k not in ("versions", "winglet_bins")}, indent=2))
+    print(
+        json.dumps({k: v for k, v in result.items() if k not in ("versions", "winglet_bins", "per_design")}, indent=2)
+    )
     for b in bins:
         print(b)
     return 0

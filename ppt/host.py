@@ -18,11 +18,10 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from ppt import checkpoint, report
+from ppt import checkpoint, learner, oracle, report
 from ppt import vae as vae_lib
 from ppt.config import ConfigError, TrainConfig
 from ppt.model import Fleet, build_fleet
-from ppt.oracle import usable_designs
 from ppt.plane import PlaneDesign, sample_designs
 
 SPLITS = {"train": 0, "unseen": 1}
@@ -69,7 +68,7 @@ def sample_plane_sets(config: TrainConfig, progress: bool = False) -> tuple[Plan
             message = f"keeping {count} {name} designs that reach the targets within {config.design_filter} m"
             with stage(message, progress):
                 try:
-                    designs, seen = usable_designs(
+                    designs, seen = oracle.usable_designs(
                         rng, count, config.ranges, config.physics, config.task, config.design_filter,
                         config.filter_grid, progress=progress,
                     )  # fmt: skip
@@ -87,6 +86,28 @@ def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fl
     train, unseen, _ = sample_plane_sets(config, progress)
     with stage(f"building the MuJoCo models of {config.designs} + {config.eval_designs} planes", progress):
         return build_fleet(train, config.physics), build_fleet(unseen, config.physics)
+
+
+def default_search() -> oracle.SearchConfig:
+    """How hard the best-launch search looks: thoroughly on a GPU, cheaply (about a minute) on a CPU."""
+    return oracle.THOROUGH if jax.default_backend() == "gpu" else oracle.CHEAP
+
+
+def best_launch_misses(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig) -> np.ndarray:
+    """(E, T) the best launch's miss (metres) on exactly the episodes an evaluation with ``rng``
+    throws on ``fleet``: an achievable miss, beside which the agent's tells learning from reach."""
+    tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
+    found = jax.jit(oracle.best_launch_episodes, static_argnums=(4, 5, 6))(
+        fleet,
+        tasks.design,
+        tasks.launch,
+        tasks.target,
+        config.task.bounds,
+        config.flight,
+        search,
+        jax.random.PRNGKey(0),
+    )
+    return np.asarray(found.miss).T
 
 
 def _vae_like(config: vae_lib.VAEConfig, points: int) -> Any:

@@ -45,7 +45,9 @@ from ppt.host import (
     SPLITS,
     CSVLog,
     RunLog,
+    best_launch_misses,
     build_fleets,
+    default_search,
     load_vae,
     run_chunks,
     run_keys,
@@ -146,9 +148,16 @@ class Runner:
             log.close()
 
     def finish(self, rewards: dict) -> dict:
-        """The final evaluation's tables and the run's figures."""
+        """The final evaluation's tables, beside the best launch on the same unseen planes and
+        targets, and the run's figures."""
         summary = {split: report.summarize(r) for split, r in rewards.items()}
+        with stage("searching the best launch for each unseen plane and target (what the planes allow)"):
+            best = best_launch_misses(self.config, self.fleets[1], self.eval_rng, default_search())
+        summary["unseen_best_launch"] = report.summarize(-best)
         table = report.evaluation_table(self.config.setting, self.config.history, summary["unseen"])
+        table += "\n\nBest launch on the same unseen planes and targets (an achievable miss, metres): " + ", ".join(
+            f"throw {t}: {-s['mean']:.4f}" for t, s in summary["unseen_best_launch"].items()
+        )
         (self.run_dir / "evaluation.json").write_text(json.dumps(summary, indent=2))
         (self.run_dir / "evaluation.md").write_text(
             f"# Evaluation on {self.config.eval_designs} unseen planes, {self.config.eval_episodes} episodes\n\n"
@@ -229,8 +238,12 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
         rewards = runner.evaluate(programs, state)
     summary = runner.finish(rewards)
     print((run_dir / "evaluation.md").read_text())
-    last = summary["unseen"][max(summary["unseen"])]
-    print(f"unseen planes, last throw: mean miss {-last['mean']:.3f} m; run folder {run_dir}")
+    last, throw = summary["unseen"][max(summary["unseen"])], max(summary["unseen"])
+    best = summary["unseen_best_launch"][throw]
+    print(
+        f"unseen planes, throw {throw}: agent's mean miss {-last['mean']:.3f} m, best launch's {-best['mean']:.3f} m "
+        f"(same planes and targets); run folder {run_dir}"
+    )
     return 0
 
 

@@ -1,0 +1,121 @@
+"""The results table: several training seeds, several sets of unseen planes, beside the best launch.
+
+    python experiments/results.py --name onestep_n5 --setting onestep --seeds 0 1 2 --eval-seeds 1 2 3 \
+        history=5 [--preset P] [--search thorough] [--summary docs/results_summary.json] [--json PATH]
+
+Trains the seeds together (``experiments/sweep.py``'s program), then evaluates every seed's final
+agent on each ``eval_seed``'s unseen planes and targets (``ppt.learner.evaluation_tasks``), and
+searches the best launch for exactly those planes, launch points and targets (``ppt.oracle``), so
+what the planes allow and what the agent learned are told apart. The best launch is an achievable
+miss: it bounds the optimum from above (a finer search can only do better); it is not a floor for
+the agent, which may beat it.
+
+``--json`` gets everything (per evaluation set and throw: the agent's mean miss pooled over the
+training seeds, each seed's mean, the best launch's mean miss, the fraction of targets the best
+launch brings within 0.10 m; the config, versions, device and wall times). ``--summary`` merges
+``{eval_seeds, agent_mean_miss, best_launch_mean_miss}`` under ``--name`` into a summary file:
+one number per evaluation set (the last throw, the one with the full history) for one-step runs,
+one list per throw for multistep ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from sweep import run_sweep
+
+from ppt import learner, oracle
+from ppt.config import PRESETS, SETTINGS, ConfigError, TrainConfig, configure, split_overrides, to_dict
+from ppt.host import best_launch_misses, build_fleets, run_keys, stage
+from ppt.versions import versions
+
+SEARCHES = {"cheap": oracle.CHEAP, "thorough": oracle.THOROUGH, "none": None}
+
+
+def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | None) -> dict:
+    """The agents' and the best launch's misses (metres) on the unseen planes of ``config.eval_seed``
+    (without ``search``, the agents' alone: for quick comparisons of training settings)."""
+    unseen = build_fleets(config)[1]
+    rng = run_keys(config).evaluation
+    evaluate = jax.jit(jax.vmap(functools.partial(learner.evaluate, config=config), in_axes=(0, None, None)))
+    miss = -np.asarray(evaluate(states, unseen, rng))  # (seeds, E, T)
+    agent = {
+        "eval_seed": config.eval_seed,
+        "agent_mean_miss": miss.mean(axis=(0, 1)).tolist(),  # per throw, pooled over seeds and episodes
+        "agent_seed_means": miss.mean(axis=1).tolist(),  # (seeds, T)
+        "agent_std": miss.reshape(-1, miss.shape[-1]).std(axis=0).tolist(),
+    }
+    if search is None:
+        return agent
+    best = best_launch_misses(config, unseen, rng, search)  # (E, T), like the agent's
+    return {
+        **agent,
+        "best_launch_mean_miss": best.mean(axis=0).tolist(),
+        "best_launch_within_0.1": (best <= 0.1).mean(axis=0).tolist(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("overrides", nargs="*", help="config overrides key=value, anywhere on the line")
+    p.add_argument("--name", required=True, help="the result's key in the summary (e.g. onestep_n5)")
+    p.add_argument("--setting", choices=SETTINGS, default="multistep")
+    p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--search", choices=list(SEARCHES), default="thorough")
+    p.add_argument("--out", type=Path, help="the sweep's folder (default runs/results-<name>-<time>)")
+    p.add_argument("--json", type=Path, help="write everything here")
+    p.add_argument("--summary", type=Path, help="merge the summary under --name into this JSON file")
+    options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = p.parse_args(options)
+    try:
+        config = configure(args.preset, args.setting, args.overrides + overrides)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = args.out or Path("runs") / f"results-{args.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    states, _, train_seconds, mesh = run_sweep(config, args.seeds, out)
+    sets = []
+    for eval_seed in args.eval_seeds:
+        with stage(f"evaluating on the unseen planes of eval_seed={eval_seed}, with their best launches"):
+            sets.append(evaluation_set(dataclasses.replace(config, eval_seed=eval_seed), states, SEARCHES[args.search]))
+    last = -1  # the throw with the full history
+    for s in sets:
+        print(
+            f"eval_seed {s['eval_seed']}: agent {np.round(s['agent_mean_miss'], 3).tolist()} m, "
+            f"best launch {np.round(s.get('best_launch_mean_miss', []), 3).tolist()} m (per throw)"
+        )
+    result = {
+        "name": args.name, "seeds": args.seeds, "sets": sets, "search": args.search,
+        "train_seconds": train_seconds, "seconds": time.perf_counter() - started,
+        "devices": [str(d) for d in mesh.devices.flat], "config": to_dict(config), "versions": versions(),
+    }  # fmt: skip
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+    if args.summary and args.search != "none":
+        summary = json.loads(args.summary.read_text()) if args.summary.exists() else {}
+        pick = (lambda v: v) if config.setting == "multistep" else (lambda v: v[last])
+        summary[args.name] = {
+            "eval_seeds": args.eval_seeds,
+            "agent_mean_miss": [pick(s["agent_mean_miss"]) for s in sets],
+            "best_launch_mean_miss": [pick(s["best_launch_mean_miss"]) for s in sets],
+            "source": str(args.json) if args.json else None,
+        }
+        args.summary.write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

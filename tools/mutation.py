@@ -1,0 +1,138 @@
+"""Mutation check of the learner's modules: ``make mutation [ARGS="--modules replay task"]``.
+
+For each module (``ppt/<name>.py``) cosmic-ray plants one fault at a time (an operator swapped, a
+comparison turned, a number changed, a condition negated) and runs that module's fast tests; a
+fault no test notices is a *survivor*. Cosmic-ray edits the files it mutates, so everything runs
+in a scratch copy of the tree (``.cache/mutation/tree``): an interrupted run never leaves a
+mutant in the checkout. Results: ``.cache/mutation/<module>.json`` (every survivor with its
+line, operator and diff) and a summary on stdout; ``docs/testing.md`` keeps the reasons.
+
+The operators are a focused set (arithmetic +-*/ swaps, & and |, comparisons against their
+negation and boundary, numbers, booleans, ``not``, and/or, loops run zero times): the rest of
+cosmic-ray's operators (bit shifts, ``**``, ``is``) make mutants that only crash.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+WORK = ROOT / ".cache" / "mutation"
+MODULES = {
+    "replay": "tests/test_replay.py",
+    "task": "tests/test_task.py",
+    "sac": "tests/test_sac.py",
+    "learner": "tests/test_learner.py",
+}
+KEEP = re.compile(
+    r"core/(ReplaceBinaryOperator_(Add|Sub|Mul|Div)_(Add|Sub|Mul|Div)"
+    r"|ReplaceBinaryOperator_BitOr_BitAnd|ReplaceBinaryOperator_BitAnd_BitOr"
+    r"|ReplaceComparisonOperator_(Eq_NotEq|NotEq_Eq|Lt_LtE|LtE_Lt|Gt_GtE|GtE_Gt|Lt_GtE|GtE_Lt|Gt_LtE|LtE_Gt)"
+    r"|NumberReplacer|ReplaceTrueWithFalse|ReplaceFalseWithTrue|AddNot|ReplaceAndWithOr|ReplaceOrWithAnd"
+    r"|ZeroIterationForLoop|ReplaceUnaryOperator_.*)$"
+)
+
+
+def _bin(name: str) -> str:
+    return str(Path(sys.executable).parent / name)
+
+
+def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(args, cwd=cwd, check=True, capture_output=True, text=True)
+
+
+def copy_tree(dest: Path) -> None:
+    """The checkout's tracked and untracked (not ignored) files, as they are now."""
+    if dest.exists():
+        shutil.rmtree(dest)
+    files = _run("git", "ls-files", "-co", "--exclude-standard", cwd=ROOT).stdout.split()
+    for name in files:
+        source = ROOT / name
+        if source.is_file():
+            (dest / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(source, dest / name)
+
+
+def excluded_operators() -> list[str]:
+    names = _run(_bin("cosmic-ray"), "operators", cwd=ROOT).stdout.split()
+    return [f"^{re.escape(n)}$" for n in names if not KEEP.match(n)]
+
+
+def write_config(tree: Path, module: str, timeout: float) -> Path:
+    tests = MODULES[module]
+    config = tree / f"mutation-{module}.toml"
+    excluded = ", ".join(json.dumps(e) for e in excluded_operators())
+    config.write_text(
+        f'[cosmic-ray]\nmodule-path = "ppt/{module}.py"\ntimeout = {timeout}\nexcluded-modules = []\n'
+        f'test-command = "{sys.executable} -m pytest -x -q -p no:cacheprovider -p no:xdist {tests}"\n\n'
+        '[cosmic-ray.distributor]\nname = "local"\n\n'
+        f"[cosmic-ray.filters.operators-filter]\nexclude-operators = [{excluded}]\n"
+    )
+    return config
+
+
+def survivors(tree: Path, session: Path) -> tuple[list[dict], dict]:
+    """Survivors and outcome counts from a session's database."""
+    dump = _run(_bin("cosmic-ray"), "dump", str(session), cwd=tree).stdout
+    found, counts = [], {}
+    for line in dump.splitlines():
+        item, result = json.loads(line)
+        if result is None:
+            counts["pending"] = counts.get("pending", 0) + 1
+            continue
+        outcome = result["test_outcome"] if result["worker_outcome"] == "normal" else result["worker_outcome"]
+        counts[outcome] = counts.get(outcome, 0) + 1
+        if outcome == "survived":
+            for m in item["mutations"]:
+                found.append({
+                    "line": m["start_pos"][0], "operator": m["operator_name"], "occurrence": m["occurrence"],
+                    "diff": result.get("diff", ""),
+                })  # fmt: skip
+    return found, counts
+
+
+def mutate(module: str, tree: Path, timeout: float) -> dict:
+    config = write_config(tree, module, timeout)
+    session = WORK / f"{module}.sqlite"
+    session.unlink(missing_ok=True)
+    started = time.perf_counter()
+    _run(_bin("cosmic-ray"), "init", str(config), str(session), cwd=tree)
+    _run(_bin("cr-filter-operators"), str(session), str(config), cwd=tree)
+    _run(_bin("cr-filter-pragma"), str(session), cwd=tree)
+    baseline = subprocess.run([_bin("cosmic-ray"), "baseline", str(config)], cwd=tree, capture_output=True, text=True)
+    if baseline.returncode:
+        raise SystemExit(f"error: the unmutated tests of {module} fail; fix them first:\n{baseline.stdout[-2000:]}")
+    subprocess.run([_bin("cosmic-ray"), "exec", str(config), str(session)], cwd=tree, check=True)
+    found, counts = survivors(tree, session)
+    result = {"module": module, "tests": MODULES[module], "seconds": time.perf_counter() - started}
+    result.update(counts=counts, survivors=found)
+    (WORK / f"{module}.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--modules", nargs="+", choices=list(MODULES), default=list(MODULES))
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant's test run")
+    args = p.parse_args(argv)
+    WORK.mkdir(parents=True, exist_ok=True)
+    tree = WORK / "tree"
+    copy_tree(tree)
+    for module in args.modules:
+        print(f"mutating ppt/{module}.py against {MODULES[module]} ...", flush=True)
+        r = mutate(module, tree, args.timeout)
+        print(f"  {r['counts']} in {r['seconds']:.0f} s; survivors:", flush=True)
+        for s in r["survivors"]:
+            print(f"    line {s['line']}: {s['operator']}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
