@@ -243,10 +243,13 @@ def test_fused_step_runs_and_fills_replay(setting):
     assert int(state.vae_updates) == config.throws // config.vae_update_every
 
 
+K_ABOVE_ENVS = ("vae_update_every=8", "gradient_steps=0")  # one run for two paths
+
+
 def test_vae_learns_when_k_exceeds_the_parallel_throws():
     """The paper preset's path: one plane per step, a VAE step every k > envs throws."""
-    config, _, trainer = tiny("multistep", "vae_update_every=8")
-    state, metrics = trained("multistep", "vae_update_every=8")
+    config, _, trainer = tiny("multistep", *K_ABOVE_ENVS)
+    state, metrics = trained("multistep", *K_ABOVE_ENVS)
     assert config.vae_update_every > config.envs
     assert int(state.vae_updates) == config.throws // 8 > 0
     assert np.isfinite(metrics["vae_loss"]).sum() == config.throws // 8
@@ -278,8 +281,8 @@ def test_multistep_replay_histories_are_the_episodes_earlier_throws():
 
 
 def test_onestep_plane_store_holds_each_throw_once_oldest_first():
-    config, _, trainer = tiny("onestep", "episodes=24")
-    state, _ = run(trainer, config, key=3)
+    config, _, _ = tiny("onestep")
+    state, _ = trained("onestep")
     store = np.asarray(state.plane_store)
     held = store[store >= 0]
     assert len(held) >= config.history and len(set(held.tolist())) == len(held)
@@ -292,19 +295,20 @@ def test_onestep_plane_store_holds_each_throw_once_oldest_first():
 def test_vmapped_seeds_match_single_seeds():
     config, _, trainer = tiny("multistep")
     keys = jax.random.split(jax.random.PRNGKey(7), 2)
-    _, batched = jax.jit(jax.vmap(trainer.train))(keys)
-    for i in range(2):
-        _, single = jax.jit(trainer.train)(keys[i])
+    batched = jax.jit(jax.vmap(trainer.chunk))(jax.jit(jax.vmap(trainer.init))(keys))[1]
+    for i in range(2):  # the single-seed programs are those the other tests compiled
+        single = jax.jit(trainer.chunk)(jax.jit(trainer.init)(keys[i]))[1]
         np.testing.assert_allclose(batched["reward"][i], single["reward"], rtol=1e-4, atol=1e-5)
     assert not np.allclose(batched["reward"][0], batched["reward"][1])
 
 
 def test_same_seed_same_result_from_independently_built_programs():
     config = override(preset("tiny", "onestep"), [])
-    a = jax.jit(make_train(config, build_fleets(config)[0]).train)(jax.random.PRNGKey(1))[1]
-    b = jax.jit(make_train(config, build_fleets(config)[0]).train)(jax.random.PRNGKey(1))[1]
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k])
+    a, b = (make_train(config, build_fleets(config)[0]) for _ in range(2))
+    ma = jax.jit(a.chunk)(jax.jit(a.init)(jax.random.PRNGKey(1)))[1]
+    mb = jax.jit(b.chunk)(jax.jit(b.init)(jax.random.PRNGKey(1)))[1]
+    for k in ma:
+        np.testing.assert_array_equal(ma[k], mb[k])
 
 
 def _reference_evaluation(state, fleet, config, rng):
@@ -370,8 +374,8 @@ def test_history_zero_trains_and_evaluates():
 
 
 def test_zero_gradient_steps_leave_the_agent_untouched():
-    config, _, trainer = tiny("multistep", "gradient_steps=0")
-    state, metrics = trained("multistep", "gradient_steps=0")
+    config, _, trainer = tiny("multistep", *K_ABOVE_ENVS)
+    state, metrics = trained("multistep", *K_ABOVE_ENVS)
     start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     for a, b in zip(jax.tree.leaves(state.sac), jax.tree.leaves(start.sac)):
         np.testing.assert_array_equal(a, b)
