@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import functools
 import json
 import sys
@@ -105,15 +106,21 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))
     if args.summary and args.search != "none":
-        summary = json.loads(args.summary.read_text()) if args.summary.exists() else {}
-        pick = (lambda v: v) if config.setting == "multistep" else (lambda v: v[last])
-        summary[args.name] = {
-            "eval_seeds": args.eval_seeds,
-            "agent_mean_miss": [pick(s["agent_mean_miss"]) for s in sets],
-            "best_launch_mean_miss": [pick(s["best_launch_mean_miss"]) for s in sets],
-            "source": str(args.json) if args.json else None,
-        }
-        args.summary.write_text(json.dumps(summary, indent=2))
+        args.summary.touch()
+        with open(args.summary, "r+") as f:  # several runs may share one summary: one writer at a time
+            fcntl.flock(f, fcntl.LOCK_EX)
+            text = f.read()
+            summary = json.loads(text) if text.strip() else {}
+            pick = (lambda v: v) if config.setting == "multistep" else (lambda v: v[last])
+            summary[args.name] = {
+                "eval_seeds": args.eval_seeds,
+                "agent_mean_miss": [pick(s["agent_mean_miss"]) for s in sets],
+                "best_launch_mean_miss": [pick(s["best_launch_mean_miss"]) for s in sets],
+                "source": str(args.json) if args.json else None,
+            }
+            f.seek(0)
+            f.truncate()
+            f.write(json.dumps(summary, indent=2))
     return 0
 
 
