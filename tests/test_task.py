@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -65,3 +67,18 @@ def test_reward_is_minus_the_miss_and_diverged_throws_are_finite():
 def test_impossible_ranges_are_rejected(kwargs):
     with pytest.raises(ValueError):
         task.TaskConfig(**kwargs)
+
+
+def test_launches_are_above_the_origin_at_the_reports_height_by_default():
+    default = np.asarray(task.sample_launches(jax.random.PRNGKey(0), 5, task.TaskConfig()))
+    np.testing.assert_array_equal(default, np.tile([0.0, 0.0, 3.0], (5, 1)))
+    spread = np.asarray(task.sample_launches(jax.random.PRNGKey(0), 2000, task.TaskConfig(launch_height=(2.0, 4.0))))
+    assert spread.shape == (2000, 3) and np.all(spread[:, :2] == 0)
+    assert 2.0 <= spread[:, 2].min() < 2.05 and 3.95 < spread[:, 2].max() <= 4.0
+
+
+def test_target_heights_span_the_papers_range_and_configs_are_frozen():
+    t = np.asarray(task.sample_targets(jax.random.PRNGKey(1), 20000, task.TaskConfig()))
+    assert t[:, 2].min() < 0.52 and t[:, 2].max() > 2.18 and abs(t[:, 2].mean() - 1.35) < 0.02
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        task.TaskConfig().radius = (1.0, 2.0)  # configs are hashed as static arguments of jitted functions
