@@ -5,8 +5,14 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 export PYTHONUNBUFFERED := 1
+# XLA's CPU runtime allocates and frees large buffers every step; glibc's defaults hand them back
+# to the kernel each time (page faults, a third of the CPU time in the kernel on a 2-core VM).
+# Keeping them mapped costs memory the training holds anyway.
+export MALLOC_MMAP_THRESHOLD_ ?= 33554432
+export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
+export MALLOC_TOP_PAD_ ?= 268435456
 
-.PHONY: venv test lint format train-multistep train-onestep sweep pretrain-vae range-search sensitivity bench-sim bench-train plot-throws results mutation clean
+.PHONY: venv test smoke lint format train-multistep train-onestep sweep pretrain-vae range-search sensitivity bench-sim bench-train plot-throws results mutation clean
 
 venv: $(STAMP)
 
@@ -16,8 +22,13 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# --dist loadgroup: tests that share a session fixture (an xdist_group mark) run on one worker.
 test: venv
-	$(BIN)/python -m pytest -n 2 --durations=15 tests
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not smoke" --durations=15 tests
+
+# The experiments/ scripts whose tiny runs still compile for minutes (tests/test_experiments.py).
+smoke: venv
+	$(BIN)/python -m pytest -n 2 -m smoke --durations=0 tests/test_experiments.py
 
 lint: venv
 	$(BIN)/ruff check ppt experiments tests
