@@ -2,12 +2,30 @@
 absl (orbax's logger) at errors only, so a passing run prints only pytest's own lines."""
 
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 from absl import logging  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("JAX_COMPILATION_CACHE_DIR", ".cache/jax"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 logging.set_verbosity(logging.ERROR)
+
+
+@pytest.fixture(scope="session")
+def tiny_sweep(tmp_path_factory):
+    """One tiny multistep sweep (4 seeds, 12 steps) on this process's one device, trained in-process
+    (experiments/sweep.py's main): the reference of tests/test_sweep.py's sharded run and the input of
+    tests/test_experiments.py's sweep and paper-figure checks. Tests that use it share an xdist group,
+    so the workers train it once between them."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import sweep
+
+    out = tmp_path_factory.mktemp("tiny_sweep") / "sweep"
+    args = ["--preset", "tiny", "--seeds", "0", "1", "2", "3", "episodes=8", "--devices", "1", "--no-progress"]
+    assert sweep.main([*args, "--out", str(out)]) == 0
+    return out

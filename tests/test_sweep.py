@@ -1,4 +1,5 @@
-"""The sweep's seed axis sharded over 4 forced CPU devices gives the per-seed results of 1 device."""
+"""The sweep's seed axis sharded over 4 forced CPU devices (a child process) gives the per-seed results of
+1 device (conftest's in-process sweep)."""
 
 import json
 import os
@@ -7,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
@@ -31,16 +33,17 @@ def _sweep(out: Path, devices: int) -> None:
     assert done.returncode == 0, done.stderr[-3000:]
 
 
-def test_sharded_sweep_matches_one_device(tmp_path):
-    _sweep(tmp_path / "one", 1)
+@pytest.mark.xdist_group("tiny_sweep")
+def test_sharded_sweep_matches_one_device(tiny_sweep, tmp_path):
+    # The one-device reference is conftest's in-process sweep of the same seeds and config.
     _sweep(tmp_path / "four", 4)
-    one, four = (json.loads((tmp_path / d / "aggregate.json").read_text()) for d in ("one", "four"))
+    one, four = (json.loads((d / "aggregate.json").read_text()) for d in (tiny_sweep, tmp_path / "four"))
     assert len(one["devices"]) == 1 and len(four["devices"]) == 4
     assert (tmp_path / "four" / "checkpoint").is_dir()  # the sharded train states, saved
     assert (tmp_path / "four" / "seed_3" / "figures" / "learning_curve.png").exists()
     assert list((tmp_path / "four" / "seed_3" / "tensorboard").iterdir())
     for seed in range(4):
-        a = (tmp_path / "one" / f"seed_{seed}" / "metrics.csv").read_text().splitlines()
+        a = (tiny_sweep / f"seed_{seed}" / "metrics.csv").read_text().splitlines()
         b = (tmp_path / "four" / f"seed_{seed}" / "metrics.csv").read_text().splitlines()
         assert a[0] == b[0]
         rows_a = np.array([[float(v) for v in r.split(",")] for r in a[1:]])

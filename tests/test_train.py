@@ -26,6 +26,10 @@ ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CA
 WARP = "Failed to import warp"
 
 
+# The tests that compare with the straight run share one worker (make test: --dist loadgroup), so it runs once.
+STRAIGHT = pytest.mark.xdist_group("straight")
+
+
 def _run(args):
     assert main(args) == 0
 
@@ -37,6 +41,7 @@ def straight(tmp_path_factory):
     return run
 
 
+@STRAIGHT
 def test_run_folder_has_everything(straight):
     for name in ("config.json", "versions.json", "metrics.csv", "eval.csv", "timing.csv", "evaluation.md",
                  "evaluation.json", "figures/learning_curve.png", "figures/reward_per_throw.png"):  # fmt: skip
@@ -64,6 +69,7 @@ def _scalar_steps(folder: Path) -> list[tuple[str, int]]:
     return shown
 
 
+@STRAIGHT
 def test_resume_from_an_earlier_checkpoint_reproduces_the_run(straight, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(straight, run)
@@ -78,6 +84,7 @@ def test_resume_from_an_earlier_checkpoint_reproduces_the_run(straight, tmp_path
     assert len(shown) == len(set(shown)) and set(shown) == set(_scalar_steps(straight / "tensorboard"))
 
 
+@STRAIGHT
 def test_corrupt_checkpoint_gives_one_line_and_earlier_ones_still_work(straight, tmp_path, capsys):
     run = tmp_path / "run"
     shutil.copytree(straight, run)
@@ -101,6 +108,7 @@ def test_resume_needs_a_run_folder(tmp_path, capsys):
     assert "needs --resume" in capsys.readouterr().err
 
 
+@STRAIGHT
 def test_ctrl_c_before_the_first_checkpoint_says_one_line_and_resume_completes(straight, tmp_path):
     run = tmp_path / "run"
     cmd = [*CLI, *TINY, "--run-dir", str(run), "checkpoint_every=9", "checkpoint_seconds=0"]  # one, at the end
@@ -122,6 +130,7 @@ def test_ctrl_c_before_the_first_checkpoint_says_one_line_and_resume_completes(s
     assert (run / "metrics.csv").read_text() == (straight / "metrics.csv").read_text()
 
 
+@STRAIGHT
 def test_sigkill_then_resume_gives_the_uninterrupted_metrics(straight, tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen([*CLI, *TINY, "--run-dir", str(run)], env=ENV, stdout=subprocess.PIPE, text=True)
@@ -132,8 +141,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(straight, tmp_path)
     proc.wait()
     killed_at = checkpoints(run)[-1][0]
     assert 4 <= killed_at < 18, "the run finished before it could be killed"
-    resumed = subprocess.run([*CLI, "--resume", str(run), "--no-progress"], env=ENV, capture_output=True, text=True)
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    _run(["--resume", str(run), "--no-progress"])  # in this process: the resume is the same code, one start-up less
     assert (run / "metrics.csv").read_text() == (Path(straight) / "metrics.csv").read_text()
 
 

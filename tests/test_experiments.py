@@ -1,0 +1,159 @@
+"""Every script in experiments/ on its smallest setting, in this process (one JAX start-up, one
+compilation cache): each writes its artefact, and the artefact holds finite numbers under the
+expected keys. What the numbers mean is tested in the library's own tests; these catch a script
+that no longer runs or writes something else."""
+
+import importlib
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))  # as when run as a script: results.py imports sweep
+TINY = ["--preset", "tiny", "episodes=8"]  # multistep: 8 episodes of 6 throws, 4 planes a step
+
+
+def script(name: str):
+    return importlib.import_module(name)
+
+
+def _finite(*values) -> bool:
+    return all(math.isfinite(x) for v in values for x in np.asarray(v, dtype=float).ravel())
+
+
+def _json(path: Path) -> dict:
+    assert path.is_file(), path
+    return json.loads(path.read_text())
+
+
+@pytest.mark.xdist_group("tiny_sweep")
+def test_sweep(tiny_sweep):
+    # conftest's in-process sweep: 4 seeds on 1 device (tests/test_sweep.py shards the same over 4).
+    sweep_dir = tiny_sweep
+    result = _json(sweep_dir / "aggregate.json")
+    assert result["seeds"] == [0, 1, 2, 3] and len(result["devices"]) == 1
+    assert sorted(result["per_throw"], key=int) == [str(t) for t in range(1, 7)]
+    for row in result["per_throw"].values():
+        assert len(row["seed_means"]) == 4 and _finite(row["seed_means"], row["pooled_mean"], row["pooled_std"])
+        assert row["mean_over_seeds"] <= 0  # rewards are negative misses
+    assert "paper" in (sweep_dir / "aggregate.md").read_text()
+    assert (sweep_dir / "checkpoint").is_dir() and _json(sweep_dir / "config.json")["setting"] == "multistep"
+    for seed in range(4):
+        folder = sweep_dir / f"seed_{seed}"
+        assert set(_json(folder / "evaluation.json")) == {"train", "unseen"}
+        assert len((folder / "metrics.csv").read_text().splitlines()) == 1 + 12  # header, 12 steps
+        assert (folder / "figures" / "learning_curve.png").stat().st_size > 0
+
+
+@pytest.mark.xdist_group("tiny_sweep")
+def test_paper_figures(tiny_sweep, tmp_path):
+    sweep_dir = tiny_sweep
+    # One multistep sweep stands in for all three: the script only reads their CSVs.
+    args = ["--onestep0", sweep_dir, "--onestep5", sweep_dir, "--multistep", sweep_dir, "--out", tmp_path]
+    assert script("paper_figures").main([str(a) for a in args]) == 0
+    for name in ("fig3a_onestep.png", "fig3b_multistep.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+
+
+@pytest.mark.smoke  # the sweep's training comes cached, but its evaluation and two searches compile: minutes
+def test_results(tmp_path):
+    out, summary = tmp_path / "results.json", tmp_path / "summary.json"
+    # The sweep's seeds and config: its training program comes from the compilation cache.
+    args = [*TINY, "--name", "smoke", "--seeds", "0", "1", "2", "3", "--eval-seeds", "1", "2", "--search", "cheap",
+            "--out", str(tmp_path / "sweep"), "--json", str(out), "--summary", str(summary)]  # fmt: skip
+    assert script("results").main(args) == 0
+    result = _json(out)
+    assert result["seeds"] == [0, 1, 2, 3] and [s["eval_seed"] for s in result["sets"]] == [1, 2]
+    for s in result["sets"]:
+        assert len(s["agent_mean_miss"]) == 6 and np.shape(s["agent_seed_means"]) == (4, 6)
+        assert _finite(s["agent_mean_miss"], s["best_launch_mean_miss"], s["best_launch_within_0.1"])
+        assert min(s["agent_mean_miss"]) >= 0 and min(s["best_launch_mean_miss"]) >= 0
+    assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
+
+
+def test_oracle_eval(tmp_path):
+    out = tmp_path / "oracle.json"
+    assert script("oracle_eval").main(["--preset", "tiny", "--search", "cheap", "--json", str(out)]) == 0
+    result = _json(out)
+    assert result["setting"] == "onestep" and result["search"] == "cheap" and result["episodes"] == 4
+    best, grid = result["mean_best_launch_miss"], result["mean_grid_miss"]
+    assert len(best) == result["throws"] == 6  # one-step, n = 5: the evaluation's six throws per plane
+    assert _finite(best, grid, result["mean_cem_miss"]) and np.all(np.asarray(best) <= np.asarray(grid))
+    assert 0 <= result["fraction_within_0.10m"] <= 1
+
+
+def test_range_search(tmp_path):
+    args = ["--cpu", "--designs", "2", "--targets", "2", "--batch", "2", "--search", "cheap", "--out", str(tmp_path)]
+    assert script("range_search").main(args) == 0
+    result = _json(tmp_path / "range_search.json")
+    assert result["designs"] == 2 and len(result["per_design"]["median_best_launch_miss"]) == 2
+    assert _finite(result["median_best_launch_miss_all"], result["per_design"]["median_best_launch_miss"])
+    assert 0 <= result["fraction_usable"] <= 1 and len(result["winglet_bins"]) == 10
+    assert (tmp_path / "range_search.png").stat().st_size > 0
+
+
+def test_sensitivity(tmp_path):
+    assert script("sensitivity").main(["--levels", "2", "--out", str(tmp_path)]) == 0
+    result = _json(tmp_path / "sensitivity.json")
+    assert result["levels"] == 2 and len(result["parameters"]) == 8
+    assert all(_finite(p["max_ssd"], p["range_mm"]) and p["max_ssd"] >= 0 for p in result["parameters"].values())
+    assert (tmp_path / "sensitivity.png").stat().st_size > 0
+
+
+def test_plot_throws(tmp_path, capsys):
+    assert script("plot_throws").main(["--designs", "2", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "throws.png").stat().st_size > 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("reference throw"))
+    lift, drag = (float(w) for w in line.replace(",", " ").split() if w.replace(".", "", 1).isdigit())
+    assert 0 < drag < lift  # lift carries the base dart further than drag alone
+
+
+def test_glide_polar(tmp_path):
+    out = tmp_path / "polar.json"
+    args = ["--designs", "0", "--grid", "1", "1", "1", "--glide-time", "2", "--window", "1", "--json", str(out),
+            "--out", str(tmp_path)]  # fmt: skip
+    assert script("glide_polar").main(args) == 0
+    result = _json(out)
+    keys = ("steady_glide_ratio", "trim_angle_deg", "ld_at_trim", "ld_max", "ld_max_alpha_deg")
+    assert _finite(*(result[k] for k in keys), *result["ranges_from_3m"].values())
+    assert set(result["upright_fraction"]) == {"base"} and 0 <= result["upright_fraction"]["base"] <= 1
+    assert (tmp_path / "glide_polar.png").stat().st_size > 0
+
+
+def test_pretrain_vae(tmp_path, monkeypatch):
+    out = tmp_path / "vae"
+    argv = ["--train-designs", "2", "--throws", "2", "--probe-designs", "2", "--probe-throws", "4", "--epochs", "1",
+            "--batch", "4", "--out", str(out)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["pretrain_vae.py", *argv])  # its main() reads sys.argv
+    script("pretrain_vae").main()
+    report = _json(out / "metrics.json")["beta_1"]
+    heldout, probes = report["heldout"], report["probes"]
+    assert _finite(heldout["nll_per_trajectory"], heldout["kl_per_trajectory"], *heldout["mse"].values())
+    assert 0 <= probes["latent"]["knn_design_accuracy"] <= 1 and probes["chance_accuracy"] == 0.5
+    assert len(report["history"]) == 1 and _finite(report["history"][0]["loss"])
+    assert (out / "vae").is_dir() and (out / "reconstructions.png").stat().st_size > 0
+
+
+def test_bench_sim(tmp_path, monkeypatch):
+    out = tmp_path / "bench.json"
+    argv = ["--batches", "2", "--steps", "20", "--distinct", "2", "--repeats", "1", "--json", str(out)]
+    monkeypatch.setattr(sys, "argv", ["bench_sim.py", *argv])  # its main() reads sys.argv
+    script("bench_sim").main()
+    (row,) = _json(out)["rows"]
+    assert row["batch"] == 2 and row["steps"] >= 20 and row["mujoco_c"]["steps"] == 20  # ppt's: whole records
+    assert _finite(row["plane_steps_per_s"], row["ratio_vs_mujoco_c"], row["mujoco_c"]["plane_steps_per_s"])
+    assert row["plane_steps_per_s"] > 0
+
+
+@pytest.mark.smoke  # three tiny training programs, compiled cold: minutes (make smoke)
+def test_bench_train(tmp_path):
+    out = tmp_path / "bench.json"
+    assert script("bench_train").main(["--preset", "tiny", "--seeds", "2", "episodes=8", "--json", str(out)]) == 0
+    result = _json(out)
+    assert result["steps_per_run"] == 12 and result["many_seeds"]["seeds"] == 2
+    for part in ("fused_step", "one_seed", "many_seeds"):
+        assert all(_finite(v) and v >= 0 for k, v in result[part].items() if k != "seeds"), part
