@@ -423,3 +423,15 @@ def test_missing_and_overwritten_throws_have_zero_latents():
     assert np.all(z[0] == 0) and np.all(z[1, 0] == 0)
     assert np.all(np.abs(z[1, 1]) > 0) and np.all(np.abs(z[2]) > 0)
     np.testing.assert_allclose(z[2], _encode_ids(v, r, [3, 4], config), rtol=1e-4, atol=1e-5)
+
+
+def test_training_planes_pass_the_design_filter():
+    """design_filter > 0: the planes are the ones the filter kept, not the unfiltered draw."""
+    from ppt.host import sample_plane_sets
+
+    config = override(preset("tiny", "multistep"), ["design_filter=1.5", "filter_grid=(2, 3, 2)"])
+    train, unseen, info = sample_plane_sets(config)
+    assert train.vertices.shape[0] == config.designs and unseen.vertices.shape[0] == config.eval_designs
+    assert info["train"]["candidates"] > info["train"]["accepted"] >= config.designs  # some were refused
+    unfiltered = sample_plane_sets(override(config, ["design_filter=0"]))[0]
+    assert not np.array_equal(np.asarray(train.vertices), np.asarray(unfiltered.vertices))
