@@ -26,7 +26,8 @@ $(STAMP): pyproject.toml
 test: venv
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not smoke" --durations=15 tests
 
-# The experiments/ scripts whose tiny runs still compile for minutes (tests/test_experiments.py).
+# Every experiments/ script on a tiny setting (tests/test_experiments.py): their compiles take
+# minutes, so make test runs only the ones that reuse its shared sweep.
 smoke: venv
 	$(BIN)/python -m pytest -n 2 -m smoke --durations=0 tests/test_experiments.py
 

@@ -75,6 +75,7 @@ def test_results(tmp_path):
     assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_oracle_eval(tmp_path):
     out = tmp_path / "oracle.json"
     assert script("oracle_eval").main(["--preset", "tiny", "--search", "cheap", "--json", str(out)]) == 0
@@ -86,6 +87,7 @@ def test_oracle_eval(tmp_path):
     assert 0 <= result["fraction_within_0.10m"] <= 1
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_range_search(tmp_path):
     args = ["--cpu", "--designs", "2", "--targets", "2", "--batch", "2", "--search", "cheap", "--out", str(tmp_path)]
     assert script("range_search").main(args) == 0
@@ -96,6 +98,7 @@ def test_range_search(tmp_path):
     assert (tmp_path / "range_search.png").stat().st_size > 0
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_sensitivity(tmp_path):
     assert script("sensitivity").main(["--levels", "2", "--out", str(tmp_path)]) == 0
     result = _json(tmp_path / "sensitivity.json")
@@ -104,6 +107,7 @@ def test_sensitivity(tmp_path):
     assert (tmp_path / "sensitivity.png").stat().st_size > 0
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_plot_throws(tmp_path, capsys):
     assert script("plot_throws").main(["--designs", "2", "--out", str(tmp_path)]) == 0
     assert (tmp_path / "throws.png").stat().st_size > 0
@@ -112,6 +116,7 @@ def test_plot_throws(tmp_path, capsys):
     assert 0 < drag < lift  # lift carries the base dart further than drag alone
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_glide_polar(tmp_path):
     out = tmp_path / "polar.json"
     args = ["--designs", "0", "--grid", "1", "1", "1", "--glide-time", "2", "--window", "1", "--json", str(out),
@@ -124,6 +129,7 @@ def test_glide_polar(tmp_path):
     assert (tmp_path / "glide_polar.png").stat().st_size > 0
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_pretrain_vae(tmp_path, monkeypatch):
     out = tmp_path / "vae"
     argv = ["--train-designs", "2", "--throws", "2", "--probe-designs", "2", "--probe-throws", "4", "--epochs", "1",
@@ -138,6 +144,7 @@ def test_pretrain_vae(tmp_path, monkeypatch):
     assert (out / "vae").is_dir() and (out / "reconstructions.png").stat().st_size > 0
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_bench_sim(tmp_path, monkeypatch):
     out = tmp_path / "bench.json"
     argv = ["--batches", "2", "--steps", "20", "--distinct", "2", "--repeats", "1", "--json", str(out)]
