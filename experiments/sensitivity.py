@@ -99,11 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     fig.tight_layout()
     for path in (figure, summary_path):
         path.parent.mkdir(parents=True, exist_ok=True)
+    produced_by = versions()  # before anything is written, which would mark the tree dirty
     fig.savefig(figure, dpi=110)
     summary = {f"{n} {'xyz'[a]}": {"max_ssd": float(s.max()), "range_mm": [float(v[0] * 1000), float(v[-1] * 1000)]}
                for (n, a), v, s in zip(PARAMETERS, values, ssd)}  # fmt: skip
     summary_path.write_text(json.dumps({"levels": args.levels, "seconds": seconds, "device": str(jax.devices()[0]),
-                                     "parameters": summary, "versions": versions()}, indent=2))  # fmt: skip
+                                     "parameters": summary, "versions": produced_by}, indent=2))  # fmt: skip
     for k, v in sorted(summary.items(), key=lambda kv: -kv[1]["max_ssd"]):
         print(f"{k}: max SSD {v['max_ssd']:.3g} m^2 over {v['range_mm'][0]:.1f}..{v['range_mm'][1]:.1f} mm")
     print(f"{count} throws in {seconds:.1f} s; wrote {figure} and {summary_path}")
