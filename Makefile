@@ -32,12 +32,12 @@ smoke: venv
 	$(BIN)/python -m pytest -n 2 -m smoke --durations=0 tests/test_experiments.py
 
 lint: venv
-	$(BIN)/ruff check ppt experiments tests
-	$(BIN)/ruff format --check ppt experiments tests
+	$(BIN)/ruff check ppt experiments tests tools
+	$(BIN)/ruff format --check ppt experiments tests tools
 
 format: venv
-	$(BIN)/ruff format ppt experiments tests
-	$(BIN)/ruff check --fix ppt experiments tests
+	$(BIN)/ruff format ppt experiments tests tools
+	$(BIN)/ruff check --fix ppt experiments tests tools
 
 # ARGS passes options and overrides through to every command, e.g. make train-onestep ARGS="history=0 seed=3"
 train-multistep: venv
