@@ -24,9 +24,8 @@ import numpy as np
 
 from ppt import report
 from ppt.config import PRESETS, SETTINGS, default_preset, override, preset
-from ppt.host import build_fleets, run_keys
-from ppt.learner import evaluation_tasks
-from ppt.oracle import CHEAP, THOROUGH, best_launch_episodes
+from ppt.host import build_fleets, default_search, evaluation_best_launch, run_keys
+from ppt.oracle import CHEAP, THOROUGH
 from ppt.versions import versions
 
 SEARCHES = {"cheap": CHEAP, "thorough": THOROUGH}
@@ -44,16 +43,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path)
     args = p.parse_intermixed_args(argv)
     config = override(preset(default_preset() if args.preset == "auto" else args.preset, args.setting), args.overrides)
-    search_name = args.search if args.search != "auto" else ("thorough" if jax.default_backend() == "gpu" else "cheap")
-    search = SEARCHES[search_name]
+    search = default_search() if args.search == "auto" else SEARCHES[args.search]
+    search_name = next(name for name, value in SEARCHES.items() if value == search)
     train, unseen = build_fleets(config, progress=True)
     fleet = unseen if args.split == "unseen" else train
-    tasks = evaluation_tasks(config, fleet.num_designs, run_keys(config).evaluation)
     started = time.perf_counter()
-    found = jax.jit(best_launch_episodes, static_argnums=(4, 5, 6))(
-        fleet, tasks.design, tasks.launch, tasks.target, config.task.bounds, config.flight, search,
-        jax.random.PRNGKey(args.seed),
-    )  # fmt: skip
+    found = evaluation_best_launch(config, fleet, run_keys(config).evaluation, search, args.seed)
     miss = np.asarray(found.miss).T  # (E, T)
     seconds = time.perf_counter() - started
     summary = report.summarize(-miss)  # rewards, as the agent's evaluation reports them

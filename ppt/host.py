@@ -93,21 +93,22 @@ def default_search() -> oracle.SearchConfig:
     return oracle.THOROUGH if jax.default_backend() == "gpu" else oracle.CHEAP
 
 
-def best_launch_misses(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig) -> np.ndarray:
-    """(E, T) the best launch's miss (metres) on exactly the episodes an evaluation with ``rng``
-    throws on ``fleet``: an achievable miss, beside which the agent's tells learning from reach."""
+def evaluation_best_launch(
+    config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig, seed: int = 0
+) -> oracle.BestLaunch:
+    """The best launch found on exactly the episodes an evaluation with ``rng`` throws on
+    ``fleet``, fields (T, E, ...): an achievable miss, beside which the agent's tells learning
+    from reach. ``seed`` is the search's (CEM's)."""
     tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
-    found = jax.jit(oracle.best_launch_episodes, static_argnums=(4, 5, 6))(
-        fleet,
-        tasks.design,
-        tasks.launch,
-        tasks.target,
-        config.task.bounds,
-        config.flight,
-        search,
-        jax.random.PRNGKey(0),
-    )
-    return np.asarray(found.miss).T
+    return jax.jit(oracle.best_launch_episodes, static_argnums=(4, 5, 6))(
+        fleet, tasks.design, tasks.launch, tasks.target, config.task.bounds, config.flight, search,
+        jax.random.PRNGKey(seed),
+    )  # fmt: skip
+
+
+def best_launch_misses(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig) -> np.ndarray:
+    """(E, T) the best launch's miss (metres), shaped like an evaluation's rewards."""
+    return np.asarray(evaluation_best_launch(config, fleet, rng, search).miss).T
 
 
 def _vae_like(config: vae_lib.VAEConfig, points: int) -> Any:
