@@ -8,7 +8,13 @@ That miss is achievable, an upper bound on the best one. It reports the miss aga
 parameter, the fraction of targets within 0.10 m, and the winglet-z range whose designs reach the
 targets (median miss below ``--threshold``).
 
-    python experiments/range_search.py [--designs 130] [--targets 64] [--search thorough] [--out runs/range-search]
+    python experiments/range_search.py [--designs 130] [--targets 64] [--search thorough] [--out runs/range-search] \
+        [ranges.winglet_z=(0.04,0.08) task.bounds.speed=(3,16) ...]
+
+Config overrides (``ppt.train``'s keys; ``ranges.*``, ``task.*``, ``physics.*`` and ``flight.*``
+matter here) widen the ranges searched, so the search can find where designs stop flying, or
+change the launch bounds. The JSON holds a map of the fraction of targets within 0.10 m over bins
+of wing-tip z (B) and winglet z (C), the two parameters the report names.
 
 Without a GPU the default is a few minutes' search on two cores (``--cpu``: 16 designs, 16
 targets each, the cheap search); a line per batch of designs goes to stderr.
@@ -32,10 +38,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ppt import task  # noqa: E402
-from ppt.model import PhysicsConfig, build_fleet  # noqa: E402
+from ppt.config import ConfigError, TrainConfig, override, split_overrides, to_dict  # noqa: E402
+from ppt.model import build_fleet  # noqa: E402
 from ppt.oracle import CHEAP, THOROUGH, best_launch  # noqa: E402
-from ppt.plane import DesignRanges, sample_designs, vertex_index  # noqa: E402
-from ppt.throw import FlightConfig  # noqa: E402
+from ppt.plane import sample_designs, vertex_index  # noqa: E402
 from ppt.versions import versions  # noqa: E402
 
 SEARCHES = {"cheap": CHEAP, "thorough": THOROUGH}
@@ -48,8 +54,28 @@ def design_parameters(vertices: np.ndarray) -> dict[str, np.ndarray]:
     m, m2 = vertices[:, vertex_index("M"), 1], vertices[:, vertex_index("M'"), 1]
     return {
         "min C z": np.minimum(c, c2), "C z - C' z": c - c2, "B z (mean)": (b + b2) / 2, "M y (mean)": (m + m2) / 2,
+        "C z (mean)": (c + c2) / 2,
         "C z - B z (mean)": (c + c2 - b - b2) / 2,  # how far the winglets stand above the wing tips
     }  # fmt: skip
+
+
+def reach_map(wing_tip: np.ndarray, winglet: np.ndarray, miss: np.ndarray, bins: int = 6) -> dict:
+    """The fraction of targets within 0.10 m over a ``bins`` x ``bins`` grid of (wing-tip z,
+    winglet z), each (D,), pooling the targets of every design in a cell; miss (D, N)."""
+    b_edges = np.linspace(wing_tip.min(), wing_tip.max() + 1e-9, bins + 1)
+    c_edges = np.linspace(winglet.min(), winglet.max() + 1e-9, bins + 1)
+    b_cell = np.clip(np.digitize(wing_tip, b_edges) - 1, 0, bins - 1)
+    c_cell = np.clip(np.digitize(winglet, c_edges) - 1, 0, bins - 1)
+    within = np.full((bins, bins), np.nan)
+    count = np.zeros((bins, bins), int)
+    for i in range(bins):
+        for j in range(bins):
+            sel = (b_cell == i) & (c_cell == j)
+            count[i, j] = sel.sum()
+            if sel.any():
+                within[i, j] = float(np.mean(miss[sel] < WITHIN))
+    return {"wing_tip_z_edges": b_edges.tolist(), "winglet_z_edges": c_edges.tolist(), "designs": count.tolist(),
+            "within_0.10m": [[None if np.isnan(v) else v for v in row] for row in within]}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,7 +89,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threshold", type=float, default=0.3, help="median miss (m) of a usable design")
     p.add_argument("--seed", type=int, default=42)
     p.add_argument("--out", type=Path, default=Path("runs/range-search"))
-    args = p.parse_args(argv)
+    p.add_argument("overrides", nargs="*", help="config overrides key=value (ranges.*, task.*, physics.*, flight.*)")
+    options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = p.parse_args(options)
+    try:
+        config = override(TrainConfig(), args.overrides + overrides)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     cpu = jax.default_backend() != "gpu" if args.cpu is None else args.cpu
     designs_count = args.designs or (16 if cpu else 130)
     targets = args.targets or (16 if cpu else 64)
@@ -71,10 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     batches = -(-designs_count // args.batch)
     args.out.mkdir(parents=True, exist_ok=True)
 
-    ranges, task_config, flight = DesignRanges(), task.TaskConfig(), FlightConfig(record_points=128)
+    ranges, task_config = config.ranges, config.task
+    flight = dataclasses.replace(config.flight, record_points=max(config.flight.record_points, 128))
     design_rng, task_rng, search_rng = jax.random.split(jax.random.PRNGKey(args.seed), 3)
     designs = sample_designs(design_rng, batches * args.batch, ranges)
-    every = build_fleet(designs, PhysicsConfig())  # once: a fleet built anew would compile the search anew
+    every = build_fleet(designs, config.physics)  # once: a fleet built anew would compile the search anew
     search = jax.jit(best_launch, static_argnums=(4, 5, 6))
     design = jnp.repeat(jnp.arange(args.batch), targets)
     started, misses = time.perf_counter(), []
@@ -104,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     usable_low = next((b["low"] for i, b in enumerate(bins)
                        if all(c["median_best_launch_miss"] is not None and c["median_best_launch_miss"] < args.threshold
                               for c in bins[i:])), None)  # fmt: skip
+    reach = reach_map(params["B z (mean)"], params["C z (mean)"], miss)
     result = {
         "designs": designs_count, "targets_per_design": targets, "search": search_name,
         "search_config": dataclasses.asdict(SEARCHES[search_name]), "seconds": seconds,
@@ -111,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         "fraction_within_0.10m": float(np.mean(miss < WITHIN)),
         "fraction_usable": float(np.mean(median < args.threshold)), "threshold": args.threshold,
         "winglet_bins": bins, "usable_winglet_z": [usable_low, ranges.winglet_z[1]] if usable_low else None,
-        "spearman": {k: float(_spearman(v, median)) for k, v in params.items()}, "versions": versions(),
+        "spearman": {k: float(_spearman(v, median)) for k, v in params.items()}, "reach_map": reach,
+        "ranges": to_dict(ranges), "bounds": to_dict(task_config.bounds), "versions": versions(),
         "per_design": {"median_best_launch_miss": median.tolist(), "within_0.10m": np.mean(miss < WITHIN, axis=1).tolist(),
                        **{k: np.asarray(v).tolist() for k, v in params.items()}},
     }  # fmt: skip
@@ -126,12 +162,27 @@ def main(argv: list[str] | None = None) -> int:
     fig.suptitle(f"{designs_count} designs from the default ranges: the miss their best launch achieves")
     fig.tight_layout()
     fig.savefig(args.out / "range_search.png", dpi=110)
+    plot_reach_map(reach, args.out / "reach_map.png")
     print(
         json.dumps({k: v for k, v in result.items() if k not in ("versions", "winglet_bins", "per_design")}, indent=2)
     )
     for b in bins:
         print(b)
     return 0
+
+
+def plot_reach_map(reach: dict, path: Path) -> None:
+    within = np.array([[np.nan if v is None else v for v in row] for row in reach["within_0.10m"]])
+    b, c = np.asarray(reach["wing_tip_z_edges"]) * 1000, np.asarray(reach["winglet_z_edges"]) * 1000
+    fig, ax = plt.subplots(figsize=(5, 4))
+    mesh = ax.pcolormesh(b, c, within.T, vmin=0, vmax=1, cmap="viridis")
+    fig.colorbar(mesh, label=f"targets within {WITHIN:.2f} m")
+    ax.plot(b, b, color="w", lw=0.8, ls="--", label="winglet level with wing tip")
+    ax.set(xlabel="wing-tip z, B (mm)", ylabel="winglet z, C (mm)", xlim=(b[0], b[-1]), ylim=(c[0], c[-1]))
+    ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _spearman(x: np.ndarray, y: np.ndarray) -> float:

@@ -338,10 +338,11 @@ def init_state(rng: jax.Array, fleet: Fleet, config: TrainConfig, vae_init: vae.
 
 def evaluation_tasks(config: TrainConfig, num_designs: int, rng: jax.Array) -> EvalTasks:
     """The episodes an evaluation throws: ``eval_episodes`` over the designs in turn, each of
-    ``history + 1`` throws at fresh targets. Deterministic in ``rng``; the best-launch search
-    (``ppt.oracle``) scores exactly these."""
-    per_design = config.eval_episodes // num_designs
-    design = jnp.tile(jnp.arange(num_designs, dtype=jnp.int32), per_design)
+    ``history + 1`` throws at fresh targets. A fleet of more than ``eval_designs`` designs (a large
+    training pool) is evaluated on its first ``eval_designs``. Deterministic in ``rng``; the
+    best-launch search (``ppt.oracle``) scores exactly these."""
+    count = min(num_designs, config.eval_designs)
+    design = jnp.tile(jnp.arange(count, dtype=jnp.int32), config.eval_episodes // count)
     E = design.shape[0]
 
     def draw(key):

@@ -14,9 +14,17 @@ PACKAGES = (
 )  # fmt: skip
 
 
-def git_commit() -> str | None:
-    """The commit of this checkout (with '+dirty' if it has changes), or None outside git."""
-    root = Path(__file__).resolve().parent.parent
+def git_commit(root: Path | None = None) -> str | None:
+    """The commit of the checkout at ``root`` (default: ppt's own), with '+dirty' if it has
+    changes, or None outside git.
+
+    A snapshot of a commit (``tools/snapshot.sh``, for a machine whose copy of the repository is
+    not this one) names its commit in a ``SOURCE_COMMIT`` file, which wins over any git around it.
+    """
+    root = Path(__file__).resolve().parent.parent if root is None else root
+    stamp = root / "SOURCE_COMMIT"
+    if stamp.is_file():
+        return stamp.read_text().strip() or None
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True

@@ -360,6 +360,15 @@ def test_evaluation_tasks_cycle_the_designs_and_draw_fresh_targets_per_throw():
     assert len({tuple(np.round(t, 6)) for t in np.asarray(tasks.target).reshape(-1, 3)}) == 18
 
 
+def test_evaluation_tasks_of_a_large_training_pool_take_its_first_eval_designs():
+    """A pool of more designs than episodes (design_draw=fresh) still evaluates eval_episodes."""
+    config = _config("multistep", eval_episodes=6, eval_designs=3)
+    tasks = learner.evaluation_tasks(config, 4096, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(tasks.design, [0, 1, 2, 0, 1, 2])
+    smaller = learner.evaluation_tasks(config, 2, jax.random.PRNGKey(0))  # fewer designs: each more often
+    np.testing.assert_array_equal(smaller.design, [0, 1, 0, 1, 0, 1])
+
+
 # --- paths -----------------------------------------------------------------------------------------
 
 

@@ -1,0 +1,119 @@
+"""Which training settings matter: variants of one config, each trained over seeds, on several unseen-plane sets.
+
+    python experiments/tuning.py --setting onestep --preset fast --variants base designs_100 \
+        --seeds 0 1 --eval-seeds 1 2 3 --json runs/tuning.json [key=value ...]
+    python experiments/tuning.py --table runs/tuning-*.json      # the markdown table of results so far
+
+Each variant is the preset plus the command line's overrides plus the variant's own (``VARIANTS``);
+its seeds train together (``experiments/sweep.py``'s program) and every seed's final agent is
+evaluated on the unseen planes of each ``eval_seed`` (``experiments/results.py``'s evaluation)
+and on its own training planes, so a variant that memorizes its planes is told apart from one
+that learns planes in general. The JSON is rewritten after every variant, so a run cut short
+keeps what finished. For the best launch on the same planes and targets, run ``results.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from results import evaluation_set
+from sweep import run_sweep
+
+from ppt.config import PRESETS, SETTINGS, ConfigError, configure, split_overrides, to_dict
+from ppt.versions import versions
+
+# Each variant changes one thing against ``base`` (the preset as it is), so its row reads as the
+# effect of that one thing; the last rows combine what helped.
+VARIANTS: dict[str, list[str]] = {
+    "base": [],
+    "designs_100": ["designs=100"],
+    "designs_1000": ["designs=1000"],
+    "fresh_designs": ["design_draw=fresh", "designs=4096"],  # multistep: a new plane every episode
+    "gradient_steps_x4": ["gradient_steps=512"],
+    "target_entropy_-6": ["sac.target_entropy=-6"],
+    "target_entropy_-9": ["sac.target_entropy=-9"],
+    "learning_rate_3e-4": ["sac.learning_rate=3e-4"],
+    "episodes_x2": ["episodes=61440"],
+    "history_0": ["history=0"],
+    "designs_100_history_0": ["designs=100", "history=0"],
+    "designs_100_gradient_steps_x4": ["designs=100", "gradient_steps=512"],
+}
+
+
+def variant_result(name: str, config, seeds: list[int], eval_seeds: list[int], out: Path) -> dict:
+    """Train ``config``'s seeds and evaluate them: per unseen-plane set and on the training planes,
+    the mean miss of the last throw (metres, pooled over seeds and episodes) and each seed's."""
+    states, evals, train_seconds, _ = run_sweep(config, seeds, out / name)
+    sets = [evaluation_set(dataclasses.replace(config, eval_seed=e), states, None) for e in eval_seeds]
+    train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
+    return {
+        "overrides": VARIANTS[name],
+        "unseen_mean_miss": [s["agent_mean_miss"][-1] for s in sets],
+        "unseen_seed_means": [[m[-1] for m in s["agent_seed_means"]] for s in sets],
+        "train_mean_miss": float(train_miss.mean()),
+        "train_seed_means": train_miss.mean(axis=1).tolist(),
+        "per_throw_unseen": [s["agent_mean_miss"] for s in sets],
+        "train_seconds": train_seconds,
+        "config": to_dict(config),
+    }
+
+
+def table(paths: list[Path]) -> str:
+    """A markdown table of every variant in the given JSONs: unseen miss per set, their mean, the
+    spread of the seeds' means, and the training planes' miss."""
+    rows = ["| setting | variant | unseen, per set (m) | mean | seed spread | training planes | train s |",
+            "| --- | --- | --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    for path in paths:
+        result = json.loads(path.read_text())
+        for name, v in result["variants"].items():
+            seed_means = np.mean(np.asarray(v["unseen_seed_means"]), axis=0)  # per seed, over sets
+            rows.append(
+                f"| {result['setting']} | {name} | {' / '.join(f'{m:.3f}' for m in v['unseen_mean_miss'])} "
+                f"| {np.mean(v['unseen_mean_miss']):.3f} | {seed_means.min():.3f} to {seed_means.max():.3f} "
+                f"| {v['train_mean_miss']:.3f} | {v['train_seconds']:.0f} |"
+            )
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("overrides", nargs="*", help="config overrides key=value for every variant")
+    p.add_argument("--setting", choices=SETTINGS, default="onestep")
+    p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
+    p.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["base"])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--out", type=Path, help="the sweeps' folder (default runs/tuning-<time>)")
+    p.add_argument("--json", type=Path, help="write the results here (rewritten after every variant)")
+    p.add_argument("--table", type=Path, nargs="+", help="print the table of these result files and stop")
+    options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = p.parse_args(options)
+    if args.table:
+        print(table(args.table))
+        return 0
+    try:
+        configs = {n: configure(args.preset, args.setting, overrides + VARIANTS[n]) for n in args.variants}
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = args.out or Path("runs") / f"tuning-{time.strftime('%Y%m%d-%H%M%S')}"
+    result = {"setting": args.setting, "preset": args.preset, "overrides": overrides, "seeds": args.seeds,
+              "eval_seeds": args.eval_seeds, "variants": {}, "versions": versions()}  # fmt: skip
+    for name, config in configs.items():
+        result["variants"][name] = variant_result(name, config, args.seeds, args.eval_seeds, out)
+        print(f"{name}: unseen {np.round(result['variants'][name]['unseen_mean_miss'], 3).tolist()} m, "
+              f"training planes {result['variants'][name]['train_mean_miss']:.3f} m", flush=True)  # fmt: skip
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
