@@ -5,12 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 export PYTHONUNBUFFERED := 1
-# XLA's CPU runtime allocates and frees large buffers every step; glibc's defaults hand them back
-# to the kernel each time (page faults, a third of the CPU time in the kernel on a 2-core VM).
-# Keeping them mapped costs memory the training holds anyway.
-export MALLOC_MMAP_THRESHOLD_ ?= 33554432
-export MALLOC_TRIM_THRESHOLD_ ?= 4294967296
-export MALLOC_TOP_PAD_ ?= 268435456
+# glibc's malloc settings for XLA's CPU runtime are applied by `import ppt` itself (ppt/allocator.py).
 
 .PHONY: venv test smoke lint format train-multistep train-onestep sweep pretrain-vae range-search sensitivity bench-sim bench-train plot-throws results mutation clean
 
