@@ -33,6 +33,7 @@ from ppt.model import Fleet
 from ppt.throw import TRAJECTORY_FEATURES, Flight, launch_from_action, throw
 
 ACTION_DIM = 3
+LATENT_CHUNK = 1024  # replay slots per encoder call of latent_table
 SAC_METRICS = ("critic_loss", "actor_loss", "temperature", "entropy", "q", "temperature_loss")
 
 
@@ -141,8 +142,42 @@ def fresh_weight(history: jax.Array, available: jax.Array) -> jax.Array:
     return jnp.all(available | (history == rb.MISSING), axis=-1).astype(jnp.float32)
 
 
-def sac_batch(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig) -> sac.Transitions:
-    """Transitions of throws ``ids`` (N,), their histories encoded with the current VAE."""
+def latent_table(vae_state: vae.VAEState, replay: rb.Replay, config: TrainConfig) -> jax.Array:
+    """(C, latent) the current VAE's mean of every replay slot, encoded ``LATENT_CHUNK`` slots at a
+    time and only as far as the replay is filled (later rows are zero; no held throw lives there).
+
+    Within a training step the VAE is fixed, so one table serves all G gradient steps: each held
+    throw is encoded once instead of once per transition that refers to it (up to G x batch x
+    (n + 1) encodings). The loop's trip count follows the fill, so early steps are cheap.
+    """
+    C = replay.capacity
+    chunk = min(C, LATENT_CHUNK)
+    chunks = (jnp.minimum(replay.count, C) + chunk - 1) // chunk
+
+    def one(i, table):
+        start = jnp.minimum(i * chunk, C - chunk)  # the last chunk overlaps the one before: same values
+        take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk)  # noqa: E731
+        mu, _ = vae.encode(vae_state, take(replay.trajectory), take(replay.mask), config.vae)
+        return jax.lax.dynamic_update_slice_in_dim(table, mu.astype(table.dtype), start, 0)
+
+    table = jax.lax.fori_loop(0, chunks, one, jnp.zeros((C, config.vae.latent), jnp.float32))
+    return jax.lax.stop_gradient(table)
+
+
+def uses_latent_table(config: TrainConfig) -> bool:
+    """Whether a step's gradient steps read ``latent_table`` (encoding at most the replay's
+    capacity) rather than encode each sampled history (G x batch x throws per transition)."""
+    per_transition = config.history + (config.setting == "multistep")
+    return (
+        config.history > 0 and config.replay_capacity <= config.gradient_steps * config.sac.batch_size * per_transition
+    )
+
+
+def sac_batch(
+    vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig, table: jax.Array | None = None
+) -> sac.Transitions:
+    """Transitions of throws ``ids`` (N,), their histories encoded with the current VAE (or read
+    from that VAE's ``latent_table``: the same numbers)."""
     n = config.history
     slots = ids % replay.capacity
     history = replay.history[slots]
@@ -150,7 +185,10 @@ def sac_batch(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config
     # One encoder call for both states: multistep's next state shares n - 1 throws with the state.
     wanted = obs_ids if config.setting == "onestep" else jnp.concatenate([obs_ids, next_ids[:, -1:]], axis=1)
     trajectory, mask, available = rb.lookup(replay, wanted)
-    z = encode_available(vae_state, trajectory, mask, available, config)
+    if table is None:
+        z = encode_available(vae_state, trajectory, mask, available, config)
+    else:
+        z = jnp.where(available[..., None], table[jnp.where(wanted >= 0, wanted, 0) % replay.capacity], 0.0)
     obs = task.observation(replay.task[slots], z[:, :n])
     next_obs = obs if config.setting == "onestep" else task.observation(replay.next_task[slots], z[:, 1:])
     return sac.Transitions(
@@ -167,17 +205,20 @@ def _nan_metrics(keys) -> dict:
 
 
 def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[sac.SACState, dict]:
-    """G SAC gradient steps on uniform replay samples, once ``learning_starts`` throws are held.
+    """G SAC gradient steps on uniform replay samples, once ``learning_starts`` throws are held;
+    their histories' latents come from one ``latent_table`` where that encodes less.
 
     Metrics are the means over the G steps, NaN when no step ran.
     """
 
-    def one(agent, key):
-        s_rng, u_rng = jax.random.split(key)
-        ids = rb.sample(state.replay, s_rng, config.sac.batch_size)
-        return sac.update(agent, sac_batch(state.vae, state.replay, ids, config), u_rng, config.sac)
-
     def run(agent):
+        table = latent_table(state.vae, state.replay, config) if uses_latent_table(config) else None
+
+        def one(agent, key):
+            s_rng, u_rng = jax.random.split(key)
+            ids = rb.sample(state.replay, s_rng, config.sac.batch_size)
+            return sac.update(agent, sac_batch(state.vae, state.replay, ids, config, table), u_rng, config.sac)
+
         agent, m = jax.lax.scan(one, agent, jax.random.split(rng, config.gradient_steps))
         return agent, jax.tree.map(jnp.mean, m)
 

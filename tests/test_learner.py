@@ -90,12 +90,17 @@ def _encode_ids(v, r, ids, config):
 EPISODE_HISTORIES = [[-1, -1], [-1, 0], [0, 1], [-1, -1], [-1, 3], [3, 4]]  # two multistep episodes of 3
 
 
+def _table(v, r, config, use):
+    return learner.latent_table(v, r, config) if use else None
+
+
+@pytest.mark.parametrize("use_table", [False, True], ids=["encoded", "table"])
 @pytest.mark.parametrize("setting", ["onestep", "multistep"])
-def test_sac_batch_states_see_the_referenced_throws(setting):
+def test_sac_batch_states_see_the_referenced_throws(setting, use_table):
     config = _config(setting)
     r, v = _replay(16, EPISODE_HISTORIES), _vae(config)
     ids = jnp.array([0, 1, 2, 4, 5], jnp.int32)
-    batch = jax.jit(lambda r, ids: learner.sac_batch(v, r, ids, config))(r, ids)
+    batch = jax.jit(lambda r, ids: learner.sac_batch(v, r, ids, config, _table(v, r, config, use_table)))(r, ids)
     for row, i in enumerate(np.asarray(ids)):
         history = EPISODE_HISTORIES[i]
         # a multistep next state: the history shifted by one, this throw last; one-step: terminal.
@@ -111,17 +116,37 @@ def test_sac_batch_states_see_the_referenced_throws(setting):
     assert np.abs(np.asarray(batch.obs[:, task.TASK_FEATURES :])).sum() > 0  # latents are not all zero
 
 
-def test_transitions_whose_history_was_overwritten_get_weight_zero():
+@pytest.mark.parametrize("use_table", [False, True], ids=["encoded", "table"])
+def test_transitions_whose_history_was_overwritten_get_weight_zero(use_table):
     # Capacity 4, six throws: ids 0 and 1 are overwritten by 4 and 5.
     histories = [[-1, -1], [-1, 0], [0, 1], [-1, 2], [2, 3], [3, 4]]
     config = _config("multistep")
     r, v = _replay(4, histories), _vae(config)
     ids = jnp.array([2, 3, 4, 5], jnp.int32)
-    batch = learner.sac_batch(v, r, ids, config)
+    batch = learner.sac_batch(v, r, ids, config, _table(v, r, config, use_table))
+    np.testing.assert_array_equal(batch.obs[0, task.TASK_FEATURES :], 0.0)  # throws 0 and 1 are gone: zeros
     held = set(range(2, 6))
     expected = [float(all(h == -1 or h in held for h in histories[i])) for i in (2, 3, 4, 5)]
     np.testing.assert_array_equal(batch.weight, expected)
     assert expected == [0.0, 1.0, 1.0, 1.0]
+
+
+@pytest.mark.parametrize("filled", [5, 7, 9, 13])  # partly, one throw past a chunk, exactly full, wrapped
+def test_latent_table_encodes_every_held_slot_once_and_nothing_beyond(filled, monkeypatch):
+    monkeypatch.setattr(learner, "LATENT_CHUNK", 3)  # several chunks, the last overlapping
+    config = _config("multistep")
+    r, v = _replay(9, [[-1, -1]] * filled), _vae(config)
+    table = np.asarray(jax.jit(lambda r: learner.latent_table(v, r, config))(r))
+    held = [int(i) for i in np.asarray(r.slot_id)]  # the id in each slot (-1: empty)
+    np.testing.assert_allclose(table, _encode_ids(v, r, held, config), rtol=1e-4, atol=1e-5)
+    assert (np.abs(table).sum(axis=1) > 0).sum() == min(filled, 9)
+
+
+def test_the_latent_table_is_used_where_it_encodes_less():
+    assert learner.uses_latent_table(preset("cpu", "multistep"))  # 18,432 slots against 16 x 256 x 6
+    assert learner.uses_latent_table(preset("fast", "onestep"))
+    assert not learner.uses_latent_table(preset("paper", "multistep"))  # one gradient step per throw
+    assert not learner.uses_latent_table(override(preset("cpu", "multistep"), ["history=0"]))
 
 
 def test_fresh_weight_needs_every_referenced_throw():
