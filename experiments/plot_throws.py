@@ -2,9 +2,11 @@
 
 Writes throws.png to a run folder (default runs/throws-<time>; ``--docs``: the committed
 docs/figures/throws.png) and prints the reference throw's glide distance with MuJoCo's ellipsoid
-model (lift) and with its inertia-box model (drag only).
+model (lift) and with its inertia-box model (drag only). ``--clip`` films the reference throw
+(ppt.render: a .gif, or an .mp4 with imageio-ffmpeg) and ``--frame`` saves one still of it as a PNG.
 
     python experiments/plot_throws.py [--designs 8] [--seed 0] [--mode folded] [--out DIR | --docs]
+        [--clip PATH] [--frame PATH]
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import sys
 from pathlib import Path
 
 import jax
@@ -22,10 +25,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ppt import render  # noqa: E402
 from ppt.model import PhysicsConfig, build_fleet  # noqa: E402
 from ppt.plane import RANGE_MODES, DesignRanges, base_design, sample_designs, vertex_index  # noqa: E402
 from ppt.rotation import axis_angle  # noqa: E402
-from ppt.throw import Flight, Launch, launch_from_action, throw  # noqa: E402
+from ppt.throw import Flight, FlightConfig, Launch, launch_from_action, throw  # noqa: E402
 
 REFERENCE = dict(position=(0.0, 0.0, 3.0), velocity=(0.0, 10.0, 0.0), pitch_deg=40.0)  # the report's
 
@@ -42,6 +46,24 @@ def reference_flight(physics: PhysicsConfig, designs=None) -> Flight:
         velocity=jnp.tile(jnp.array(REFERENCE["velocity"]), (n, 1)),
     )
     return jax.jit(throw)(fleet, launch, jnp.zeros(3))
+
+
+def film_reference(physics: PhysicsConfig, flight: Flight, clip: Path | None, frame: Path | None) -> None:
+    """The reference throw (base design, ``reference_flight``) filmed, its landing point marked:
+    a clip and one still, 30% of the way through the flight (the climb and the stall traced)."""
+    caption = "reference throw, base design (red: where it lands)"
+    shot = render.flight_shot(flight, 0, 0, flight.landing_position[0], FlightConfig(), physics.timestep, caption)
+    config = render.ClipConfig(width=640, height=480)
+    frames = render.film([shot], build_fleet(base_design(), physics), config)
+    if clip is not None:
+        print(f"wrote {render.write_clip(frames, clip, config.fps)}")
+    if frame is not None:
+        from PIL import Image
+
+        frame.parent.mkdir(parents=True, exist_ok=True)
+        flying = len(frames) - round(config.hold * config.fps)
+        Image.fromarray(frames[int(0.3 * flying)]).save(frame)
+        print(f"wrote {frame}")
 
 
 def _draw(ax, flight: Flight, colors, labels) -> None:
@@ -66,6 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", choices=RANGE_MODES, default=DesignRanges().mode, help="how designs are drawn")
     parser.add_argument("--out", type=Path, help="run folder (default runs/throws-<time>)")
     parser.add_argument("--docs", action="store_true", help="write docs/figures/throws.png")
+    parser.add_argument(
+        "--clip", type=Path, help="film the reference throw into this .gif or .mp4 (needs EGL or OSMesa)"
+    )
+    parser.add_argument("--frame", type=Path, help="save one frame of that film as this PNG")
     args = parser.parse_args(argv)
     out = (
         Path("docs/figures") if args.docs else args.out or Path(f"runs/throws-{datetime.datetime.now():%Y%m%d-%H%M%S}")
@@ -111,6 +137,12 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     fig.savefig(out / "throws.png", dpi=110)
     print(f"wrote {out / 'throws.png'}")
+    if args.clip or args.frame:
+        try:
+            film_reference(lift, with_lift, args.clip, args.frame)
+        except render.RenderError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
     return 0
 
 

@@ -3,9 +3,14 @@
 Importing ``mujoco.mjx`` probes for its optional Warp backend and prints "Failed to import warp"
 (twice) when Warp is absent, which ppt never uses: the import happens here, once, with those two
 lines dropped and anything else it prints passed on.
+
+MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when it is imported, so the default is set here
+first: EGL, else OSMesa, whichever library loads (``ppt.render`` draws offscreen with it). A machine
+with neither keeps MuJoCo's own default, and only rendering fails.
 """
 
 import contextlib
+import ctypes
 import io
 import os
 import sys
@@ -16,6 +21,20 @@ from ppt.allocator import tune_malloc
 tune_malloc()  # before JAX allocates anything (see ppt.allocator)
 
 _WARP_PROBE = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def _gl_backend() -> str | None:
+    """The first of EGL and OSMesa whose library loads here (a dlopen, no subprocess)."""
+    for backend, library in (("egl", "libEGL.so.1"), ("osmesa", "libOSMesa.so.8"), ("osmesa", "libOSMesa.so.6")):
+        with contextlib.suppress(OSError):
+            ctypes.CDLL(library)
+            return backend
+    return None
+
+
+if sys.platform.startswith("linux") and "mujoco" not in sys.modules and "MUJOCO_GL" not in os.environ:
+    if (_backend := _gl_backend()) is not None:
+        os.environ["MUJOCO_GL"] = _backend
 
 if "mujoco.mjx" not in sys.modules:
     _printed = io.StringIO()

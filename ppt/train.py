@@ -28,7 +28,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ppt import checkpoint, report
+from ppt import checkpoint, render, report
 from ppt.config import (
     PRESETS,
     SETTINGS,
@@ -237,6 +237,7 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     if rewards is None:  # a finished run resumed: its final evaluation again
         rewards = runner.evaluate(programs, state)
     summary = runner.finish(rewards)
+    render.clip_after_training(config, state, fleets[1], runner.eval_rng, run_dir)  # figures/throws.gif
     print((run_dir / "evaluation.md").read_text())
     last, throw = summary["unseen"][max(summary["unseen"])], max(summary["unseen"])
     best = summary["unseen_best_launch"][throw]
