@@ -394,10 +394,11 @@ def evaluation_tasks(config: TrainConfig, num_designs: int, rng: jax.Array) -> E
     return EvalTasks(design=design, launch=launch, target=target)
 
 
-def evaluate(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig) -> jax.Array:
-    """Deterministic-policy rewards (E, n + 1) on the episodes of ``evaluation_tasks``; the
-    history of each episode starts empty and fills throw by throw, through a replay of its own."""
-    tasks = evaluation_tasks(config, fleet.num_designs, rng)
+def evaluation_flights(
+    state: TrainState, fleet: Fleet, tasks: EvalTasks, config: TrainConfig
+) -> tuple[jax.Array, Flight]:
+    """The deterministic policy's rewards (T, E) and flights (T, E, ...) on ``tasks``; the history
+    of each episode starts empty and fills throw by throw, through a replay of its own."""
     E, throws, n = tasks.design.shape[0], config.history + 1, config.history
     replay = rb.init(E * throws, n, ACTION_DIM, config.flight.record_points, TRAJECTORY_FEATURES)
     history = jnp.full((E, n), rb.MISSING, jnp.int32)
@@ -413,9 +414,14 @@ def evaluate(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfi
         replay, ids = rb.add(
             replay, features, features, action, reward, jnp.zeros(E, bool), history, flight.trajectory, flight.mask
         )
-        return (replay, rb.shift_in(history, ids)), reward
+        return (replay, rb.shift_in(history, ids)), (reward, flight)
 
-    _, rewards = jax.lax.scan(one_throw, (replay, history), (tasks.launch, tasks.target))
+    return jax.lax.scan(one_throw, (replay, history), (tasks.launch, tasks.target))[1]
+
+
+def evaluate(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig) -> jax.Array:
+    """Deterministic-policy rewards (E, n + 1) on the episodes of ``evaluation_tasks``."""
+    rewards, _ = evaluation_flights(state, fleet, evaluation_tasks(config, fleet.num_designs, rng), config)
     return rewards.T
 
 

@@ -27,18 +27,16 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 
 import ppt
-from ppt import checkpoint, learner, sac, task
-from ppt import replay as rb
+from ppt import checkpoint, learner
 from ppt.config import ConfigError, TrainConfig, from_dict
 from ppt.host import build_fleets, run_keys, stage
 from ppt.model import Fleet, build_spec
 from ppt.plane import base_design
-from ppt.throw import TRAJECTORY_FEATURES, Flight, FlightConfig
+from ppt.throw import Flight, FlightConfig
 
 INSTALL = (
     "install EGL (Debian/Ubuntu: sudo apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) "
@@ -357,29 +355,6 @@ def take_episodes(tasks: learner.EvalTasks, episodes: np.ndarray) -> learner.Eva
                              target=tasks.target[:, episodes])  # fmt: skip
 
 
-def policy_flights(state: learner.TrainState, fleet: Fleet, tasks: learner.EvalTasks, config: TrainConfig) -> Flight:
-    """The deterministic policy's flights (T, E, ...) on ``tasks``: ``learner.evaluate``'s episodes,
-    each history from empty through a replay of its own, keeping the flights that evaluate drops
-    (tests/test_render.py checks that the misses are evaluate's rewards)."""
-    E, n = tasks.design.shape[0], config.history
-    replay = rb.init(E * (n + 1), n, learner.ACTION_DIM, config.flight.record_points, TRAJECTORY_FEATURES)
-
-    def one_throw(carry, launch_target):
-        replay, history = carry
-        launch, target = launch_target
-        features = task.task_features(launch, target)
-        obs = task.observation(features, learner.latents(state.vae, replay, history, config))
-        action = sac.act(state.sac, obs, None, config.sac)
-        flight = learner.fly(fleet, tasks.design, action, launch, target, config)
-        reward = task.reward(flight, features)
-        replay, ids = rb.add(replay, features, features, action, reward, jnp.zeros(E, bool), history,
-                             flight.trajectory, flight.mask)  # fmt: skip
-        return (replay, rb.shift_in(history, ids)), flight
-
-    history = jnp.full((E, n), rb.MISSING, jnp.int32)
-    return jax.lax.scan(one_throw, (replay, history), (tasks.launch, tasks.target))[1]
-
-
 def policy_shots(
     config: TrainConfig, state: learner.TrainState, fleet: Fleet, rng: jax.Array, planes: int = 3, targets: int = 2
 ) -> list[Shot]:
@@ -388,7 +363,7 @@ def policy_shots(
     tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
     chosen = clip_episodes(fleet.num_designs, tasks.design.shape[0], planes, targets)
     tasks = take_episodes(tasks, chosen)
-    flights = jax.jit(functools.partial(policy_flights, config=config))(state, fleet, tasks)
+    _, flights = jax.jit(functools.partial(learner.evaluation_flights, config=config))(state, fleet, tasks)
     last = jax.tree.map(lambda x: np.asarray(x[-1]), flights)
     return [
         flight_shot(last, e, d, tasks.target[-1, e], config.flight, config.physics.timestep,
