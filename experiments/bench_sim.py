@@ -25,9 +25,9 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from ppt.model import PhysicsConfig, build_fleet, build_mj_model
-from ppt.plane import sample_designs
-from ppt.throw import FlightConfig, launch_from_action, throw
+from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model
+from ppt.sim.plane import sample_designs
+from ppt.sim.throw import FlightConfig, launch_from_action, throw
 from ppt.versions import versions
 
 LAUNCH_HEIGHT = 100.0  # m

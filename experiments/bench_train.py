@@ -24,7 +24,7 @@ import numpy as np
 
 from ppt.config import PRESETS, configure, default_preset, split_overrides, to_dict
 from ppt.host import build_fleets
-from ppt.learner import make_train
+from ppt.learn.learner import make_train
 from ppt.versions import versions
 
 CPU_DEFAULT = ["episodes=256"]  # before the user's overrides, which win

@@ -29,12 +29,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppt.fluid import fluid_qfrc
-from ppt.model import Fleet, PhysicsConfig, build_fleet
 from ppt.oracle import action_grid
-from ppt.plane import DesignRanges, PlaneDesign, base_design, sample_designs
-from ppt.rotation import axis_angle
-from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw, upright
+from ppt.sim.fluid import fluid_qfrc
+from ppt.sim.model import Fleet, PhysicsConfig, build_fleet
+from ppt.sim.plane import DesignRanges, PlaneDesign, base_design, sample_designs
+from ppt.sim.rotation import axis_angle
+from ppt.sim.throw import ActionBounds, FlightConfig, launch_from_action, throw, upright
 
 FLAT_PLATE_LD_MAX = (5.0, 7.0)  # Pelletier and Mueller 2000, AR 0.5 to 3, Re 6e4 to 2e5
 PAPER_DART_GLIDE = (4.0, 6.0)

@@ -26,10 +26,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ppt import render  # noqa: E402
-from ppt.model import PhysicsConfig, build_fleet  # noqa: E402
-from ppt.plane import RANGE_MODES, DesignRanges, base_design, sample_designs, vertex_index  # noqa: E402
-from ppt.rotation import axis_angle  # noqa: E402
-from ppt.throw import Flight, FlightConfig, Launch, launch_from_action, throw  # noqa: E402
+from ppt.sim.model import PhysicsConfig, build_fleet  # noqa: E402
+from ppt.sim.plane import RANGE_MODES, DesignRanges, base_design, sample_designs, vertex_index  # noqa: E402
+from ppt.sim.rotation import axis_angle  # noqa: E402
+from ppt.sim.throw import Flight, FlightConfig, Launch, launch_from_action, throw  # noqa: E402
 
 REFERENCE = dict(position=(0.0, 0.0, 3.0), velocity=(0.0, 10.0, 0.0), pitch_deg=40.0)  # the report's
 

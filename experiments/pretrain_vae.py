@@ -36,14 +36,15 @@ from tqdm import tqdm
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from ppt import checkpoint, vae  # noqa: E402
-from ppt.model import PhysicsConfig, build_fleet  # noqa: E402
-from ppt.plane import sample_designs, vertex_index  # noqa: E402
-from ppt.throw import ActionBounds, launch_from_action, throw  # noqa: E402
+from ppt import checkpoint  # noqa: E402
+from ppt.learn import vae  # noqa: E402
+from ppt.sim.model import PhysicsConfig, build_fleet  # noqa: E402
+from ppt.sim.plane import sample_designs, vertex_index  # noqa: E402
+from ppt.sim.throw import ActionBounds, launch_from_action, throw  # noqa: E402
 from ppt.versions import versions  # noqa: E402
 
 GROUPS = {"position": slice(0, 3), "velocity": slice(3, 6), "quaternion": slice(6, 10)}
-CODE = ("ppt/vae.py", "experiments/pretrain_vae.py")
+CODE = ("ppt/learn/vae.py", "experiments/pretrain_vae.py")
 ROOT = Path(__file__).resolve().parent.parent
 
 

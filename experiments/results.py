@@ -4,7 +4,7 @@
         history=5 [--preset P] [--search thorough] [--summary docs/results_summary.json] [--json PATH]
 
 Trains the seeds together (``experiments/sweep.py``'s program), then evaluates every seed's final
-agent on each ``eval_seed``'s unseen planes and targets (``ppt.learner.evaluation_tasks``), and
+agent on each ``eval_seed``'s unseen planes and targets (``ppt.learn.learner.evaluation_tasks``), and
 searches the best launch for exactly those planes, launch points and targets (``ppt.oracle``), so
 what the planes allow and what the agent learned are told apart. The best launch is an achievable
 miss: it bounds the optimum from above (a finer search can only do better); it is not a floor for
@@ -33,9 +33,11 @@ import jax
 import numpy as np
 from sweep import run_sweep
 
-from ppt import learner, oracle
-from ppt.config import PRESETS, SETTINGS, ConfigError, TrainConfig, configure, split_overrides, to_dict
+from ppt import oracle
+from ppt.config import PRESETS, configure, split_overrides, to_dict
 from ppt.host import best_launch_misses, build_fleets, run_keys, stage
+from ppt.learn import learner
+from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
 from ppt.versions import versions
 
 SEARCHES = {"cheap": oracle.CHEAP, "thorough": oracle.THOROUGH, "none": None}

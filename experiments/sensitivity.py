@@ -28,10 +28,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ppt.model import PhysicsConfig, build_fleet  # noqa: E402
-from ppt.plane import DesignRanges, PlaneDesign, base_design, project_mass_points, vertex_index  # noqa: E402
-from ppt.rotation import axis_angle  # noqa: E402
-from ppt.throw import FlightConfig, Launch, throw  # noqa: E402
+from ppt.sim.model import PhysicsConfig, build_fleet  # noqa: E402
+from ppt.sim.plane import DesignRanges, PlaneDesign, base_design, project_mass_points, vertex_index  # noqa: E402
+from ppt.sim.rotation import axis_angle  # noqa: E402
+from ppt.sim.throw import FlightConfig, Launch, throw  # noqa: E402
 from ppt.versions import versions  # noqa: E402
 
 PARAMETERS = [("M", 0), ("M", 1), ("C", 0), ("C", 1), ("C", 2), ("B", 0), ("B", 1), ("B", 2)]

@@ -30,9 +30,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ppt import checkpoint, report
-from ppt.config import PRESETS, SETTINGS, ConfigError, TrainConfig, configure, keys_help, split_overrides, to_dict
+from ppt.config import PRESETS, configure, keys_help, split_overrides, to_dict
 from ppt.host import SPLITS, RunLog, build_fleets, load_vae, run_chunks, run_keys, stage, to_host
-from ppt.learner import make_train
+from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
+from ppt.learn.learner import make_train
 from ppt.versions import versions
 
 

@@ -25,7 +25,8 @@ import numpy as np
 from results import evaluation_set
 from sweep import run_sweep
 
-from ppt.config import PRESETS, SETTINGS, ConfigError, configure, split_overrides, to_dict
+from ppt.config import PRESETS, configure, split_overrides, to_dict
+from ppt.learn.config import SETTINGS, ConfigError
 from ppt.versions import versions
 
 # Each variant changes one thing against ``base`` (the preset as it is), so its row reads as the

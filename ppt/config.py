@@ -1,7 +1,7 @@
-"""Training configuration: one frozen dataclass tree, presets, and typed command-line overrides.
+"""Training configuration for the programs: presets, typed command-line overrides and JSON.
 
-Every setting lives in ``TrainConfig`` (nested: ``sac``, ``vae``, ``task``, ``flight``,
-``physics``, ``ranges``). Presets are complete configs; ``override`` applies ``key=value``
+The settings themselves are ``ppt.learn.config.TrainConfig`` (the learner's frozen dataclass tree,
+validated as it is built). Presets are complete configs; ``override`` applies ``key=value``
 strings with dotted keys (``sac.learning_rate=1e-3``), parsing each value by the field's type and
 rebuilding the dataclasses, so every validation runs before anything compiles. Configs round-trip
 through JSON (``to_dict``/``from_dict``), which is how a run folder records and resumes them.
@@ -12,7 +12,6 @@ from __future__ import annotations
 import ast
 import dataclasses
 import difflib
-import math
 import re
 import types
 import typing
@@ -22,142 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ppt.dynamics import step_fn
-from ppt.model import PhysicsConfig
-from ppt.plane import DesignRanges
-from ppt.sac import SACConfig
-from ppt.task import TaskConfig
-from ppt.throw import FlightConfig
-from ppt.vae import VAEConfig
-
-SETTINGS = ("onestep", "multistep")
-DESIGN_DRAWS = ("store", "fresh")
-
-
-class ConfigError(ValueError):
-    """A config that cannot be built; its message is one line meant for the user."""
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """One training run.
-
-    setting: ``onestep`` (episodes of one throw; each of the ``designs`` planes in the store keeps
-      its previous throws across episodes) or ``multistep`` (episodes of ``history + 1`` throws of
-      one plane, the history empty at the start of each episode).
-    history: n, the number of previous throws whose latents the agent sees.
-    envs: planes thrown in parallel per training step; ``episodes`` in all, rounded up to whole
-      rounds of ``envs`` episodes (and the rounds to whole chunks of ``log_every`` steps).
-    gradient_steps: SAC gradient steps per training step (G); ``learning_starts`` throws with
-      uniform random actions come first.
-    vae_update_every: k; the VAE takes an Adam step on every k consecutive throws' trajectories.
-    design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
-      training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
-      with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
-    design_filter: keep only designs whose median best miss over random targets, by a grid of
-      ``filter_grid`` launches, is below this (metres; 0: keep all); see ``ppt.oracle``.
-    vae_checkpoint: a pretrained VAE (``experiments/pretrain_vae.py``'s ``vae`` folder) or "".
-    eval_episodes: evaluation episodes over the ``eval_designs`` unseen planes (drawn with
-      ``eval_seed``), every ``eval_every`` chunks; ``checkpoint_every`` chunks a checkpoint, and
-      sooner where ``checkpoint_seconds`` of wall time would pass otherwise (0: chunks only), so
-      an interrupted run loses less than that.
-    """
-
-    setting: str = "multistep"
-    history: int = 5
-    designs: int = 10
-    design_seed: int = 0
-    design_draw: str = "store"
-    design_filter: float = 0.0
-    filter_grid: tuple[int, int, int] = (8, 10, 7)
-    envs: int = 64
-    episodes: int = 3072
-    gradient_steps: int = 16
-    learning_starts: int = 100
-    buffer_size: int = 1_000_000
-    vae_update_every: int = 64
-    vae_checkpoint: str = ""
-    seed: int = 0
-    log_every: int = 12
-    eval_every: int = 4
-    eval_designs: int = 20
-    eval_seed: int = 1
-    eval_episodes: int = 300
-    checkpoint_every: int = 4
-    checkpoint_seconds: float = 60.0
-    keep_checkpoints: int = 3
-    sac: SACConfig = SACConfig()
-    vae: VAEConfig = VAEConfig()
-    task: TaskConfig = TaskConfig()
-    flight: FlightConfig = FlightConfig()
-    physics: PhysicsConfig = PhysicsConfig()
-    ranges: DesignRanges = DesignRanges()
-
-    def __post_init__(self):
-        if self.setting not in SETTINGS:
-            raise ConfigError(f"setting must be one of {SETTINGS}, got {self.setting!r}")
-        positive = ("designs", "envs", "episodes", "log_every", "eval_every", "eval_designs", "eval_episodes")
-        for name in (*positive, "checkpoint_every", "keep_checkpoints", "vae_update_every"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.design_draw not in DESIGN_DRAWS:
-            raise ConfigError(f"design_draw must be one of {DESIGN_DRAWS}, got {self.design_draw!r}")
-        if self.design_draw == "fresh" and self.setting == "onestep":
-            raise ConfigError(
-                "design_draw=fresh needs the multistep setting: a one-step episode would never see its plane again"
-            )
-        if not (0 <= self.history <= 64):
-            raise ConfigError(f"history must be in [0, 64], got {self.history}")
-        if not (np.isfinite(self.design_filter) and self.design_filter >= 0):
-            raise ConfigError(f"design_filter must be >= 0 metres, got {self.design_filter}")
-        if min(self.filter_grid) < 2:
-            raise ConfigError(f"filter_grid needs >= 2 points per axis, got {self.filter_grid}")
-        if self.gradient_steps < 0 or self.learning_starts < 0:
-            raise ConfigError("gradient_steps and learning_starts must be >= 0")
-        k, b = self.vae_update_every, self.envs
-        if b % k and k % b:
-            raise ConfigError(f"vae_update_every ({k}) must divide envs ({b}) or be a multiple of it")
-        if self.buffer_size < self.envs:
-            raise ConfigError(f"buffer_size ({self.buffer_size}) must hold at least one step's {self.envs} throws")
-        if self.gradient_steps and self.learning_starts > self.throws:
-            raise ConfigError(
-                f"learning_starts ({self.learning_starts}) must not exceed the run's {self.throws} throws, or nothing is learned"
-            )
-        if not (np.isfinite(self.checkpoint_seconds) and self.checkpoint_seconds >= 0):
-            raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
-        try:
-            step_fn(self.flight.engine, self.physics.integrator)
-        except ValueError as err:
-            raise ConfigError(
-                f"flight.engine={self.flight.engine} with physics.integrator={self.physics.integrator}: {err}"
-            ) from None
-        if self.eval_episodes % self.eval_designs:
-            raise ConfigError(
-                f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"
-            )
-
-    @property
-    def episode_throws(self) -> int:
-        return 1 if self.setting == "onestep" else self.history + 1
-
-    @property
-    def steps(self) -> int:
-        """Training steps (each throws ``envs`` planes), in whole chunks."""
-        rounds = math.ceil(self.episodes / self.envs) * self.episode_throws
-        return math.ceil(rounds / self.log_every) * self.log_every
-
-    @property
-    def chunks(self) -> int:
-        return self.steps // self.log_every
-
-    @property
-    def throws(self) -> int:
-        return self.steps * self.envs
-
-    @property
-    def replay_capacity(self) -> int:
-        """No larger than the run needs: the buffer of a short run never holds empty slots."""
-        return min(self.buffer_size, self.throws)
+from ppt.learn.config import ConfigError, TrainConfig
 
 
 def _tiny() -> dict:

@@ -18,11 +18,12 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from ppt import checkpoint, learner, oracle, report
-from ppt import vae as vae_lib
-from ppt.config import ConfigError, TrainConfig
-from ppt.model import Fleet, build_fleet
-from ppt.plane import PlaneDesign, sample_designs
+from ppt import checkpoint, oracle, report
+from ppt.learn import learner
+from ppt.learn import vae as vae_lib
+from ppt.learn.config import ConfigError, TrainConfig
+from ppt.sim.model import Fleet, build_fleet
+from ppt.sim.plane import PlaneDesign, sample_designs
 
 SPLITS = {"train": 0, "unseen": 1}
 
@@ -33,7 +34,7 @@ class RunKeys(NamedTuple):
 
     train_designs: jax.Array
     unseen_designs: jax.Array
-    evaluation: jax.Array  # the evaluation's launches and targets (``ppt.learner.evaluation_tasks``)
+    evaluation: jax.Array  # the evaluation's launches and targets (``ppt.learn.learner.evaluation_tasks``)
 
 
 def run_keys(config: TrainConfig) -> RunKeys:

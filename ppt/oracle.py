@@ -7,7 +7,7 @@ Three stages, each batched over every (design, launch, target) pair as one ``thr
    (point-to-segment, so the recording interval matters little);
 2. the cross-entropy method (CEM) over the three launch numbers, started at the grid's launch
    and scored like the reward: the minimal COM-target distance over every physics step, a
-   diverged throw missing by the launch-to-target distance (``ppt.task.reward``);
+   diverged throw missing by the launch-to-target distance (``ppt.learn.task.reward``);
 3. Adam steps on the gradient of that miss through the simulator, from CEM's best. The flight is
    a ``while_loop``, which reverse mode cannot differentiate; with three inputs forward mode
    (one ``jvp`` per launch number) is the cheaper choice anyway.
@@ -30,11 +30,11 @@ import numpy as np
 import optax
 from flax import struct
 
-from ppt import task
-from ppt.model import Fleet, PhysicsConfig, build_fleet
-from ppt.plane import DesignRanges, PlaneDesign, sample_designs
-from ppt.task import TaskConfig
-from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw
+from ppt.learn import task
+from ppt.learn.task import TaskConfig
+from ppt.sim.model import Fleet, PhysicsConfig, build_fleet
+from ppt.sim.plane import DesignRanges, PlaneDesign, sample_designs
+from ppt.sim.throw import ActionBounds, FlightConfig, launch_from_action, throw
 
 DISTANCE_CHUNK = 1 << 22  # grid-distance elements per pair batch: bounds the memory of stage 1
 
@@ -284,7 +284,7 @@ def best_launch_episodes(
     rng: jax.Array,
 ) -> BestLaunch:
     """``best_launch`` of evaluation episodes: design (E,), launch and target (T, E, 3) -> fields
-    (T, E, ...), every throw of every episode as one search (``ppt.learner.evaluation_tasks``)."""
+    (T, E, ...), every throw of every episode as one search (``ppt.learn.learner.evaluation_tasks``)."""
     throws = launch.shape[0]
     found = best_launch(
         fleet, jnp.tile(design, throws), launch.reshape(-1, 3), target.reshape(-1, 3), bounds, flight, config, rng

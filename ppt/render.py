@@ -1,7 +1,7 @@
 """Videos of throws with MuJoCo's own renderer, headless: ``python -m ppt.render RUN_FOLDER``.
 
 A run's clip shows its trained policy's last throw of a few evaluation episodes on each of a few
-unseen planes (``ppt.learner.evaluation_tasks``: the planes and targets the run was scored on). The
+unseen planes (``ppt.learn.learner.evaluation_tasks``: the planes and targets the run was scored on). The
 plane is its MuJoCo model with the free joint at the recorded position and quaternion, interpolated
 to the frame rate; the target is a red ball on a pole, the path flown so far a line with its shadow
 on the ground, and the camera looks from behind the throw, above and a little to its side, as
@@ -31,12 +31,14 @@ import mujoco
 import numpy as np
 
 import ppt
-from ppt import checkpoint, learner
-from ppt.config import ConfigError, TrainConfig, from_dict
+from ppt import checkpoint
+from ppt.config import from_dict
 from ppt.host import build_fleets, run_keys, stage
-from ppt.model import Fleet, build_spec
-from ppt.plane import base_design
-from ppt.throw import Flight, FlightConfig
+from ppt.learn import learner
+from ppt.learn.config import ConfigError, TrainConfig
+from ppt.sim.model import Fleet, build_spec
+from ppt.sim.plane import base_design
+from ppt.sim.throw import Flight, FlightConfig
 
 INSTALL = (
     "install EGL (Debian/Ubuntu: sudo apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) "

@@ -29,18 +29,7 @@ import jax
 import numpy as np
 
 from ppt import checkpoint, render, report
-from ppt.config import (
-    PRESETS,
-    SETTINGS,
-    ConfigError,
-    TrainConfig,
-    configure,
-    default_preset,
-    from_dict,
-    keys_help,
-    split_overrides,
-    to_dict,
-)
+from ppt.config import PRESETS, configure, default_preset, from_dict, keys_help, split_overrides, to_dict
 from ppt.host import (
     SPLITS,
     CSVLog,
@@ -55,8 +44,9 @@ from ppt.host import (
     stage,
     truncate_csv,
 )
-from ppt.learner import Trainer, TrainState, make_train
-from ppt.model import Fleet
+from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
+from ppt.learn.learner import Trainer, TrainState, make_train
+from ppt.sim.model import Fleet
 from ppt.versions import versions
 
 # The library functions that moved to ppt.host and ppt.config stay importable from here.

@@ -5,8 +5,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from ppt.model import PhysicsConfig, build_mj_model
-from ppt.plane import PlaneDesign, plane_geometry
+from ppt.sim.model import PhysicsConfig, build_mj_model
+from ppt.sim.plane import PlaneDesign, plane_geometry
 
 
 def random_states(rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:

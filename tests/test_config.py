@@ -5,18 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from ppt.config import (
-    ConfigError,
-    TrainConfig,
-    _convert,
-    configure,
-    from_dict,
-    override,
-    preset,
-    split_overrides,
-    to_dict,
-)
+from ppt.config import _convert, configure, from_dict, override, preset, split_overrides, to_dict
 from ppt.host import checkpoint_due
+from ppt.learn.config import ConfigError, TrainConfig
 from ppt.train import main
 
 

@@ -19,13 +19,14 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
 import ppt.envs  # noqa: F401  (registers the environments)
-from ppt import checkpoint, learner, task
-from ppt import replay as rb
-from ppt import vae as vae_lib
+from ppt import checkpoint
 from ppt.envs import core
-from ppt.model import PhysicsConfig
-from ppt.throw import FlightConfig, launch_from_action
-from ppt.vae import VAEConfig
+from ppt.learn import learner, task
+from ppt.learn import replay as rb
+from ppt.learn import vae as vae_lib
+from ppt.learn.vae import VAEConfig
+from ppt.sim.model import PhysicsConfig
+from ppt.sim.throw import FlightConfig, launch_from_action
 
 TINY = {
     "designs": 3, "history": 2, "flight": FlightConfig(max_time=1.0, record_points=8),

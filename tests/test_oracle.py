@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ppt import oracle
-from ppt.model import PhysicsConfig, build_fleet
+from ppt.learn.task import TaskConfig
 from ppt.oracle import (
     SearchConfig,
     action_grid,
@@ -15,9 +15,9 @@ from ppt.oracle import (
     launch_miss,
     segment_distance,
 )
-from ppt.plane import DesignRanges, base_design
-from ppt.task import TaskConfig
-from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw
+from ppt.sim.model import PhysicsConfig, build_fleet
+from ppt.sim.plane import DesignRanges, base_design
+from ppt.sim.throw import ActionBounds, FlightConfig, launch_from_action, throw
 
 FLIGHT = FlightConfig(max_time=1.5, record_points=16)
 # Speeds up to 16 m/s: the planted launch at 14 m/s lies outside the default bounds (12 m/s).

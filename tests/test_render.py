@@ -15,11 +15,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from ppt import learner, render
+from ppt import render
 from ppt.config import override, preset
 from ppt.host import build_fleets, run_keys
-from ppt.model import build_fleet, build_mj_model
-from ppt.plane import DesignRanges, PlaneDesign, sample_designs
+from ppt.learn import learner
+from ppt.sim.model import build_fleet, build_mj_model
+from ppt.sim.plane import DesignRanges, PlaneDesign, sample_designs
 
 CLIP = render.ClipConfig(width=160, height=120, fps=20.0, hold=0.25)
 DESIGNS = sample_designs(jax.random.PRNGKey(0), 2, DesignRanges())
@@ -163,7 +164,7 @@ def test_clips_are_written_as_gifs_and_refused_in_other_formats(frames, tmp_path
 
 
 def test_the_policys_filmed_throws_are_the_evaluations(tmp_path):
-    config = override(preset("tiny", "multistep"), [])  # tests/test_learner.py's programs: compiled once
+    config = override(preset("tiny", "multistep"), [])  # tests/learn/test_learner.py's programs: compiled once
     fleets = build_fleets(config)
     trainer = learner.make_train(config, fleets[0])
     state, rng = jax.jit(trainer.init)(jax.random.PRNGKey(0)), run_keys(config).evaluation

@@ -161,8 +161,9 @@ def test_each_draw_has_its_own_key():
 
 
 def test_pretrained_vae_is_loaded_and_a_mismatched_one_is_refused(tmp_path, capsys):
-    from ppt import checkpoint, vae
+    from ppt import checkpoint
     from ppt.host import load_vae
+    from ppt.learn import vae
 
     config = preset("tiny")
     points = config.flight.record_points

@@ -1,6 +1,6 @@
 """Mutation check of the learner's modules: ``make mutation [ARGS="--modules replay task"]``.
 
-For each module (``ppt/<name>.py``) cosmic-ray plants one fault at a time (an operator swapped, a
+For each module (``ppt/learn/<name>.py``) cosmic-ray plants one fault at a time (an operator swapped, a
 comparison turned, a number changed, a condition negated) and runs that module's fast tests; a
 fault no test notices is a *survivor*. Cosmic-ray edits the files it mutates, so everything runs
 in a scratch copy of the tree (``.cache/mutation/tree``): an interrupted run never leaves a
@@ -26,10 +26,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / ".cache" / "mutation"
 MODULES = {
-    "replay": "tests/test_replay.py",
-    "task": "tests/test_task.py",
-    "sac": "tests/test_sac.py",
-    "learner": "tests/test_learner.py",
+    "replay": "tests/learn/test_replay.py",
+    "task": "tests/learn/test_task.py",
+    "sac": "tests/learn/test_sac.py",
+    "learner": "tests/learn/test_learner.py",
 }
 KEEP = re.compile(
     r"core/(ReplaceBinaryOperator_(Add|Sub|Mul|Div)_(Add|Sub|Mul|Div)"
@@ -70,7 +70,7 @@ def write_config(tree: Path, module: str, timeout: float) -> Path:
     config = tree / f"mutation-{module}.toml"
     excluded = ", ".join(json.dumps(e) for e in excluded_operators())
     config.write_text(
-        f'[cosmic-ray]\nmodule-path = "ppt/{module}.py"\ntimeout = {timeout}\nexcluded-modules = []\n'
+        f'[cosmic-ray]\nmodule-path = "ppt/learn/{module}.py"\ntimeout = {timeout}\nexcluded-modules = []\n'
         f'test-command = "{sys.executable} -m pytest -x -q -p no:cacheprovider -p no:xdist {tests}"\n\n'
         '[cosmic-ray.distributor]\nname = "local"\n\n'
         f"[cosmic-ray.filters.operators-filter]\nexclude-operators = [{excluded}]\n"
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     tree = WORK / "tree"
     copy_tree(tree)
     for module in args.modules:
-        print(f"mutating ppt/{module}.py against {MODULES[module]} ...", flush=True)
+        print(f"mutating ppt/learn/{module}.py against {MODULES[module]} ...", flush=True)
         r = mutate(module, tree, args.timeout)
         print(f"  {r['counts']} in {r['seconds']:.0f} s; survivors:", flush=True)
         for s in r["survivors"]:

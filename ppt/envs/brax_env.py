@@ -30,8 +30,8 @@ from brax.envs import register_environment
 from brax.envs.base import Env, State
 
 from ppt.envs import core
-from ppt.task import TASK_FEATURES
-from ppt.throw import TRAJECTORY_FEATURES
+from ppt.learn.task import TASK_FEATURES
+from ppt.sim.throw import TRAJECTORY_FEATURES
 
 
 def _device_put_replicated(x, devices):
@@ -97,7 +97,7 @@ class BraxEnv(Env):
 
     @property
     def backend(self) -> str:
-        """ppt's flight engine (``ppt.dynamics``): ``freebody`` or ``mjx``."""
+        """ppt's flight engine (``ppt.sim.dynamics``): ``freebody`` or ``mjx``."""
         return self.setup.config.flight.engine
 
 

@@ -3,7 +3,7 @@
 Every environment's state is an ``EnvState`` with a leading axis of B environments: Gymnasium's
 single environment is a batch of one, its vector environment a batch of N thrown in one call of
 the simulator, and Brax's environment a batch of one under Brax's own ``vmap``. The task is ppt's
-own: each piece calls the learner's function for it (``ppt.learner.new_envs`` for an episode's
+own: each piece calls the learner's function for it (``ppt.learn.learner.new_envs`` for an episode's
 plane and targets, ``fly`` for the throw, ``encode_available`` for the history latents), so an
 environment sees exactly what the learner's agent sees.
 
@@ -24,14 +24,15 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ppt import host, learner
-from ppt import task as ppt_task
-from ppt import vae as vae_lib
-from ppt.config import TrainConfig
-from ppt.model import Fleet, PhysicsConfig, build_fleet
-from ppt.plane import DesignRanges, PlaneDesign
-from ppt.throw import TRAJECTORY_FEATURES, Flight, FlightConfig
-from ppt.vae import VAEConfig
+from ppt import host
+from ppt.learn import learner
+from ppt.learn import task as ppt_task
+from ppt.learn import vae as vae_lib
+from ppt.learn.config import TrainConfig
+from ppt.learn.vae import VAEConfig
+from ppt.sim.model import Fleet, PhysicsConfig, build_fleet
+from ppt.sim.plane import DesignRanges, PlaneDesign
+from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, FlightConfig
 
 ACTION_DIM = learner.ACTION_DIM
 PLANES = ("train", "unseen")
@@ -59,7 +60,7 @@ class Spec:
         return 1 if self.setting == "onestep" else self.history + 1
 
     def learner_config(self) -> TrainConfig:
-        """The learner's config of one environment, for ``ppt.learner``'s functions."""
+        """The learner's config of one environment, for ``ppt.learn.learner``'s functions."""
         return TrainConfig(
             setting=self.setting, history=self.history, designs=self.designs, design_draw=self.design_draw,
             envs=1, gradient_steps=0, vae_update_every=1, task=self.task, flight=self.flight, vae=self.vae,
@@ -240,7 +241,7 @@ def step(
     the simulator; environments not ``active`` (B,) keep their state. The throw joins its slot's
     history and the next throw's targets are drawn, as the learner draws them. With ``restart`` an
     episode that ends begins the next one at once, its plane from that draw (the learner's
-    ``advance_envs``). Returns the state, the flight, the reward (B,) (``ppt.task.reward``) and
+    ``advance_envs``). Returns the state, the flight, the reward (B,) (``ppt.learn.task.reward``) and
     whether the episode ended (B,)."""
     config = spec.learner_config()
     flight = learner.fly(fleet, state.design, action, state.launch, state.target, config)
@@ -251,7 +252,7 @@ def step(
     if spec.history:
         rows, slot = jnp.arange(state.design.shape[0]), _slot(spec, state)
 
-        def shift(buf, new):  # the oldest throw drops out, the newest goes last (as ppt.replay.shift_in)
+        def shift(buf, new):  # the oldest throw drops out, the newest goes last (as ppt.learn.replay.shift_in)
             return buf.at[rows, slot].set(jnp.concatenate([buf[rows, slot, 1:], new[:, None]], axis=1))
 
         stepped = stepped.replace(

@@ -10,8 +10,8 @@ keyword arguments of ``ppt.envs.core.make_setup`` (``designs``, ``history``, ``d
 Observation: with a VAE, the paper's state exactly as ppt's learner builds it, a Box
 (6 + n * latent,); without one (and n > 0) a Dict of the task features ``task`` (6,), the previous
 trajectories ``trajectory`` (n, T, 10) and their validity ``mask`` (n, T), oldest throw first, a
-missing throw all zeros. Action: Box(-1, 1, (3,)), scaled by ``ppt.task.scale_action``. Reward:
-``ppt.task.reward`` (minus the miss in metres). Episodes end by termination, never truncation.
+missing throw all zeros. Action: Box(-1, 1, (3,)), scaled by ``ppt.learn.task.scale_action``. Reward:
+``ppt.learn.task.reward`` (minus the miss in metres). Episodes end by termination, never truncation.
 
 Seeding: ``reset(seed=s)`` seeds ``np_random`` and starts over, the plane store emptied, so a seed
 reproduces everything after it; ``reset()`` begins the next episode and keeps the store. Each
@@ -41,8 +41,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ppt.envs import core
-from ppt.task import TASK_FEATURES
-from ppt.throw import TRAJECTORY_FEATURES
+from ppt.learn.task import TASK_FEATURES
+from ppt.sim.throw import TRAJECTORY_FEATURES
 
 RENDER_SIZE = (360, 720)  # (H, W) pixels of a rendered frame
 METADATA = {"render_modes": ["rgb_array"], "render_fps": 2}  # a frame per throw

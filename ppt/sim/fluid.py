@@ -5,7 +5,7 @@ needs MuJoCo's ellipsoid model: per geom, added mass, viscous (Stokes) resistanc
 slender quadratic drag, angular drag, Kutta-Joukowski lift and Magnus lift (MuJoCo's
 documentation, "Fluid forces"). Both are written here term by term after MuJoCo C
 (``engine_passive.c``), each force applied at the element's own centre, and checked against
-MuJoCo C's ``qfrc_fluid`` in tests/test_fluid.py.
+MuJoCo C's ``qfrc_fluid`` in tests/sim/test_fluid.py.
 
 An *element* is a frame that the model computes a local force in: a geom (ellipsoid model) or
 the body's principal-inertia frame (inertia-box model). Every function here acts on one world;
@@ -17,8 +17,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ppt.model import Fleet
-from ppt.rotation import quat_to_mat
+from ppt.sim.model import Fleet
+from ppt.sim.rotation import quat_to_mat
 
 MINVAL = 1e-15  # MuJoCo's mjMINVAL
 PLANE_BODY = 1  # body 0 is the world
@@ -109,7 +109,7 @@ def _inertia_box_local_force(
 def fluid_qfrc(world: Fleet, qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     """Generalized fluid force (6,) on the plane's free joint at state qpos (7,), qvel (6,).
 
-    The plane's frame is at its COM (``ppt.model``), so a point's velocity is v + w x (p - x).
+    The plane's frame is at its COM (``ppt.sim.model``), so a point's velocity is v + w x (p - x).
     Free-joint convention: qvel[:3] world linear velocity, qvel[3:] body-frame angular velocity;
     the rotational part of the result is a body-frame torque, as in MuJoCo.
     """

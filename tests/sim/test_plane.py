@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppt.plane import (
+from ppt.sim.plane import (
     VERTEX_NAMES,
     DesignRanges,
     PaperSpec,

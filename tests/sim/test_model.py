@@ -6,8 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from ppt.model import PhysicsConfig, build_fleet, build_mj_model, to_mjcf
-from ppt.plane import sample_designs
+from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model, to_mjcf
+from ppt.sim.plane import sample_designs
 
 
 def test_mjcf_export_loads_in_plain_mujoco_and_is_the_same_model():

@@ -6,7 +6,7 @@ Each paper panel is a thin ellipsoid geom that carries MuJoCo's ellipsoid fluid 
 (``fluidshape="ellipsoid"``); the two extra masses are small massless spheres for show.
 
 MJX's JAX backend ignores the ellipsoid model (it has only the inertia box), so ppt computes fluid
-forces itself (``ppt.fluid``). The batched ``mjx.Model`` in a ``Fleet`` is made from models without
+forces itself (``ppt.sim.fluid``). The batched ``mjx.Model`` in a ``Fleet`` is made from models without
 air, so MJX's own fluid forces are compiled out, and then given the real air back in its ``opt``
 leaves, which ppt's fluid reads; the fleet keeps MuJoCo's per-geom fluid coefficients beside it.
 ``build_mj_model`` (MuJoCo C) keeps the real air: it is the reference that ppt must match.
@@ -24,7 +24,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from ppt.plane import PANELS, PaperSpec, PlaneDesign, plane_geometry
+from ppt.sim.plane import PANELS, PaperSpec, PlaneDesign, plane_geometry
 
 FLUID_MODELS = ("ellipsoid", "inertia_box")
 INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "rk4": mujoco.mjtIntegrator.mjINT_RK4}
@@ -153,7 +153,7 @@ class Fleet:
       MJX stores them as static NumPy data, which cannot vary across a batch.
     surface_vertices: (D, 8, 3) corners of the paper in the body frame, for the ground test.
     timestep: the physics step, static because it sets loop lengths; every engine steps with it
-      (``ppt.dynamics``), and ``model.opt.timestep`` is not read.
+      (``ppt.sim.dynamics``), and ``model.opt.timestep`` is not read.
     """
 
     model: mjx.Model

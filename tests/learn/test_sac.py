@@ -3,8 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppt import sac
-from ppt.networks import Critics, sample_tanh_gaussian
+from ppt.learn import sac
+from ppt.learn.networks import Critics, sample_tanh_gaussian
 
 CONFIG = sac.SACConfig(hidden=(64, 64), batch_size=128, learning_rate=1e-3)
 

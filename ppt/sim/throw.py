@@ -25,9 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ppt.dynamics import step_fn
-from ppt.model import Fleet
-from ppt.rotation import axis_angle, bank_angle, quat_mul, quat_to_mat
+from ppt.sim.dynamics import step_fn
+from ppt.sim.model import Fleet
+from ppt.sim.rotation import axis_angle, bank_angle, quat_mul, quat_to_mat
 
 TRAJECTORY_FEATURES = 10  # position (3), velocity (3), orientation quaternion (4)
 
@@ -67,7 +67,7 @@ class FlightConfig:
 
     max_time: float = 6.0  # s
     record_points: int = 64  # trajectory length
-    engine: str = "freebody"  # see ppt.dynamics
+    engine: str = "freebody"  # see ppt.sim.dynamics
     unroll: int = 1  # physics steps unrolled per loop iteration (speed on GPUs, compile time)
 
     def __post_init__(self):

@@ -20,7 +20,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from ppt.networks import Actor, Critics, deterministic_action, sample_tanh_gaussian
+from ppt.learn.networks import Actor, Critics, deterministic_action, sample_tanh_gaussian
 
 
 @dataclasses.dataclass(frozen=True)

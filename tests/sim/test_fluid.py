@@ -9,11 +9,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from helpers import random_states
 
-from ppt.fluid import fluid_qfrc
-from ppt.model import PhysicsConfig, build_fleet, build_mj_model
-from ppt.plane import sample_designs
+from ppt.sim.fluid import fluid_qfrc
+from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model
+from ppt.sim.plane import sample_designs
+from tests.helpers import random_states
 
 DESIGNS, STATES_PER_DESIGN = 20, 50  # 1,000 states
 

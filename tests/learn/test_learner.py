@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppt import learner, sac, task, vae
-from ppt import replay as rb
 from ppt.config import override, preset
 from ppt.host import build_fleets
-from ppt.learner import make_train, push_store
+from ppt.learn import learner, sac, task, vae
+from ppt.learn import replay as rb
+from ppt.learn.learner import make_train, push_store
 
 POINTS, LATENT = 8, 4
 

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ppt.task import TASK_FEATURES
+from ppt.learn.task import TASK_FEATURES
 
 MISSING = -1  # id of an empty history slot
 

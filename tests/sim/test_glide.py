@@ -8,11 +8,11 @@ import mujoco
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
 import glide_polar  # noqa: E402
 
-from ppt.model import PhysicsConfig, build_fleet, build_mj_model  # noqa: E402
-from ppt.plane import base_design  # noqa: E402
+from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model  # noqa: E402
+from ppt.sim.plane import base_design  # noqa: E402
 
 ALPHAS = np.array([-8.0, -2.0, 0.0, 3.0, 5.0, 8.0, 15.0, 25.0, 40.0])
 

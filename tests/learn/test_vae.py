@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppt import checkpoint, vae
+from ppt import checkpoint
+from ppt.learn import vae
 
 CONFIG = vae.VAEConfig()
 

@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from ppt.fluid import PLANE_BODY, fluid_qfrc
-from ppt.model import Fleet
-from ppt.rotation import mat_mul, mat_vec, quat_integrate, quat_to_mat
+from ppt.sim.fluid import PLANE_BODY, fluid_qfrc
+from ppt.sim.model import Fleet
+from ppt.sim.rotation import mat_mul, mat_vec, quat_integrate, quat_to_mat
 
 ENGINES = ("freebody", "mjx")
 State = tuple[jax.Array, jax.Array]  # (qpos (7,), qvel (6,))

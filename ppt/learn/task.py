@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppt.throw import ActionBounds, Flight
+from ppt.sim.throw import ActionBounds, Flight
 
 TASK_FEATURES = 6  # z_initial, z_target, d, v (3)
 

@@ -5,11 +5,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from helpers import random_states
 
-from ppt.dynamics import qacc, step_fn
-from ppt.model import PhysicsConfig, build_fleet, build_mj_model
-from ppt.plane import sample_designs
+from ppt.sim.dynamics import qacc, step_fn
+from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model
+from ppt.sim.plane import sample_designs
+from tests.helpers import random_states
 
 DESIGNS, STATES = 6, 20
 

@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppt import replay as rb
+from ppt.learn import replay as rb
 
 
 def _add(r, ids_from, count, history):

@@ -4,12 +4,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import mujoco_throw
 
-from ppt.model import PhysicsConfig, build_fleet
-from ppt.plane import base_design
-from ppt.rotation import axis_angle, quat_mul, quat_to_mat
-from ppt.throw import ActionBounds, FlightConfig, launch_from_action, throw, upright
+from ppt.sim.model import PhysicsConfig, build_fleet
+from ppt.sim.plane import base_design
+from ppt.sim.rotation import axis_angle, quat_mul, quat_to_mat
+from ppt.sim.throw import ActionBounds, FlightConfig, launch_from_action, throw, upright
+from tests.helpers import mujoco_throw
 
 LAUNCH = jnp.array([0.0, 0.0, 3.0])
 GLIDES = [[5.0, 0.0, 6.0], [5.0, 0.0, 8.0], [5.0, 0.0, 10.0], [10.0, 15.0, 8.0], [0.0, -20.0, 9.0]]

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from ppt.throw import TRAJECTORY_FEATURES
+from ppt.sim.throw import TRAJECTORY_FEATURES
 
 MIN_RECON_STD = 1e-2  # normalized units: 1% of the data's spread
 

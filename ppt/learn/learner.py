@@ -26,11 +26,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ppt import replay as rb
-from ppt import sac, task, vae
-from ppt.config import TrainConfig
-from ppt.model import Fleet
-from ppt.throw import TRAJECTORY_FEATURES, Flight, launch_from_action, throw
+from ppt.learn import replay as rb
+from ppt.learn import sac, task, vae
+from ppt.learn.config import TrainConfig
+from ppt.sim.model import Fleet
+from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, launch_from_action, throw
 
 ACTION_DIM = 3
 LATENT_CHUNK = 1024  # replay slots per encoder call of latent_table

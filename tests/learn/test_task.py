@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppt import task
-from ppt.throw import ActionBounds, Flight
+from ppt.learn import task
+from ppt.sim.throw import ActionBounds, Flight
 
 
 def test_targets_follow_the_paper_distribution():
@@ -30,7 +30,7 @@ def test_task_features_normalize_direction_by_l1():
 
 
 def test_observation_appends_the_latents_oldest_first():
-    """(Missing throws' latents are zeroed where they are encoded: tests/test_learner.py.)"""
+    """(Missing throws' latents are zeroed where they are encoded: tests/learn/test_learner.py.)"""
     features = jnp.arange(2 * task.TASK_FEATURES, dtype=jnp.float32).reshape(2, task.TASK_FEATURES)
     latents = jnp.arange(2 * 5 * 8, dtype=jnp.float32).reshape(2, 5, 8) + 100
     obs = np.asarray(task.observation(features, latents))
