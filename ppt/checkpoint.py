@@ -29,13 +29,19 @@ class MismatchError(CheckpointError):
         self.stored = stored
 
 
+def _stored(tree: Any) -> Any:
+    """``tree`` without its zero-size leaves (None there), which orbax cannot write; their shape
+    and dtype alone say what they hold, and ``load`` takes them from its ``like``."""
+    return jax.tree.map(lambda x: x if np.size(x) else None, tree)
+
+
 def save(path: str | Path, tree: Any) -> Path:
     """Write ``tree`` to the directory ``path`` (absolute or not); refuses to overwrite."""
     path = Path(path).resolve()
     if path.exists():
         raise FileExistsError(f"checkpoint {path} exists; choose a new path")
     with ocp.StandardCheckpointer() as checkpointer:
-        checkpointer.save(path, tree)
+        checkpointer.save(path, _stored(tree))
     return path
 
 
@@ -50,10 +56,12 @@ def stored_arrays(path: str | Path) -> Arrays:
 
 
 def expected_arrays(like: Any) -> Arrays:
-    """The arrays of ``like`` under the names orbax stores them by."""
+    """The non-empty arrays of ``like`` under the names orbax stores them by."""
     flat, _ = jax.tree_util.tree_flatten_with_path(like)
     return {
-        ".".join(map(str, ocp.tree.str_keypath(path))): (tuple(np.shape(x)), str(np.dtype(x.dtype))) for path, x in flat
+        ".".join(map(str, ocp.tree.str_keypath(path))): (tuple(np.shape(x)), str(np.dtype(x.dtype)))
+        for path, x in flat
+        if np.size(x)
     }
 
 
@@ -80,9 +88,11 @@ def load(path: str | Path, like: Any) -> Any:
     if found:
         more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
         raise MismatchError(f"checkpoint {path} does not match the expected structure: {found[0]}{more}", stored)
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _stored(like))
     try:
         with ocp.StandardCheckpointer() as checkpointer:
-            return checkpointer.restore(path, abstract)
+            restored = iter(jax.tree.leaves(checkpointer.restore(path, abstract)))
     except Exception as err:  # orbax raises several types for corrupt files
         raise CheckpointError(f"checkpoint {path} is corrupt: its arrays cannot be read") from err
+    leaves, treedef = jax.tree.flatten(like)
+    return treedef.unflatten([next(restored) if np.size(x) else x for x in leaves])
