@@ -26,10 +26,10 @@ from ppt import report
 from ppt.config import PRESETS, default_preset, override, preset
 from ppt.host import build_fleets, default_search, evaluation_best_launch, run_keys
 from ppt.learn.config import SETTINGS
-from ppt.oracle import CHEAP, THOROUGH
+from ppt.oracle import CHEAP, MEDIUM, THOROUGH
 from ppt.versions import versions
 
-SEARCHES = {"cheap": CHEAP, "thorough": THOROUGH}
+SEARCHES = {"cheap": CHEAP, "medium": MEDIUM, "thorough": THOROUGH}
 WITHIN = 0.10  # metres
 
 

@@ -40,12 +40,12 @@ import numpy as np  # noqa: E402
 from ppt.config import override, split_overrides, to_dict  # noqa: E402
 from ppt.learn import task  # noqa: E402
 from ppt.learn.config import ConfigError, TrainConfig  # noqa: E402
-from ppt.oracle import CHEAP, THOROUGH, best_launch  # noqa: E402
+from ppt.oracle import CHEAP, MEDIUM, THOROUGH, best_launch  # noqa: E402
 from ppt.sim.model import build_fleet  # noqa: E402
 from ppt.sim.plane import sample_designs, vertex_index  # noqa: E402
 from ppt.versions import versions  # noqa: E402
 
-SEARCHES = {"cheap": CHEAP, "thorough": THOROUGH}
+SEARCHES = {"cheap": CHEAP, "medium": MEDIUM, "thorough": THOROUGH}
 WITHIN = 0.10  # metres
 
 

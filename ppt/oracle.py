@@ -72,6 +72,8 @@ class SearchConfig:
 
 # The CPU's evaluation (20 designs x 1,800 pairs): about 12,500 throws; 115 s on 2 shared cores (load 5).
 CHEAP = SearchConfig(grid=(5, 7, 5), population=4, elites=1, iterations=1)
+# A CPU's range search: a finer grid and three CEM rounds, about 2,000 grid throws per design and 150 per pair.
+MEDIUM = SearchConfig(grid=(12, 15, 11), population=16, elites=4, iterations=3)
 # For a GPU: about 760,000 throws and 8 forward-mode gradient steps per pair at that size.
 THOROUGH = SearchConfig(grid=(14, 19, 13), population=64, elites=8, iterations=6, gradient_steps=8, learning_rate=0.01)
 
