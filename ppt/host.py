@@ -56,6 +56,22 @@ def stage(message: str, show: bool = True) -> Iterator[None]:
         print(f"  done in {time.perf_counter() - started:.1f} s", flush=True)
 
 
+class Clock:
+    """Wall seconds per named phase of a run (compile, train, evaluate, ...), for ``timing.json``:
+    compile time told apart from run time."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - started
+
+
 def sample_plane_sets(config: TrainConfig, progress: bool = False) -> tuple[PlaneDesign, PlaneDesign, dict]:
     """The training designs (``design_seed``) and the unseen ones (``eval_seed``), same ranges,
     both through the same reachability filter when ``design_filter`` > 0."""
@@ -263,13 +279,15 @@ def run_chunks(
     timing: CSVLog | None = None,
     seeds: int | None = None,
     progress: bool = True,
+    clock: Clock | None = None,
 ) -> tuple[Any, dict[str, np.ndarray] | None]:
     """Advance ``state`` from ``start_step`` to the end of the run, chunk by chunk, logging each
     chunk's metrics into ``logs``, evaluating (``evaluate``: state -> rewards per split) every
     ``eval_every`` chunks and at the end, and calling ``save`` when a checkpoint is due.
 
     seeds: the size of a leading seed axis of the metrics and rewards (one log per seed), or None.
-    progress: a progress bar; otherwise a line per chunk. Returns the state and the last rewards.
+    progress: a progress bar; otherwise a line per chunk. clock: times the phases train, evaluate
+    and checkpoint. Returns the state and the last rewards.
     """
     from tqdm import tqdm
 
@@ -278,11 +296,13 @@ def run_chunks(
     bar = tqdm(total=c.throws * (seeds or 1), initial=start_step * c.envs * (seeds or 1), unit="throw",
                disable=not progress, dynamic_ncols=True)  # fmt: skip
     step, rewards, saved_at = start_step, None, time.perf_counter()
+    clock = clock or Clock()
     try:
         for index in range(start_step // c.log_every, c.chunks):
             started = time.perf_counter()
-            state, metrics = chunk(state)
-            metrics = {k: to_host(v) for k, v in metrics.items()}
+            with clock.phase("train"):
+                state, metrics = chunk(state)
+                metrics = {k: to_host(v) for k, v in metrics.items()}
             elapsed = time.perf_counter() - started
             for i, log in enumerate(logs):
                 log.chunk(split(metrics, i), step)
@@ -290,12 +310,14 @@ def run_chunks(
             if timing is not None:
                 timing.write([{"step": step, "seconds": repr(elapsed), "throws_per_s": repr(per_chunk / elapsed)}])
             if (index + 1) % c.eval_every == 0 or index + 1 == c.chunks:
-                rewards = evaluate(state)
+                with clock.phase("evaluate"):
+                    rewards = evaluate(state)
                 for i, log in enumerate(logs):
                     log.evaluation(split(rewards, i), step)
             saved = save is not None and checkpoint_due(c, index, time.perf_counter() - saved_at, elapsed)
             if saved:
-                save(state, step)
+                with clock.phase("checkpoint"):
+                    save(state, step)
                 saved_at = time.perf_counter()
             status = {"miss_m": f"{float(np.nanmean(metrics['miss'])):.2f}", "throws/s": f"{per_chunk / elapsed:.0f}"}
             if progress:

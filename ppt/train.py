@@ -32,6 +32,7 @@ from ppt import checkpoint, render, report
 from ppt.config import PRESETS, configure, default_preset, from_dict, keys_help, split_overrides, to_dict
 from ppt.host import (
     SPLITS,
+    Clock,
     CSVLog,
     RunLog,
     best_launch_misses,
@@ -69,6 +70,7 @@ class Runner:
     def __init__(self, config: TrainConfig, run_dir: Path, trainer: Trainer, fleets: tuple[Fleet, Fleet]):
         self.config, self.run_dir, self.trainer, self.fleets = config, Path(run_dir), trainer, fleets
         self.eval_rng = run_keys(config).evaluation
+        self.clock = Clock()
 
     def save(self, state: TrainState, step: int) -> None:
         folder = self.run_dir / "checkpoints"
@@ -108,7 +110,10 @@ class Runner:
 
     def compile(self, state: TrainState | None) -> tuple[TrainState, dict]:
         """The initial state where none was restored, and the compiled chunk and evaluations."""
-        with stage("compiling the training step and the evaluation (cached after the first time)"):
+        with (
+            self.clock.phase("compile"),
+            stage("compiling the training step and the evaluation (cached after the first time)"),
+        ):
             if state is None:
                 state = jax.jit(self.trainer.init)(jax.random.PRNGKey(self.config.seed))
             evaluate = jax.jit(self.trainer.evaluate)
@@ -133,7 +138,7 @@ class Runner:
         evaluate = functools.partial(self.evaluate, programs)
         try:
             return run_chunks(self.config, programs["chunk"], evaluate, state, step, [log], save=self.save,
-                              timing=CSVLog(self.run_dir / "timing.csv"), progress=progress)  # fmt: skip
+                              timing=CSVLog(self.run_dir / "timing.csv"), progress=progress, clock=self.clock)  # fmt: skip
         finally:
             log.close()
 
@@ -141,7 +146,10 @@ class Runner:
         """The final evaluation's tables, beside the best launch on the same unseen planes and
         targets, and the run's figures."""
         summary = {split: report.summarize(r) for split, r in rewards.items()}
-        with stage("searching the best launch for each unseen plane and target (what the planes allow)"):
+        with (
+            self.clock.phase("best_launch"),
+            stage("searching the best launch for each unseen plane and target (what the planes allow)"),
+        ):
             best = best_launch_misses(self.config, self.fleets[1], self.eval_rng, default_search())
         summary["unseen_best_launch"] = report.summarize(-best)
         table = report.evaluation_table(self.config.setting, self.config.history, summary["unseen"])
@@ -210,6 +218,14 @@ def interrupted(run_dir: Path | None) -> str:
     return f"interrupted; continue {where} with: python -m ppt.train --resume {run_dir}"
 
 
+def write_timing(run_dir: Path, clock: Clock, planes_seconds: float, total_seconds: float) -> None:
+    """``timing.json``: this invocation's wall seconds per phase (the planes' MuJoCo models,
+    compile, train, evaluate, checkpoint, best_launch, clip) and in all; ``timing.csv`` has each
+    chunk's. A resumed run rewrites it with its own invocation's."""
+    phases = {"planes": planes_seconds, **clock.seconds}
+    (run_dir / "timing.json").write_text(json.dumps({**phases, "total": total_seconds}, indent=2))
+
+
 def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     vae_state = load_vae(config)
     if not args.resume:
@@ -217,7 +233,9 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
         (run_dir / "config.json").write_text(json.dumps(to_dict(config), indent=2))
         (run_dir / "versions.json").write_text(json.dumps(versions(), indent=2))
     print(f"run folder: {run_dir}  ({config.setting}, {config.throws} throws, {jax.default_backend()})", flush=True)
+    started = time.perf_counter()
     fleets = build_fleets(config, progress=True)
+    planes_seconds = time.perf_counter() - started
     runner = Runner(config, run_dir, make_train(config, fleets[0], vae_state), fleets)
     state, step = runner.restore(args.from_step) if args.resume else (None, 0)
     if state is not None:
@@ -227,7 +245,9 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     if rewards is None:  # a finished run resumed: its final evaluation again
         rewards = runner.evaluate(programs, state)
     summary = runner.finish(rewards)
-    render.clip_after_training(config, state, fleets[1], runner.eval_rng, run_dir)  # figures/throws.gif
+    with runner.clock.phase("clip"):
+        render.clip_after_training(config, state, fleets[1], runner.eval_rng, run_dir)  # figures/throws.gif
+    write_timing(run_dir, runner.clock, planes_seconds, time.perf_counter() - started)
     print((run_dir / "evaluation.md").read_text())
     last, throw = summary["unseen"][max(summary["unseen"])], max(summary["unseen"])
     best = summary["unseen_best_launch"][throw]

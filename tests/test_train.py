@@ -1,6 +1,7 @@
 """Run folders, resume exactness (after SIGKILL, after Ctrl-C before any checkpoint), checkpoint
 errors in one line, and quiet commands, on the tiny preset."""
 
+import json
 import os
 import shutil
 import signal
@@ -49,6 +50,9 @@ def test_run_folder_has_everything(straight):
     assert list((straight / "tensorboard").iterdir())
     assert [s for s, _ in checkpoints(straight)] == [14, 16, 18]  # keep_checkpoints = 3
     assert "paper reward" in (straight / "evaluation.md").read_text()
+    phases = json.loads((straight / "timing.json").read_text())  # compile apart from run time
+    assert {"planes", "compile", "train", "evaluate", "checkpoint", "best_launch", "clip"} <= set(phases)
+    assert all(v >= 0 for v in phases.values()) and sum(v for k, v in phases.items() if k != "total") <= phases["total"]
 
 
 def _scalar_steps(folder: Path) -> list[tuple[str, int]]:
