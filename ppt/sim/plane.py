@@ -113,6 +113,10 @@ def _default_intervals() -> dict[str, tuple[tuple[float, float], ...]]:
 
 
 RANGE_MODES = ("folded", "independent")
+# The report's ranges of the two parameters it names (wing-tip z of B, B'; winglet z of C, C') and
+# ppt's defaults, their part where folded designs reach the task's targets (docs/physics.md, from
+# experiments/range_search.py): winglets 5 to 17 mm above the wing tips.
+REPORT_WING_TIP_Z, REPORT_WINGLET_Z = (0.04, 0.06), (0.043, 0.063)
 _PAIRS = (("A", "A'"), ("B", "B'"), ("C", "C'"), ("M", "M'"))
 
 
@@ -122,26 +126,29 @@ class DesignRanges:
 
     ``mode="folded"`` (default): a sheet folded by hand is nearly symmetric. One uniform draw per
     left/right pair (A/A', B/B', C/C', M/M') and axis sets both vertices, mirrored in x; every free
-    coordinate then moves by an independent uniform ``asymmetry`` (+-2 mm: how far two folds of one
-    dart differ), so a design may leave its interval by that much. ``mode="independent"``: the
+    coordinate then moves by an independent uniform ``asymmetry`` (+-0.5 mm: two carefully made
+    folds of one dart; at +-2 mm the range search finds the most lopsided designs rolling away from
+    most targets), so a design may leave its interval by that much. ``mode="independent"``: the
     report's draw, every vertex coordinate uniform and independent; most of those designs roll over
     (docs/physics.md measures both).
 
-    Intervals: vertices not named stay at the base design. Defaults: B/B' z in (0.04, 0.06) and
-    C/C' z in (0.043, 0.063), as in the report; B, C x and y within 5 mm of the base; M, M' within
-    1 cm (x) and 2 cm (y). The z of M and M' is not free (they stay on the wing). ``wing_tip_z``
-    and ``winglet_z``, the two parameters the report names, replace the z intervals of B, B' and
-    C, C' (so they can be set from the command line); ``scale`` shrinks (< 1) or widens (> 1) every
-    interval about its midpoint, for parameter-range searches (``scale=0`` draws the midpoints,
-    whose winglets sit 9 mm below the base design's; a collapsed interval gets no asymmetry).
+    Intervals: vertices not named stay at the base design. Defaults: B/B' z in (0.045, 0.05) and
+    C/C' z in (0.055, 0.062), the part of the report's (0.04, 0.06) and (0.043, 0.063) whose
+    designs reach the targets (winglets below the wing tips dive, far above them stall short;
+    ``REPORT_WING_TIP_Z``, ``REPORT_WINGLET_Z``); B, C x and y within 5 mm of the base; M, M'
+    within 1 cm (x) and 2 cm (y). The z of M and M' is not free (they stay on the wing).
+    ``wing_tip_z`` and ``winglet_z``, the two parameters the report names, replace the z intervals
+    of B, B' and C, C' (so they can be set from the command line); ``scale`` shrinks (< 1) or widens
+    (> 1) every interval about its midpoint, for parameter-range searches (``scale=0`` draws the
+    midpoints; a collapsed interval gets no asymmetry).
     """
 
     intervals: Mapping[str, tuple[tuple[float, float], ...]] = dataclasses.field(default_factory=_default_intervals)
-    wing_tip_z: tuple[float, float] = (0.04, 0.06)
-    winglet_z: tuple[float, float] = (0.043, 0.063)
+    wing_tip_z: tuple[float, float] = (0.045, 0.05)
+    winglet_z: tuple[float, float] = (0.055, 0.062)
     scale: float = 1.0
     mode: str = "folded"
-    asymmetry: float = 0.002
+    asymmetry: float = 0.0005
 
     def __post_init__(self):
         for name, box in self.intervals.items():

@@ -1,9 +1,13 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from ppt.sim.plane import (
+    REPORT_WING_TIP_Z,
+    REPORT_WINGLET_Z,
     VERTEX_NAMES,
     DesignRanges,
     PaperSpec,
@@ -28,12 +32,19 @@ def test_base_design_is_symmetric_and_weighs_an_a4_sheet():
     assert 0.012 < geo.panel_area.sum() < 0.04  # a dart's planform from one A4 sheet (0.0625 m^2 folded)
 
 
-def test_default_ranges_are_the_reports():
+REPORT = DesignRanges(wing_tip_z=REPORT_WING_TIP_Z, winglet_z=REPORT_WINGLET_Z, asymmetry=0.002)
+
+
+def test_default_ranges_lie_within_the_reports_with_winglets_above_the_wing_tips():
     lo, hi = DesignRanges().bounds()
+    report_lo, report_hi = REPORT.bounds()
+    assert np.all(lo >= report_lo - 1e-9) and np.all(hi <= report_hi + 1e-9)
     for name in ("B", "B'"):
-        assert (lo[vertex_index(name), 2], hi[vertex_index(name), 2]) == pytest.approx((0.04, 0.06))
+        assert (report_lo[vertex_index(name), 2], report_hi[vertex_index(name), 2]) == pytest.approx((0.04, 0.06))
     for name in ("C", "C'"):
-        assert (lo[vertex_index(name), 2], hi[vertex_index(name), 2]) == pytest.approx((0.043, 0.063))
+        assert (report_lo[vertex_index(name), 2], report_hi[vertex_index(name), 2]) == pytest.approx((0.043, 0.063))
+    winglet_above_tip = lo[vertex_index("C"), 2] - hi[vertex_index("B"), 2]
+    assert winglet_above_tip == pytest.approx(0.005)  # 5 mm at least (docs/physics.md)
     base = np.array(base_design().vertices)
     base[[vertex_index("M"), vertex_index("M'")], 2] = 0.0  # not free: it follows from x and y
     assert np.all(lo <= base + 1e-7) and np.all(base <= hi + 1e-7)
@@ -44,7 +55,7 @@ def _free_mask(lo, hi):
 
 
 def test_independent_designs_are_the_reports_draw_within_ranges_and_reproducible():
-    ranges = DesignRanges(mode="independent")
+    ranges = dataclasses.replace(REPORT, mode="independent")
     designs = sample_designs(jax.random.PRNGKey(0), 256, ranges)
     again = sample_designs(jax.random.PRNGKey(0), 256, ranges)
     np.testing.assert_array_equal(designs.vertices, again.vertices)
@@ -57,9 +68,9 @@ def test_independent_designs_are_the_reports_draw_within_ranges_and_reproducible
     assert np.ptp(left) > 0.015  # spans most of (0.043, 0.063)
 
 
-def test_folded_designs_are_symmetric_draws_plus_millimetres_of_asymmetry():
-    ranges = DesignRanges()
-    assert ranges.mode == "folded" and ranges.asymmetry == 0.002
+@pytest.mark.parametrize("ranges", [REPORT, DesignRanges()], ids=["report", "default"])
+def test_folded_designs_are_symmetric_draws_plus_millimetres_of_asymmetry(ranges):
+    assert ranges.mode == "folded" and DesignRanges().asymmetry == 0.0005
     v = np.asarray(sample_designs(jax.random.PRNGKey(0), 256, ranges).vertices)
     lo, hi = ranges.bounds()
     free = _free_mask(lo, hi)
@@ -69,8 +80,8 @@ def test_folded_designs_are_symmetric_draws_plus_millimetres_of_asymmetry():
         gap = np.abs(v[:, vertex_index(left)] * [-1, 1, 1] - v[:, vertex_index(right)])[:, :2]
         assert gap.max() <= 2 * a + 1e-6, (left, gap.max())  # mirror images within the asymmetry
         assert gap.mean() > a / 3  # but not exact ones
-    left = v[:, vertex_index("C"), 2]
-    assert np.ptp(left) > 0.015  # the symmetric part spans the report's (0.043, 0.063)
+    left, span = v[:, vertex_index("C"), 2], np.subtract(*ranges.winglet_z[::-1])
+    assert np.ptp(left) > 0.75 * span  # the symmetric part spans the winglet range
     exact = np.asarray(sample_designs(jax.random.PRNGKey(0), 8, DesignRanges(asymmetry=0.0)).vertices)
     np.testing.assert_allclose(exact[:, vertex_index("C")] * [-1, 1, 1], exact[:, vertex_index("C'")], atol=1e-7)
 
@@ -93,9 +104,9 @@ def test_scale_zero_draws_the_midpoint_design_whose_winglets_sit_below_the_base(
         midpoint = np.asarray(project_mass_points(jnp.asarray((lo + hi) / 2, jnp.float32)))
         np.testing.assert_allclose(designs, np.broadcast_to(midpoint, designs.shape), atol=1e-7)  # no noise left
     base = np.asarray(base_design().vertices)
-    # The midpoint is not the base design: the report's winglet range is centred 9 mm lower.
-    np.testing.assert_allclose(midpoint[vertex_index("C"), 2], 0.053, atol=1e-7)
-    assert base[vertex_index("C"), 2] - midpoint[vertex_index("C"), 2] == pytest.approx(0.009, abs=1e-6)
+    # The midpoint is not the base design: the default winglet range is centred 3.5 mm lower.
+    np.testing.assert_allclose(midpoint[vertex_index("C"), 2], 0.0585, atol=1e-7)
+    assert base[vertex_index("C"), 2] - midpoint[vertex_index("C"), 2] == pytest.approx(0.0035, abs=1e-6)
     same = [n for n in ("N", "K", "A", "A'") if np.allclose(base[vertex_index(n)], midpoint[vertex_index(n)])]
     assert same == ["N", "K", "A", "A'"]  # vertices without intervals stay at the base
 
