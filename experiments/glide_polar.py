@@ -29,12 +29,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ppt.config import to_dict
 from ppt.oracle import action_grid
 from ppt.sim.fluid import fluid_qfrc
 from ppt.sim.model import Fleet, PhysicsConfig, build_fleet
 from ppt.sim.plane import DesignRanges, PlaneDesign, base_design, sample_designs
 from ppt.sim.rotation import axis_angle
 from ppt.sim.throw import ActionBounds, FlightConfig, launch_from_action, throw, upright
+from ppt.versions import versions
 
 FLAT_PLATE_LD_MAX = (5.0, 7.0)  # Pelletier and Mueller 2000, AR 0.5 to 3, Re 6e4 to 2e5
 PAPER_DART_GLIDE = (4.0, 6.0)
@@ -184,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
             "upright_definition": {"max_bank_deg": args.max_bank, "grid": list(args.grid), "launch_height_m": 3.0},
             "physics": dataclasses.asdict(physics),
             "flat_plate_ld_max": FLAT_PLATE_LD_MAX,
+            "ranges": to_dict(DesignRanges()),
+            "versions": versions(),
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=2))
