@@ -15,6 +15,7 @@
     python experiments/pretrain_vae.py                     # small CPU default
     python experiments/pretrain_vae.py --train-designs 256 --beta 1 0.1 0.01 --json docs/vae_probes_cpu.json
     python experiments/pretrain_vae.py --train-designs 1024 --throws 32 --batch 512   # GPU
+    python experiments/pretrain_vae.py --parts position    # a VAE on positions only (training: vae.parts=position)
 """
 
 from __future__ import annotations
@@ -122,6 +123,15 @@ def train(state, traj, mask, rng, config: vae.VAEConfig, epochs: int, batch: int
     return state, history
 
 
+def feature_groups(parts: str) -> dict[str, slice]:
+    """The groups of ``GROUPS`` a VAE on ``parts`` reconstructs, as columns of what it sees."""
+    if parts == "all":
+        return GROUPS
+    columns = vae.PARTS[parts]
+    name = next(g for g, s in GROUPS.items() if s == columns)
+    return {name: slice(0, columns.stop - columns.start)}
+
+
 def knn_accuracy(train_x, train_y, test_x, test_y, k: int = 5) -> float:
     mean, std = train_x.mean(0), train_x.std(0) + 1e-9
     a, b = (train_x - mean) / std, (test_x - mean) / std
@@ -151,6 +161,9 @@ def main() -> None:
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument(
         "--beta", type=float, nargs="+", default=[1.0], help="KL weight(s); 1 is the paper's ELBO (docs/vae.md)"
+    )
+    parser.add_argument(
+        "--parts", choices=tuple(vae.PARTS), default="all", help="which parts of each point the VAE sees (vae.parts)"
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="run folder (default runs/vae-<time>)")
@@ -200,22 +213,23 @@ def main() -> None:
         run_start = time.perf_counter()
         folder = out if len(args.beta) == 1 else out / f"beta_{beta:g}"
         folder.mkdir(exist_ok=True)
-        config = vae.VAEConfig(learning_rate=args.learning_rate, beta=beta)
+        config = vae.VAEConfig(learning_rate=args.learning_rate, beta=beta, parts=args.parts)
         state = vae.init(k_init, jnp.asarray(traj), jnp.asarray(mask), config)
         state, history = train(state, traj, mask, k_train, config, args.epochs, args.batch, UPDATES[args.weighting])
         checkpoint.save(folder / "vae", state)
 
         # Held-out throws of new designs, in normalized units: per-group error, learned std, NLL, KL.
-        x = state.normalizer(jnp.asarray(p_traj))
+        x = state.normalizer(vae.select(jnp.asarray(p_traj), config))
         mean, recon_log_var, mu, log_var = vae.TrajectoryVAE(config).apply(
             {"params": state.params}, x, jnp.asarray(p_mask), jax.random.PRNGKey(1)
         )
         sq = (np.asarray(mean) - np.asarray(x)) ** 2 * p_mask[..., None]
         std = np.exp(0.5 * np.asarray(recon_log_var))
         mu = np.asarray(mu)
+        groups = feature_groups(args.parts)
         heldout = {
-            "mse": {g: float(sq[..., s].sum() / (p_mask.sum() * (s.stop - s.start))) for g, s in GROUPS.items()},
-            "recon_std": {g: float(np.sqrt((std[s] ** 2).mean())) for g, s in GROUPS.items()},
+            "mse": {g: float(sq[..., s].sum() / (p_mask.sum() * (s.stop - s.start))) for g, s in groups.items()},
+            "recon_std": {g: float(np.sqrt((std[s] ** 2).mean())) for g, s in groups.items()},
             "nll_per_trajectory": float(vae.gaussian_nll(x, mean, recon_log_var, jnp.asarray(p_mask)).mean()),
             "kl_per_trajectory": float(vae.kl_divergence(jnp.asarray(mu), log_var).mean()),
             "active_latents": int((mu.var(axis=0) > 0.01).sum()),
@@ -223,6 +237,7 @@ def main() -> None:
         latent = np.asarray(vae.encode(state, jnp.asarray(p_traj), jnp.asarray(p_mask), config)[0])
         probes = {"latent": probe(latent), "summary": summary_probe, "chance_accuracy": 1.0 / args.probe_designs}
         name = f"beta_{beta:g}" if args.weighting == "likelihood" else f"{args.weighting}_beta_{beta:g}"
+        name = name if args.parts == "all" else f"{args.parts}_{name}"
         reports[name] = {
             "config": vars(args) | {"beta": beta, "vae": config.__dict__},
             "versions": versions(),
@@ -235,7 +250,8 @@ def main() -> None:
             "heldout": heldout,
             "probes": probes,
         }
-        figure(p_traj, p_mask, mean, state.normalizer, folder / "reconstructions.png")
+        if args.parts in ("all", "position"):  # the figure draws y and z, the first position columns
+            figure(p_traj, p_mask, mean, state.normalizer, folder / "reconstructions.png")
         print(json.dumps({name: {"heldout": heldout, "probes": probes}}, indent=2))
 
     (out / "metrics.json").write_text(json.dumps(reports, indent=2))

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 from results import evaluation_set
+from scipy import stats
 from sweep import run_sweep
 
 from ppt.config import PRESETS, configure, split_overrides, to_dict
@@ -47,22 +48,87 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
-def variant_result(name: str, config, seeds: list[int], eval_seeds: list[int], out: Path) -> dict:
+def variant_result(
+    name: str, config, seeds: list[int], eval_seeds: list[int], out: Path, overrides: list[str] | None = None
+) -> dict:
     """Train ``config``'s seeds and evaluate them: per unseen-plane set and on the training planes,
-    the mean miss of the last throw (metres, pooled over seeds and episodes) and each seed's."""
+    the mean miss of the last throw (metres, pooled over seeds and episodes) and each seed's.
+    ``overrides``: the variant's own, for the record (default ``VARIANTS[name]``)."""
+    started = time.perf_counter()
     states, evals, train_seconds, _ = run_sweep(config, seeds, out / name)
     sets = [evaluation_set(dataclasses.replace(config, eval_seed=e), states, None) for e in eval_seeds]
     train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
     return {
-        "overrides": VARIANTS[name],
+        "overrides": VARIANTS[name] if overrides is None else overrides,
         "unseen_mean_miss": [s["agent_mean_miss"][-1] for s in sets],
         "unseen_seed_means": [[m[-1] for m in s["agent_seed_means"]] for s in sets],
         "train_mean_miss": float(train_miss.mean()),
         "train_seed_means": train_miss.mean(axis=1).tolist(),
         "per_throw_unseen": [s["agent_mean_miss"] for s in sets],
         "train_seconds": train_seconds,
+        "seconds": time.perf_counter() - started,
         "config": to_dict(config),
     }
+
+
+def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high): Student's t interval of the mean of ``values`` (NaN bounds for fewer than 2)."""
+    values = np.asarray(values, dtype=float)
+    mean = float(values.mean())
+    if len(values) < 2:
+        return mean, float("nan"), float("nan")
+    half = float(stats.t.ppf(0.5 + level / 2, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values)))
+    return mean, mean - half, mean + half
+
+
+def seed_means(variant: dict) -> np.ndarray:
+    """(seeds,) each training seed's unseen miss of the last throw, averaged over the unseen-plane sets."""
+    return np.mean(np.asarray(variant["unseen_seed_means"], dtype=float), axis=0)
+
+
+def compare(variants: dict[str, dict], reference: str) -> dict[str, dict]:
+    """Per variant: its unseen miss per set and over the sets, the 95% interval over training seeds
+    (of the seeds' means over the sets), and its difference to ``reference`` (the seeds paired:
+    every variant trains the same seeds), with that difference's 95% interval (NaN while the
+    reference has not run)."""
+    base = seed_means(variants[reference]) if reference in variants else None
+    out = {}
+    for name, v in variants.items():
+        own = seed_means(v)
+        mean, low, high = t_interval(own)
+        paired = base is not None and len(own) == len(base)
+        diff, d_low, d_high = t_interval(own - base) if paired else (float("nan"),) * 3
+        out[name] = {
+            "unseen_mean_miss": v["unseen_mean_miss"], "mean_over_sets": float(np.mean(v["unseen_mean_miss"])),
+            "seed_means": own.tolist(), "interval_95": [low, high],
+            "difference_to_reference": diff, "difference_interval_95": [d_low, d_high],
+        }  # fmt: skip
+    return out
+
+
+def interval_table(paths: list[Path]) -> str:
+    """A markdown table of the studies in the given JSONs (``experiments/ablations.py``'s): per
+    variant the unseen miss per set, their mean, its 95% interval over seeds, and the difference to
+    the study's reference with its 95% interval."""
+    rows = ["| study | setting | variant | unseen, per set (m) | mean (95% CI) | vs reference (95% CI) | train s |",
+            "| --- | --- | --- | --- | --- | --- | ---: |"]  # fmt: skip
+    for path in paths:
+        result = json.loads(path.read_text())
+        for name, c in compare(result["variants"], result["reference"]).items():
+            low, high = c["interval_95"]
+            d_low, d_high = c["difference_interval_95"]
+            versus = (
+                "reference"
+                if name == result["reference"]
+                else f"{c['difference_to_reference']:+.3f} ({d_low:+.3f}, {d_high:+.3f})"
+            )
+            rows.append(
+                f"| {result['study']} | {result['setting']} | {name} "
+                f"| {' / '.join(f'{m:.3f}' for m in c['unseen_mean_miss'])} "
+                f"| {c['mean_over_sets']:.3f} ({low:.3f}, {high:.3f}) | {versus} "
+                f"| {result['variants'][name]['train_seconds']:.0f} |"
+            )
+    return "\n".join(rows)
 
 
 def table(paths: list[Path]) -> str:

@@ -214,7 +214,10 @@ def override(config: TrainConfig, assignments: list[str]) -> TrainConfig:
             node = node[part]
         if parts[-1] not in node:
             raise _unknown(key.strip())
-        node[parts[-1]] = _parse_value(text)
+        value = _parse_value(text)
+        if isinstance(node[parts[-1]], str) and not isinstance(value, str):
+            value = text.strip()  # a string setting takes the text as written: identity=none is "none"
+        node[parts[-1]] = value
     return from_dict(values)
 
 

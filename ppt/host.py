@@ -134,11 +134,13 @@ def _vae_like(config: vae_lib.VAEConfig, points: int) -> Any:
 
 
 def _differing_field(config: TrainConfig, stored: checkpoint.Arrays) -> str | None:
-    """The one ``vae.*`` size with which the config would match the stored VAE, as ``key=value``."""
+    """The one ``vae.*`` size (or ``vae.parts``) with which the config would match the stored VAE, as ``key=value``."""
     sizes = sorted({d for shape, _ in stored.values() for d in shape})
     hints = typing.get_type_hints(vae_lib.VAEConfig)
-    for field in dataclasses.fields(vae_lib.VAEConfig):
-        for value in sizes if hints[field.name] is int else ():
+    fields = sorted(dataclasses.fields(vae_lib.VAEConfig), key=lambda f: f.name != "parts")  # parts before features
+    for field in fields:
+        values = vae_lib.PARTS if field.name == "parts" else sizes if hints[field.name] is int else ()
+        for value in values:
             try:
                 candidate = dataclasses.replace(config.vae, **{field.name: value})
             except ValueError:

@@ -48,6 +48,8 @@ def test_overrides_are_typed_and_nested():
         ("sac=3", "sac is a group of settings"),
         ("envs", "must look like key=value"),
         ("learning_starts=10000000", "nothing is learned"),
+        ("identity=latent", "identity must be one of ('vae', 'summary', 'privileged', 'none')"),
+        ("vae.parts=wings", "parts must be one of ('all', 'position', 'velocity', 'orientation')"),
     ],
 )
 def test_bad_overrides_give_one_clear_error(assignment, message):
@@ -110,3 +112,10 @@ def test_the_cuda_extra_installs_the_pinned_jax():
     pins = dict(re.match(r"([\w\[\]-]+)==(\S+)", d).groups() for d in project["dependencies"] if "==" in d)
     (cuda,) = project["optional-dependencies"]["cuda"]
     assert re.match(r"jax\[cuda\d+\]==(\S+)", cuda).group(1) == pins["jax"] == pins["jaxlib"]
+
+
+def test_a_string_setting_takes_its_text_as_written():
+    # identity=none would parse as None; a string field keeps the text (and quotes still work).
+    config = override(TrainConfig(), ["identity=none", "vae.parts='velocity'", "setting=onestep"])
+    assert (config.identity, config.vae.parts, config.setting) == ("none", "velocity", "onestep")
+    assert override(config, ["identity=vae"]).identity == "vae"

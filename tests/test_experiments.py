@@ -164,3 +164,47 @@ def test_bench_train(tmp_path):
     assert result["steps_per_run"] == 12 and result["many_seeds"]["seeds"] == 2
     for part in ("fused_step", "one_seed", "many_seeds"):
         assert all(_finite(v) and v >= 0 for k, v in result[part].items() if k != "seeds"), part
+
+
+def test_tuning_compare_gives_t_intervals_and_paired_differences():
+    tuning = script("tuning")
+    variants = {  # two sets, three seeds: per seed the means over the sets are 1, 3, 2 and 2, 4, 3
+        "ref": {"unseen_mean_miss": [2.0, 2.0], "unseen_seed_means": [[1.0, 3.0, 2.0], [1.0, 3.0, 2.0]]},
+        "other": {"unseen_mean_miss": [3.0, 3.0], "unseen_seed_means": [[1.0, 3.0, 2.0], [3.0, 5.0, 4.0]]},
+    }
+    got = tuning.compare(variants, "ref")
+    half = 4.302652729911275 / np.sqrt(3)  # t(0.975, 2) x sd 1 / sqrt(3)
+    np.testing.assert_allclose(got["ref"]["interval_95"], [2 - half, 2 + half])
+    np.testing.assert_allclose(got["other"]["seed_means"], [2.0, 4.0, 3.0])
+    np.testing.assert_allclose(got["other"]["interval_95"], [3 - half, 3 + half])
+    # Paired by seed: every seed is 1 m worse, so the difference's interval has no width.
+    np.testing.assert_allclose(got["other"]["difference_to_reference"], 1.0)
+    np.testing.assert_allclose(got["other"]["difference_interval_95"], [1.0, 1.0])
+    assert got["ref"]["difference_to_reference"] == 0 and got["other"]["mean_over_sets"] == 3.0
+
+
+@pytest.mark.smoke  # two tiny variants compiled cold and evaluated: over 2 minutes on 2 cores (make smoke)
+def test_ablations(tmp_path, capsys):
+    out = tmp_path / "identity.json"
+    args = ["identity", *TINY, "--variants", "vae", "none", "--seeds", "0", "1", "--eval-seeds", "1", "2",
+            "--out", str(tmp_path / "runs"), "--json", str(out)]  # fmt: skip
+    assert script("ablations").main(args) == 0
+    result = _json(out)
+    assert (
+        result["study"] == "identity" and result["reference"] == "vae" and list(result["variants"]) == ["vae", "none"]
+    )
+    assert result["variants"]["none"]["config"]["identity"] == "none" and result["device"]["platform"] == "cpu"
+    assert result["versions"]["jax"] and result["seconds"] > 0 and result["command"][1] == "identity"
+    for s in result["summary"].values():
+        assert len(s["unseen_mean_miss"]) == 2 and len(s["seed_means"]) == 2
+        low, high = s["interval_95"]
+        assert _finite(s["mean_over_sets"], low, high) and low <= s["mean_over_sets"] <= high
+        np.testing.assert_allclose(np.mean(s["seed_means"]), s["mean_over_sets"], rtol=1e-6)  # equal episodes per seed
+    assert result["summary"]["vae"]["difference_to_reference"] == 0
+    assert _finite(
+        result["summary"]["none"]["difference_to_reference"], *result["summary"]["none"]["difference_interval_95"]
+    )
+    capsys.readouterr()
+    assert script("ablations").main(["--table", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "| identity | multistep | none |" in table and "reference" in table

@@ -16,6 +16,7 @@ import pytest
 
 from ppt.config import override, preset
 from ppt.host import run_keys
+from ppt.learn.config import ConfigError
 from ppt.train import checkpoints, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -181,3 +182,20 @@ def test_pretrained_vae_is_loaded_and_a_mismatched_one_is_refused(tmp_path, caps
     assert main([*TINY, "--run-dir", str(tmp_path / "run"), *wrong]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "has vae.latent=4, this run vae.latent=3" in err, err
+
+
+def test_a_pretrained_vae_on_positions_loads_only_where_the_run_sees_positions(tmp_path):
+    from ppt import checkpoint
+    from ppt.host import load_vae
+    from ppt.learn import vae
+
+    config = override(preset("tiny"), ["vae.parts=position"])
+    points = config.flight.record_points
+    trajectories = np.random.default_rng(0).normal(size=(4, points, 10)).astype(np.float32)
+    state = vae.init(jax.random.PRNGKey(3), trajectories, np.ones((4, points), bool), config.vae)
+    assert state.normalizer.mean.shape == (3,)
+    checkpoint.save(tmp_path / "vae", state)
+    loaded = load_vae(override(config, [f"vae_checkpoint={tmp_path / 'vae'}"]))
+    np.testing.assert_array_equal(loaded.normalizer.mean, state.normalizer.mean)
+    with pytest.raises(ConfigError, match=r"has vae.parts=position, this run vae.parts=all: set vae.parts=position"):
+        load_vae(override(preset("tiny"), [f"vae_checkpoint={tmp_path / 'vae'}"]))

@@ -23,6 +23,7 @@ from ppt.sim.throw import FlightConfig
 
 SETTINGS = ("onestep", "multistep")
 DESIGN_DRAWS = ("store", "fresh")
+IDENTITIES = ("vae", "summary", "privileged", "none")
 
 
 class ConfigError(ValueError):
@@ -37,6 +38,12 @@ class TrainConfig:
       its previous throws across episodes) or ``multistep`` (episodes of ``history + 1`` throws of
       one plane, the history empty at the start of each episode).
     history: n, the number of previous throws whose latents the agent sees.
+    identity: what the agent's state tells of its plane besides the task features: ``vae`` (the
+      paper: the VAE latents of the n previous throws), ``summary`` (per previous throw its last
+      valid point's x and y and its flight time, from the stored trajectory), ``privileged`` (the
+      plane's true design parameters, ``ppt.learn.task.design_parameters``; the history goes
+      unused) or ``none`` (the task features alone). The history still sets a multistep episode's
+      length, so ``none`` and ``privileged`` throw the same episodes as ``vae``.
     envs: planes thrown in parallel per training step; ``episodes`` in all, rounded up to whole
       rounds of ``envs`` episodes (and the rounds to whole chunks of ``log_every`` steps).
     gradient_steps: SAC gradient steps per training step (G); ``learning_starts`` throws with
@@ -56,6 +63,7 @@ class TrainConfig:
 
     setting: str = "multistep"
     history: int = 5
+    identity: str = "vae"
     designs: int = 10
     design_seed: int = 0
     design_draw: str = "store"
@@ -91,6 +99,8 @@ class TrainConfig:
         for name in (*positive, "checkpoint_every", "keep_checkpoints", "vae_update_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.identity not in IDENTITIES:
+            raise ConfigError(f"identity must be one of {IDENTITIES}, got {self.identity!r}")
         if self.design_draw not in DESIGN_DRAWS:
             raise ConfigError(f"design_draw must be one of {DESIGN_DRAWS}, got {self.design_draw!r}")
         if self.design_draw == "fresh" and self.setting == "onestep":

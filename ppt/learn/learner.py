@@ -14,6 +14,10 @@ keeps it per environment and empties it when an episode of ``history + 1`` throw
 All environments run their episodes in lockstep, so every step has one throw number.
 Evaluation throws each plane n + 1 times from an empty history through the same replay and
 history code as training, so what the agent sees at throw t is built the same way in both.
+
+What the state tells of the plane follows ``config.identity``: per previous throw its VAE latent
+or a summary (``history_features``), or the design's parameters, which the replay stores beside
+each state's task features (``state_task``), or nothing more.
 """
 
 from __future__ import annotations
@@ -79,8 +83,19 @@ class Trainer(NamedTuple):
     train: Callable  # rng -> (TrainState, metrics (steps,) each)
 
 
+def throw_dim(config: TrainConfig) -> int:
+    """Numbers per previous throw in the agent's state: a latent, a summary, or none."""
+    return {"vae": config.vae.latent, "summary": task.SUMMARY_FEATURES}.get(config.identity, 0)
+
+
+def task_dim(config: TrainConfig) -> int:
+    """Numbers per state that the replay stores: the task features and (privileged) the design's parameters."""
+    privileged = config.identity == "privileged"
+    return task.TASK_FEATURES + (int(task.free_coordinates(config.ranges)[0].sum()) if privileged else 0)
+
+
 def obs_dim(config: TrainConfig) -> int:
-    return task.TASK_FEATURES + config.history * config.vae.latent
+    return task_dim(config) + config.history * throw_dim(config)
 
 
 # --- the agent's view of previous throws ---------------------------------------------------------
@@ -97,9 +112,29 @@ def encode_available(vae_state: vae.VAEState, trajectory, mask, available, confi
     return jnp.where(available[..., None], mu, 0.0)
 
 
-def latents(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig) -> jax.Array:
-    """VAE means (..., latent) of throws ``ids`` (...); zero where a throw is missing or overwritten."""
-    return encode_available(vae_state, *rb.lookup(replay, ids), config)
+def throw_features(vae_state: vae.VAEState, trajectory, mask, available, config: TrainConfig) -> jax.Array:
+    """(..., ``throw_dim``) what the state holds of each trajectory (..., T, F): its VAE mean or its
+    summary, zero where ``available`` is False; nothing for the identities without a history."""
+    if config.identity == "vae":
+        return encode_available(vae_state, trajectory, mask, available, config)
+    if config.identity == "summary":
+        interval = config.flight.record_every(config.physics.timestep) * config.physics.timestep
+        return jnp.where(available[..., None], task.throw_summary(trajectory, mask, interval), 0.0)
+    return jnp.zeros((*available.shape, 0), jnp.float32)
+
+
+def history_features(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig) -> jax.Array:
+    """``throw_features`` (..., throw_dim) of throws ``ids`` (...); zero where a throw is missing or overwritten."""
+    return throw_features(vae_state, *rb.lookup(replay, ids), config)
+
+
+def state_task(fleet: Fleet, design: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig):
+    """(B, ``task_dim``) what a state holds besides its history: the task features of each launch and
+    target (B, 3), and with ``identity=privileged`` the parameters of designs ``design`` (B,) of ``fleet``."""
+    features = task.task_features(launch, target)
+    if config.identity != "privileged":
+        return features
+    return jnp.concatenate([features, task.design_parameters(fleet.vertices[design], config.ranges)], axis=-1)
 
 
 def push_store(store: jax.Array, design: jax.Array, ids: jax.Array) -> jax.Array:
@@ -169,7 +204,9 @@ def uses_latent_table(config: TrainConfig) -> bool:
     capacity) rather than encode each sampled history (G x batch x throws per transition)."""
     per_transition = config.history + (config.setting == "multistep")
     return (
-        config.history > 0 and config.replay_capacity <= config.gradient_steps * config.sac.batch_size * per_transition
+        config.identity == "vae"
+        and config.history > 0
+        and config.replay_capacity <= config.gradient_steps * config.sac.batch_size * per_transition
     )
 
 
@@ -177,7 +214,8 @@ def sac_batch(
     vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig, table: jax.Array | None = None
 ) -> sac.Transitions:
     """Transitions of throws ``ids`` (N,), their histories encoded with the current VAE (or read
-    from that VAE's ``latent_table``: the same numbers)."""
+    from that VAE's ``latent_table``: the same numbers), or summarized, as ``config.identity`` says.
+    A state that refers to no throw (``throw_dim`` 0) is never stale: weight 1."""
     n = config.history
     slots = ids % replay.capacity
     history = replay.history[slots]
@@ -186,14 +224,15 @@ def sac_batch(
     wanted = obs_ids if config.setting == "onestep" else jnp.concatenate([obs_ids, next_ids[:, -1:]], axis=1)
     trajectory, mask, available = rb.lookup(replay, wanted)
     if table is None:
-        z = encode_available(vae_state, trajectory, mask, available, config)
+        z = throw_features(vae_state, trajectory, mask, available, config)
     else:
         z = jnp.where(available[..., None], table[jnp.where(wanted >= 0, wanted, 0) % replay.capacity], 0.0)
     obs = task.observation(replay.task[slots], z[:, :n])
     next_obs = obs if config.setting == "onestep" else task.observation(replay.next_task[slots], z[:, 1:])
     return sac.Transitions(
         obs=obs, action=replay.action[slots], reward=replay.reward[slots], next_obs=next_obs,
-        done=replay.done[slots], weight=fresh_weight(history, available[:, :n]),
+        done=replay.done[slots],
+        weight=fresh_weight(history, available[:, :n]) if throw_dim(config) else jnp.ones(ids.shape, jnp.float32),
     )  # fmt: skip
 
 
@@ -311,7 +350,8 @@ def env_step(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfi
     throw_number = state.step % config.episode_throws
     history = acting_history(state, config)
     features = task.task_features(envs.launch, envs.target)
-    obs = task.observation(features, latents(state.vae, state.replay, history, config))
+    state_features = state_task(fleet, envs.design, envs.launch, envs.target, config)
+    obs = task.observation(state_features, history_features(state.vae, state.replay, history, config))
     random = jax.random.uniform(random_rng, (B, ACTION_DIM), minval=-1.0, maxval=1.0)
     policy = sac.act(state.sac, obs, act_rng, config.sac)
     action = jnp.where(state.replay.count >= config.learning_starts, policy, random)
@@ -320,9 +360,10 @@ def env_step(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfi
 
     done = throw_number == config.episode_throws - 1
     fresh = new_envs(env_rng, config, (state.step + 1) // config.episode_throws)
-    next_features = task.task_features(fresh.launch, fresh.target)
+    next_design = jnp.where(done, fresh.design, envs.design)  # as advance_envs draws it
+    next_features = state_task(fleet, next_design, fresh.launch, fresh.target, config)
     replay, ids = rb.add(
-        state.replay, features, next_features, action, reward, jnp.broadcast_to(done, (B,)),
+        state.replay, state_features, next_features, action, reward, jnp.broadcast_to(done, (B,)),
         history, flight.trajectory, flight.mask,
     )  # fmt: skip
     store = push_store(state.plane_store, envs.design, ids) if config.setting == "onestep" else state.plane_store
@@ -350,6 +391,12 @@ def train_step(state: TrainState, fleet: Fleet, config: TrainConfig) -> tuple[Tr
     return state, {**metrics, **sac_metrics, **vae_metrics}
 
 
+def new_replay(capacity: int, config: TrainConfig) -> rb.Replay:
+    """An empty replay of ``capacity`` throws, its states ``task_dim`` wide."""
+    points = config.flight.record_points
+    return rb.init(capacity, config.history, ACTION_DIM, points, TRAJECTORY_FEATURES, task_dim(config))
+
+
 def init_state(rng: jax.Array, fleet: Fleet, config: TrainConfig, vae_init: vae.VAEState | None = None) -> TrainState:
     """A fresh run. Without ``vae_init`` the VAE starts fresh, its normalization fitted to a first
     batch of random throws of the training designs."""
@@ -365,7 +412,7 @@ def init_state(rng: jax.Array, fleet: Fleet, config: TrainConfig, vae_init: vae.
     return TrainState(
         sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac),
         vae=vae_state,
-        replay=rb.init(config.replay_capacity, n, ACTION_DIM, config.flight.record_points, TRAJECTORY_FEATURES),
+        replay=new_replay(config.replay_capacity, config),
         plane_store=jnp.full((config.designs, n), rb.MISSING, jnp.int32),
         envs=new_envs(env_rng, config),
         rng=state_rng,
@@ -400,19 +447,21 @@ def evaluation_flights(
     """The deterministic policy's rewards (T, E) and flights (T, E, ...) on ``tasks``; the history
     of each episode starts empty and fills throw by throw, through a replay of its own."""
     E, throws, n = tasks.design.shape[0], config.history + 1, config.history
-    replay = rb.init(E * throws, n, ACTION_DIM, config.flight.record_points, TRAJECTORY_FEATURES)
+    replay = new_replay(E * throws, config)
     history = jnp.full((E, n), rb.MISSING, jnp.int32)
 
     def one_throw(carry, launch_target):
         replay, history = carry
         launch, target = launch_target
         features = task.task_features(launch, target)
-        obs = task.observation(features, latents(state.vae, replay, history, config))
+        state_features = state_task(fleet, tasks.design, launch, target, config)
+        obs = task.observation(state_features, history_features(state.vae, replay, history, config))
         action = sac.act(state.sac, obs, None, config.sac)
         flight = fly(fleet, tasks.design, action, launch, target, config)
         reward = task.reward(flight, features)
+        done = jnp.zeros(E, bool)
         replay, ids = rb.add(
-            replay, features, features, action, reward, jnp.zeros(E, bool), history, flight.trajectory, flight.mask
+            replay, state_features, state_features, action, reward, done, history, flight.trajectory, flight.mask
         )
         return (replay, rb.shift_in(history, ids)), (reward, flight)
 

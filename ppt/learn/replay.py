@@ -26,8 +26,8 @@ MISSING = -1  # id of an empty history slot
 class Replay:
     """Ring buffers, (C, ...) each; ``count`` is the number of throws ever added."""
 
-    task: jax.Array  # (C, 6)
-    next_task: jax.Array  # (C, 6)
+    task: jax.Array  # (C, S) a state's task features, and what else it holds (6 or more)
+    next_task: jax.Array  # (C, S)
     action: jax.Array  # (C, A) in [-1, 1]
     reward: jax.Array  # (C,)
     done: jax.Array  # (C,) bool
@@ -42,11 +42,12 @@ class Replay:
         return int(self.reward.shape[0])
 
 
-def init(capacity: int, history: int, action_dim: int, points: int, features: int) -> Replay:
+def init(capacity: int, history: int, action_dim: int, points: int, features: int, task: int = TASK_FEATURES) -> Replay:
+    """An empty replay; ``task``: numbers per stored state besides its history."""
     f = jnp.float32
     return Replay(
-        task=jnp.zeros((capacity, TASK_FEATURES), f),
-        next_task=jnp.zeros((capacity, TASK_FEATURES), f),
+        task=jnp.zeros((capacity, task), f),
+        next_task=jnp.zeros((capacity, task), f),
         action=jnp.zeros((capacity, action_dim), f),
         reward=jnp.zeros((capacity,), f),
         done=jnp.zeros((capacity,), bool),

@@ -9,6 +9,10 @@ State: ``(z_initial, z_target, d, v, z_1..z_n)``. The paper normalizes ``v = tar
 "so its components sum to 1", which is undefined when they cancel; ppt divides by the L1 norm,
 so ``v`` keeps its signs and ``|v|_1 = 1``. Missing latents (fewer than n previous throws) are 0.
 
+What else the state may tell of the plane (``TrainConfig.identity``): the paper's VAE latents of
+previous throws (``ppt.learn.learner``), or a trivial summary of each (``throw_summary``), or the
+design itself (``design_parameters``).
+
 Reward: minus the minimal distance between the plane's COM and the target over the flight. A
 diverged throw (non-finite state, which the simulator reports as NaN) gets minus the launch-to-
 target distance, the miss of a throw that never left, so no NaN reaches the learner.
@@ -22,9 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ppt.sim.plane import DesignRanges
 from ppt.sim.throw import ActionBounds, Flight
 
 TASK_FEATURES = 6  # z_initial, z_target, d, v (3)
+SUMMARY_FEATURES = 3  # x, y of the last valid point, flight time
 
 
 def _check_interval(name: str, interval: tuple[float, float], low: float, high: float) -> None:
@@ -78,6 +84,32 @@ def task_features(launch: jax.Array, target: jax.Array) -> jax.Array:
 def observation(task: jax.Array, latents: jax.Array) -> jax.Array:
     """The agent's state (..., 6 + n * latent) from task features (..., 6) and latents (..., n, latent)."""
     return jnp.concatenate([task, latents.reshape(*latents.shape[:-2], -1)], axis=-1)
+
+
+def throw_summary(trajectory: jax.Array, mask: jax.Array, interval: float) -> jax.Array:
+    """(..., 3) of trajectories (..., T, 10) with masks (..., T): the x and y of the last valid
+    point (the touchdown) and the flight time, valid points x ``interval`` (seconds per recorded
+    point); zeros where no point is valid (a missing throw)."""
+    valid = jnp.sum(mask, axis=-1)
+    last = jnp.take_along_axis(trajectory[..., :2], jnp.maximum(valid - 1, 0)[..., None, None], axis=-2)[..., 0, :]
+    summary = jnp.concatenate([last, (valid * interval)[..., None].astype(trajectory.dtype)], axis=-1)
+    return jnp.where((valid > 0)[..., None], summary, 0.0)
+
+
+def free_coordinates(ranges: DesignRanges) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vertex coordinates that ``ranges`` draws (a (10, 3) mask), their intervals' midpoints
+    and half-widths."""
+    low, high = ranges.bounds()
+    return high > low, (low + high) / 2, (high - low) / 2
+
+
+def design_parameters(vertices: jax.Array, ranges: DesignRanges) -> jax.Array:
+    """(..., P) a design's free vertex coordinates (..., 10, 3) as offsets from their intervals'
+    midpoints in half-widths: -1 to 1 as drawn, up to the folds' asymmetry beyond. P is the
+    number of free coordinates of ``ranges``; the z of M and M' follows from the wing, not counted."""
+    free, mid, half = free_coordinates(ranges)
+    scaled = (vertices - jnp.asarray(mid, vertices.dtype)) / jnp.asarray(np.where(free, half, 1.0), vertices.dtype)
+    return scaled[..., free]
 
 
 def scale_action(action: jax.Array, bounds: ActionBounds) -> jax.Array:

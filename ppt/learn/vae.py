@@ -3,7 +3,8 @@
 A trajectory is (T, 10) points (position, velocity, quaternion) with a (T,) validity mask; padding
 is masked in attention, in the pooling and in the loss, so appending padding never changes a
 latent. Features are normalized with statistics computed from data (``Normalizer``) and kept with
-the parameters.
+the parameters. ``VAEConfig.parts`` picks the features it sees (position, velocity, orientation or
+all), sliced at its input by ``init``, ``encode`` and ``loss``: callers always pass whole points.
 
 Choices the paper leaves open:
 - pooling: the encoder's per-point features are averaged over valid points (masked mean);
@@ -36,27 +37,48 @@ from flax import struct
 from ppt.sim.throw import TRAJECTORY_FEATURES
 
 MIN_RECON_STD = 1e-2  # normalized units: 1% of the data's spread
+# Which columns of a trajectory point (position 3, velocity 3, quaternion 4) the VAE sees.
+PARTS = {"all": slice(None), "position": slice(0, 3), "velocity": slice(3, 6), "orientation": slice(6, 10)}
 
 
 @dataclasses.dataclass(frozen=True)
 class VAEConfig:
+    """features: numbers per trajectory point given to the VAE; parts: which of them it reads
+    (``PARTS``), sliced at its input, so its normalization, its layers, a saved VAE's shapes and
+    every latent agree on them; ``width`` is how many that leaves."""
+
     features: int = TRAJECTORY_FEATURES
     hidden: int = 16
     latent: int = 8
     heads: int = 2
     beta: float = 1.0
     learning_rate: float = 1e-3
+    parts: str = "all"
 
     def __post_init__(self):
         for name in ("features", "hidden", "latent", "heads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.parts not in PARTS:
+            raise ValueError(f"parts must be one of {tuple(PARTS)}, got {self.parts!r}")
+        if self.parts != "all" and self.features != TRAJECTORY_FEATURES:
+            raise ValueError(f"parts={self.parts} needs the simulator's {TRAJECTORY_FEATURES} features per point")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
         if not self.beta >= 0:
             raise ValueError(f"beta must be >= 0, got {self.beta}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+
+    @property
+    def width(self) -> int:
+        """Features per point that the VAE's layers see."""
+        return len(range(self.features)[PARTS[self.parts]])
+
+
+def select(trajectories: jax.Array, config: VAEConfig) -> jax.Array:
+    """The columns (..., T, width) of trajectories (..., T, features) that the VAE reads."""
+    return trajectories if config.parts == "all" else trajectories[..., PARTS[config.parts]]
 
 
 @struct.dataclass
@@ -118,8 +140,8 @@ class Decoder(nn.Module):
         h = jnp.broadcast_to(h, (*h.shape[:-2], length, c.hidden)) + sinusoidal_encoding(length, c.hidden)
         h = nn.MultiHeadDotProductAttention(num_heads=c.heads, qkv_features=c.hidden)(h, h, mask=_attention_mask(mask))
         h = nn.RNN(nn.OptimizedLSTMCell(c.hidden))(h)
-        free = self.param("log_var", nn.initializers.zeros, (c.features,))
-        return nn.Dense(c.features)(h), jnp.logaddexp(free, 2 * jnp.log(MIN_RECON_STD))
+        free = self.param("log_var", nn.initializers.zeros, (c.width,))
+        return nn.Dense(c.width)(h), jnp.logaddexp(free, 2 * jnp.log(MIN_RECON_STD))
 
 
 class TrajectoryVAE(nn.Module):
@@ -164,6 +186,7 @@ def optimizer(config: VAEConfig) -> optax.GradientTransformation:
 def init(rng: jax.Array, trajectories: jax.Array, mask: jax.Array, config: VAEConfig = VAEConfig()) -> VAEState:
     """Fresh parameters; normalization fitted to (a sample of) the given trajectories (N, T, F)."""
     _check(trajectories, mask, config)
+    trajectories = select(trajectories, config)
     init_rng, sample_rng = jax.random.split(rng)
     params = TrajectoryVAE(config).init(init_rng, trajectories[:1], mask[:1], sample_rng)["params"]
     return VAEState(
@@ -174,7 +197,7 @@ def init(rng: jax.Array, trajectories: jax.Array, mask: jax.Array, config: VAECo
 def encode(state: VAEState, trajectories: jax.Array, mask: jax.Array, config: VAEConfig = VAEConfig()):
     """Latent mean and log-variance (..., latent) of trajectories (..., T, F); no decoder runs."""
     _check(trajectories, mask, config)
-    x = state.normalizer(trajectories)
+    x = state.normalizer(select(trajectories, config))
     return TrajectoryVAE(config).apply({"params": state.params}, x, mask, method=TrajectoryVAE.encode)
 
 
@@ -195,7 +218,7 @@ def loss(params, normalizer: Normalizer, trajectories, mask, rng, config: VAECon
     The parts: "reconstruction" (NLL) and "kl", per trajectory; for reading, "mse" per valid point
     and feature and "recon_std" (root mean of the learned variances), both in normalized units.
     """
-    x = normalizer(trajectories)
+    x = normalizer(select(trajectories, config))
     mean, recon_log_var, mu, log_var = TrajectoryVAE(config).apply({"params": params}, x, mask, rng)
     nll, kl = gaussian_nll(x, mean, recon_log_var, mask), kl_divergence(mu, log_var)
     valid = jnp.maximum(mask.sum() * x.shape[-1], 1)

@@ -152,6 +152,7 @@ class Fleet:
     geom_fluid: (D, ngeom, 12) MuJoCo's compiled fluid coefficients (``mjModel.geom_fluid``);
       MJX stores them as static NumPy data, which cannot vary across a batch.
     surface_vertices: (D, 8, 3) corners of the paper in the body frame, for the ground test.
+    vertices: (D, 10, 3) the designs' vertices (``PlaneDesign.vertices``), which the fleet was built from.
     timestep: the physics step, static because it sets loop lengths; every engine steps with it
       (``ppt.sim.dynamics``), and ``model.opt.timestep`` is not read.
     """
@@ -159,6 +160,7 @@ class Fleet:
     model: mjx.Model
     geom_fluid: jax.Array
     surface_vertices: jax.Array
+    vertices: jax.Array
     batched_fields: tuple[str, ...] = struct.field(pytree_node=False, default=())
     fluid_geoms: tuple[int, ...] = struct.field(pytree_node=False, default=())
     fluid_model: str = struct.field(pytree_node=False, default="ellipsoid")
@@ -176,7 +178,7 @@ class Fleet:
     def in_axes(self) -> Fleet:
         """``vmap`` axes: 0 for per-design leaves, None for shared ones."""
         model_axes = jax.tree.map(lambda _: None, self.model).replace(**{f: 0 for f in self.batched_fields})
-        return self.replace(model=model_axes, geom_fluid=0, surface_vertices=0)
+        return self.replace(model=model_axes, geom_fluid=0, surface_vertices=0, vertices=0)
 
     def take(self, index: jax.Array) -> Fleet:
         """The fleet of designs ``index`` (any integer shape flattened to one axis); jittable."""
@@ -221,6 +223,7 @@ def build_fleet(designs: PlaneDesign | Sequence[PlaneDesign], physics: PhysicsCo
         model=template.replace(**batched),
         geom_fluid=jnp.asarray(np.stack([m.geom_fluid.reshape(m.ngeom, -1) for m in mj_models]), dtype),
         surface_vertices=jnp.asarray(surface, dtype),
+        vertices=jnp.asarray(vertices, dtype),
         batched_fields=tuple(sorted(batched)),
         fluid_geoms=tuple(int(g) for g in np.flatnonzero(mj_models[0].geom_fluid.reshape(-1, 12)[:, 0] > 0)),
         fluid_model=physics.fluid_model,

@@ -16,6 +16,7 @@ from ppt.host import build_fleets
 from ppt.learn import learner, sac, task, vae
 from ppt.learn import replay as rb
 from ppt.learn.learner import make_train, push_store
+from ppt.sim.throw import Flight
 
 POINTS, LATENT = 8, 4
 
@@ -453,7 +454,7 @@ def test_fresh_design_mode_trains():
 def test_missing_and_overwritten_throws_have_zero_latents():
     config = _config("multistep")
     r, v = _replay(4, [[-1, -1]] * 6), _vae(config)  # capacity 4: ids 0, 1 overwritten
-    z = np.asarray(learner.latents(v, r, jnp.array([[-1, 0], [1, 5], [3, 4]]), config))
+    z = np.asarray(learner.history_features(v, r, jnp.array([[-1, 0], [1, 5], [3, 4]]), config))
     assert np.all(z[0] == 0) and np.all(z[1, 0] == 0)
     assert np.all(np.abs(z[1, 1]) > 0) and np.all(np.abs(z[2]) > 0)
     np.testing.assert_allclose(z[2], _encode_ids(v, r, [3, 4], config), rtol=1e-4, atol=1e-5)
@@ -469,3 +470,132 @@ def test_training_planes_pass_the_design_filter():
     assert info["train"]["candidates"] > info["train"]["accepted"] >= config.designs  # some were refused
     unfiltered = sample_plane_sets(override(config, ["design_filter=0"]))[0]
     assert not np.array_equal(np.asarray(train.vertices), np.asarray(unfiltered.vertices))
+
+
+# --- identity and trajectory parts (the ablations) -------------------------------------------------
+
+
+def _plain_summary(ids, r, config):
+    """NumPy reference: per id the x, y of its last valid point and valid points x the record interval."""
+    interval = config.flight.record_every(config.physics.timestep) * config.physics.timestep
+    out = np.zeros((len(ids), task.SUMMARY_FEATURES), np.float32)
+    for j, i in enumerate(ids):
+        if i >= 0 and int(r.slot_id[i % r.capacity]) == i:
+            traj, mask = _trajectory(i)
+            last = np.flatnonzero(mask)[-1]
+            out[j] = (traj[last, 0], traj[last, 1], mask.sum() * interval)
+    return out
+
+
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_summary_states_are_plain_summaries_of_the_referenced_throws(setting):
+    config = _config(setting, identity="summary")
+    r, v = _replay(4, EPISODE_HISTORIES), _vae(config)  # capacity 4: throws 0 and 1 overwritten
+    ids = jnp.array([2, 3, 4, 5], jnp.int32)
+    assert not learner.uses_latent_table(config)
+    batch = jax.jit(lambda r, ids: learner.sac_batch(v, r, ids, config))(r, ids)
+    assert batch.obs.shape == (4, learner.obs_dim(config)) == (4, task.TASK_FEATURES + 2 * task.SUMMARY_FEATURES)
+    for row, i in enumerate(np.asarray(ids)):
+        history = EPISODE_HISTORIES[i]
+        next_history = [*history[1:], int(i)] if setting == "multistep" else history
+        got = np.asarray(batch.obs[row, task.TASK_FEATURES :]).reshape(2, -1)
+        np.testing.assert_allclose(got, _plain_summary(history, r, config), rtol=1e-6)
+        got_next = np.asarray(batch.next_obs[row, task.TASK_FEATURES :]).reshape(2, -1)
+        np.testing.assert_allclose(got_next, _plain_summary(next_history, r, config), rtol=1e-6)
+    np.testing.assert_array_equal(batch.weight, [0.0, 1.0, 1.0, 1.0])  # throw 2 refers to the lost 0 and 1
+    acting = np.asarray(learner.history_features(v, r, jnp.array([[-1, 0], [4, 5]]), config))
+    np.testing.assert_allclose(acting.reshape(-1, 3), _plain_summary([-1, 0, 4, 5], r, config), rtol=1e-6)
+    assert np.all(acting[1] != 0)
+
+
+def _stub_flight(design, config):
+    """A flight of every plane that stays at its launch (the state's construction needs no physics)."""
+    B, T = design.shape[0], config.flight.record_points
+    zero = jnp.zeros(B)
+    return Flight(
+        trajectory=jnp.zeros((B, T, 10)), mask=jnp.ones((B, T), bool), min_distance=zero + 1.0,
+        landing_position=jnp.zeros((B, 3)), landing_time=zero, landed=zero > 0, diverged=zero > 0,
+    )  # fmt: skip
+
+
+def _plain_parameters(vertices, config):
+    low, high = (np.asarray(b) for b in config.ranges.bounds())
+    free = high > low
+    return ((np.asarray(vertices, np.float64) - (low + high) / 2) / np.where(free, (high - low) / 2, 1))[..., free]
+
+
+def test_privileged_states_carry_the_design_parameters_in_training_and_evaluation(monkeypatch):
+    config, fleets, trainer = tiny("multistep", "identity=privileged")
+    seen = []
+
+    def act(agent, obs, rng, sac_config):  # what the agent is shown, in training and in evaluation
+        jax.debug.callback(lambda o: seen.append(np.asarray(o)), obs)
+        return jnp.zeros((obs.shape[0], learner.ACTION_DIM))
+
+    monkeypatch.setattr(learner, "fly", lambda fleet, design, *_, **__: _stub_flight(design, config))
+    monkeypatch.setattr(sac, "act", act)
+    P = int(np.sum(np.asarray(config.ranges.bounds()[1]) > np.asarray(config.ranges.bounds()[0])))
+    assert learner.obs_dim(config) == task.TASK_FEATURES + P and P == 16  # B, B', C, C' (x, y, z); M, M' (x, y)
+
+    state = jax.jit(make_train(config, fleets[0]).init)(jax.random.PRNGKey(0))
+    state = state.replace(replay=state.replay.replace(count=jnp.asarray(config.learning_starts)))  # the policy acts
+    after, _ = jax.jit(lambda s, k: learner.env_step(s, fleets[0], k, config))(state, jax.random.PRNGKey(1))
+    expected = _plain_parameters(fleets[0].vertices[np.asarray(state.envs.design)], config)
+    (obs,) = seen
+    np.testing.assert_allclose(obs[:, task.TASK_FEATURES :], expected, rtol=1e-5, atol=1e-6)
+    stored = np.asarray(after.replay.task)[config.learning_starts % config.replay_capacity :][: config.envs]
+    np.testing.assert_array_equal(stored, obs)  # SAC learns from the states the agent acted on
+    ids = jnp.arange(config.envs, dtype=jnp.int32) + config.learning_starts
+    batch = jax.jit(lambda s: learner.sac_batch(s.vae, s.replay, ids, config))(after)
+    np.testing.assert_array_equal(batch.obs, obs)
+
+    seen.clear()
+    tasks = learner.evaluation_tasks(config, fleets[1].num_designs, jax.random.PRNGKey(2))
+    jax.jit(lambda s: learner.evaluation_flights(s, fleets[1], tasks, config))(state)
+    expected = _plain_parameters(fleets[1].vertices[np.asarray(tasks.design)], config)
+    assert len(seen) == config.history + 1 and len(set(np.asarray(tasks.design).tolist())) > 1
+    for obs in seen:
+        np.testing.assert_allclose(obs[:, task.TASK_FEATURES :], expected, rtol=1e-5, atol=1e-6)
+    assert np.abs(expected[0] - expected[1]).max() > 0.1 and np.abs(expected).max() <= 1.5
+
+
+def test_the_latent_table_and_the_encoded_states_see_only_the_vaes_parts():
+    config = _config("multistep", **{"vae.parts": "position"})
+    r, v = _replay(16, EPISODE_HISTORIES), _vae(config)
+    moved = r.replace(trajectory=r.trajectory.at[..., 3:].set(7.0))  # velocities and orientations
+    shifted = r.replace(trajectory=r.trajectory.at[..., :3].add(1.0))  # positions
+    ids = jnp.array([1, 2, 4, 5], jnp.int32)
+    table = jax.jit(lambda r: learner.latent_table(v, r, config))
+    obs = jax.jit(lambda r: learner.sac_batch(v, r, ids, config).obs)
+    np.testing.assert_array_equal(table(moved), table(r))
+    np.testing.assert_array_equal(obs(moved), obs(r))
+    assert np.abs(np.asarray(obs(r)[:, task.TASK_FEATURES :])).sum() > 0
+    assert not np.allclose(table(shifted), table(r)) and not np.allclose(obs(shifted), obs(r))
+
+
+# Computed with the code before identity and vae.parts existed (commit 0461b1e), for the same seeds.
+REGRESSION_LATENTS = {"onestep": (2.5162676, 52.9813493, 2.5162676, 52.9813493),
+                      "multistep": (2.5162676, 52.9813493, 3.6930479, 65.8643263)}  # fmt: skip
+REGRESSION_RUNS = {  # under JAX_PLATFORMS=cpu, as conftest.py sets it (unset, XLA's CPU client gives other sums)
+    "onestep": {"miss": 10.072212219238281, "critic_loss": 36.28370666503906, "vae_loss": 258.82806396484375,
+                "actor_loss": -0.8868049383163452},
+    "multistep": {"miss": 63.074989318847656, "critic_loss": 235.00314331054688, "vae_loss": 1959.927001953125,
+                  "actor_loss": -9.103113174438477},
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_the_vae_identity_on_all_parts_is_the_code_before_the_ablations(setting):
+    config = _config(setting)
+    assert (config.identity, config.vae.parts) == ("vae", "all")
+    r, v = _replay(16, EPISODE_HISTORIES), _vae(config)
+    batch = jax.jit(lambda r: learner.sac_batch(v, r, jnp.array([0, 1, 2, 4, 5], jnp.int32), config))(r)
+    digest = []
+    for obs in (batch.obs, batch.next_obs):
+        z = np.asarray(obs, np.float64)[:, task.TASK_FEATURES :].ravel()
+        digest += [z.sum(), (z * np.arange(1, z.size + 1)).sum()]
+    np.testing.assert_allclose(digest, REGRESSION_LATENTS[setting], rtol=1e-5)
+    np.testing.assert_array_equal(batch.weight, 1.0)
+    _, metrics = trained(setting)
+    got = {k: float(np.nansum(metrics[k])) for k in REGRESSION_RUNS[setting]}
+    np.testing.assert_allclose(list(got.values()), list(REGRESSION_RUNS[setting].values()), rtol=1e-5)

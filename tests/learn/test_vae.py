@@ -167,3 +167,30 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
             f.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="corrupt"):
         checkpoint.load(path, state)
+
+
+@pytest.mark.parametrize("parts, columns", [("position", (0, 3)), ("velocity", (3, 6)), ("orientation", (6, 10))])
+def test_parts_slice_what_the_vae_sees(parts, columns):
+    # A VAE on one part gives the same latents (and loss) whatever the other columns hold, and
+    # different ones when its own columns change; its layers are as wide as the part.
+    config = dataclasses.replace(CONFIG, parts=parts)
+    x, mask = _batch(jax.random.PRNGKey(5))
+    state = vae.init(jax.random.PRNGKey(6), x, mask, config)
+    own = np.zeros(10, bool)
+    own[slice(*columns)] = True
+    noise = jax.random.normal(jax.random.PRNGKey(7), x.shape) * 5
+    others, mine = jnp.where(own, x, noise), jnp.where(own, noise, x)
+    mu = np.asarray(vae.encode(state, x, mask, config)[0])
+    np.testing.assert_array_equal(np.asarray(vae.encode(state, others, mask, config)[0]), mu)
+    assert np.abs(np.asarray(vae.encode(state, mine, mask, config)[0]) - mu).max() > 1e-3
+    loss = lambda t: vae.loss(state.params, state.normalizer, t, mask, jax.random.PRNGKey(8), config)[0]  # noqa: E731
+    assert float(loss(others)) == float(loss(x))
+    assert state.normalizer.mean.shape == (columns[1] - columns[0],) == (config.width,)
+    np.testing.assert_allclose(state.normalizer.mean, vae.Normalizer.fit(x[..., slice(*columns)], mask).mean)
+
+
+def test_all_parts_see_every_feature():
+    x, mask = _batch(jax.random.PRNGKey(5))
+    state = vae.init(jax.random.PRNGKey(6), x, mask, CONFIG)
+    moved = x.at[..., 3:].add(1.0)  # velocity and orientation only
+    assert np.abs(np.asarray(vae.encode(state, moved, mask)[0] - vae.encode(state, x, mask)[0])).max() > 1e-3

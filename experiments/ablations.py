@@ -1,0 +1,145 @@
+"""The ablations the paper asks for: one study at a time, each a set of variants trained over seeds.
+
+    python experiments/ablations.py parts --json runs/ablations/parts.json         # CPU: tiny sizes, minutes
+    python experiments/ablations.py history --setting onestep --json runs/ablations/history_onestep.json
+    python experiments/ablations.py identity --preset fast --json runs/ablations/identity.json   # GPU
+    python experiments/ablations.py --table runs/ablations/*.json                  # the markdown table
+
+Studies (``STUDIES``; each variant changes one thing against the preset and the command line's
+overrides, and ``REFERENCES`` names the variant the others are compared with):
+
+- ``parts``: which parts of each trajectory point the VAE sees (``vae.parts``): position, velocity,
+  orientation, all;
+- ``history``: how many previous throws the agent sees, n = 0, 1, 2, 3, 5, 8 (``--setting`` picks
+  one-step or multistep);
+- ``identity``: where the agent's knowledge of the plane comes from (``identity``): the VAE's
+  latents, a trivial summary of each previous throw, the true design parameters, nothing;
+- ``kl``: the VAE's KL weight ``vae.beta`` = 0.1, 0.3, 1, 3;
+- ``designs``: a store of 10 or 100 training designs, and (multistep) a fresh design every episode
+  (``design_draw=fresh`` with as many designs as the run has episodes).
+
+Every variant runs as ``experiments/tuning.py`` runs one (``tuning.variant_result``): its seeds train
+together, and each seed's final agent is evaluated on the unseen planes of every ``--eval-seed``.
+Reported per variant (``tuning.compare``): the last throw's mean miss per unseen-plane set, the mean
+over the sets, a 95% t-interval over the training seeds (of each seed's mean over the sets), and the
+difference to the reference with its 95% interval (seeds paired). The JSON (rewritten after every
+variant, so a run cut short keeps what finished) holds that, each variant's config and wall time,
+the versions, the device and the command.
+
+``--preset auto`` is ``fast`` on a GPU; on a CPU it is ``tiny`` with ``CPU_SIZES``, small enough that
+a study finishes in minutes (its numbers test the program, not the ablation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+from tuning import compare, interval_table, variant_result
+
+from ppt.config import PRESETS, configure, default_preset, split_overrides
+from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
+from ppt.versions import versions
+
+CPU_SIZES = ["episodes=32"]  # on top of the tiny preset: a few rounds of training per variant
+REFERENCES = {"parts": "all", "history": "n_0", "identity": "vae", "kl": "beta_1", "designs": "store_10"}
+
+
+def fresh_designs(config: TrainConfig) -> int:
+    """Designs enough for a new plane in every episode the run throws (its rounds of ``envs``)."""
+    return math.ceil(config.steps / config.episode_throws) * config.envs
+
+
+def study_variants(study: str, config: TrainConfig) -> dict[str, list[str]]:
+    """The variants of ``study`` as overrides of ``config`` (the preset and the command line's)."""
+    if study == "parts":
+        return {p: [f"vae.parts={p}"] for p in ("position", "velocity", "orientation", "all")}
+    if study == "history":
+        return {f"n_{n}": [f"history={n}"] for n in (0, 1, 2, 3, 5, 8)}
+    if study == "identity":
+        return {i: [f"identity={i}"] for i in ("vae", "summary", "privileged", "none")}
+    if study == "kl":
+        return {f"beta_{b:g}": [f"vae.beta={b}"] for b in (0.1, 0.3, 1.0, 3.0)}
+    if study == "designs":
+        variants = {"store_10": ["designs=10"], "store_100": ["designs=100"]}
+        if config.setting == "multistep":
+            variants["fresh"] = ["design_draw=fresh", f"designs={fresh_designs(config)}"]
+        return variants
+    raise ValueError(f"unknown study {study!r}")
+
+
+STUDIES = tuple(REFERENCES)
+
+
+def preset_and_sizes(preset: str) -> tuple[str, list[str]]:
+    """The preset a study runs on and the overrides that come before the command line's."""
+    if preset != "auto":
+        return preset, []
+    return ("fast", []) if default_preset() == "fast" else ("tiny", CPU_SIZES)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("study", nargs="?", choices=STUDIES, help="which study to run")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value for every variant")
+    p.add_argument("--setting", choices=SETTINGS, default="multistep")
+    p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
+    p.add_argument("--variants", nargs="+", help="run only these of the study's variants")
+    p.add_argument("--reference", help="the variant the others are compared with (default: the study's)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--out", type=Path, help="the sweeps' folder (default runs/ablations-<study>-<time>)")
+    p.add_argument("--json", type=Path, help="write the results here (default OUT/ablations.json)")
+    p.add_argument("--table", type=Path, nargs="+", help="print the table of these result files and stop")
+    options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
+    args = p.parse_args(options)
+    if args.table:
+        print(interval_table(args.table))
+        return 0
+    if args.study is None:
+        p.error("name a study (or --table FILES)")
+    preset, sizes = preset_and_sizes(args.preset)
+    try:
+        base = configure(preset, args.setting, sizes + overrides)
+        variants = study_variants(args.study, base)
+        chosen = args.variants or list(variants)
+        unknown = [v for v in chosen if v not in variants]
+        if unknown:
+            raise ConfigError(f"study {args.study} has no variant {unknown[0]!r}; it has {', '.join(variants)}")
+        reference = args.reference or (REFERENCES[args.study] if REFERENCES[args.study] in chosen else chosen[0])
+        if reference not in chosen:
+            raise ConfigError(f"the reference {reference!r} is not among the variants run ({', '.join(chosen)})")
+        configs = {n: configure(preset, args.setting, sizes + overrides + variants[n]) for n in chosen}
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = args.out or Path("runs") / f"ablations-{args.study}-{time.strftime('%Y%m%d-%H%M%S')}"
+    path = args.json or out / "ablations.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    result = {
+        "study": args.study, "setting": args.setting, "preset": preset, "sizes": sizes, "overrides": overrides,
+        "reference": reference, "seeds": args.seeds, "eval_seeds": args.eval_seeds,
+        "command": ["experiments/ablations.py", *(sys.argv[1:] if argv is None else argv)],
+        "device": {"platform": jax.default_backend(), "kind": jax.devices()[0].device_kind,
+                   "count": jax.device_count()},
+        "versions": versions(), "variants": {}, "summary": {}, "seconds": 0.0,
+    }  # fmt: skip
+    for name, config in configs.items():
+        result["variants"][name] = variant_result(name, config, args.seeds, args.eval_seeds, out, variants[name])
+        if reference in result["variants"]:
+            result["summary"] = compare(result["variants"], reference)
+        result["seconds"] = time.perf_counter() - started
+        path.write_text(json.dumps(result, indent=2))
+        print(f"{name}: unseen {[round(m, 3) for m in result['variants'][name]['unseen_mean_miss']]} m", flush=True)
+    print(interval_table([path]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
