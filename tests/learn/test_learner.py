@@ -573,10 +573,11 @@ def test_the_latent_table_and_the_encoded_states_see_only_the_vaes_parts():
     assert not np.allclose(table(shifted), table(r)) and not np.allclose(obs(shifted), obs(r))
 
 
-# Computed with the code before identity and vae.parts existed (commit 0461b1e), for the same seeds.
+# Computed with the code before identity and vae.parts existed, for the same seeds: the latents at 0461b1e,
+# the runs at d01beec (the design ranges of d9f0a86 changed the tiny run's planes, and so its sums).
 REGRESSION_LATENTS = {"onestep": (2.5162676, 52.9813493, 2.5162676, 52.9813493),
                       "multistep": (2.5162676, 52.9813493, 3.6930479, 65.8643263)}  # fmt: skip
-REGRESSION_RUNS = {  # under JAX_PLATFORMS=cpu, as conftest.py sets it (unset, XLA's CPU client gives other sums)
+REGRESSION_RUNS = {  # nansum over the tiny run's steps
     "onestep": {"miss": 10.072212219238281, "critic_loss": 36.28370666503906, "vae_loss": 258.82806396484375,
                 "actor_loss": -0.8868049383163452},
     "multistep": {"miss": 63.074989318847656, "critic_loss": 235.00314331054688, "vae_loss": 1959.927001953125,
