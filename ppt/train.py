@@ -181,6 +181,7 @@ def _parser() -> argparse.ArgumentParser:
         "--from-step", type=int, help="with --resume: the checkpoint step to restore (later ones are deleted)"
     )
     p.add_argument("--no-progress", action="store_true", help="a line per chunk instead of a progress bar")
+    p.add_argument("--no-clip", action="store_true", help="no clip of the throws at the end (figures/throws.gif)")
     return p
 
 
@@ -245,8 +246,9 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     if rewards is None:  # a finished run resumed: its final evaluation again
         rewards = runner.evaluate(programs, state)
     summary = runner.finish(rewards)
-    with runner.clock.phase("clip"):
-        render.clip_after_training(config, state, fleets[1], runner.eval_rng, run_dir)  # figures/throws.gif
+    if not args.no_clip:
+        with runner.clock.phase("clip"):
+            render.clip_after_training(config, state, fleets[1], runner.eval_rng, run_dir)  # figures/throws.gif
     write_timing(run_dir, runner.clock, planes_seconds, time.perf_counter() - started)
     print((run_dir / "evaluation.md").read_text())
     last, throw = summary["unseen"][max(summary["unseen"])], max(summary["unseen"])

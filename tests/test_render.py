@@ -163,6 +163,7 @@ def test_clips_are_written_as_gifs_and_refused_in_other_formats(frames, tmp_path
         render.write_clip(frames, tmp_path / "clip.avi", CLIP.fps)
 
 
+@pytest.mark.smoke  # compiles a trainer of its own: make smoke runs it; make test films the end of a run (test_train)
 def test_the_policys_filmed_throws_are_the_evaluations(tmp_path):
     config = override(preset("tiny", "multistep"), [])  # tests/learn/test_learner.py's programs: compiled once
     fleets = build_fleets(config)

@@ -14,6 +14,7 @@ import jax
 import numpy as np
 import pytest
 
+from ppt import render
 from ppt.config import override, preset
 from ppt.host import run_keys
 from ppt.learn.config import ConfigError
@@ -21,6 +22,7 @@ from ppt.train import checkpoints, main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--no-progress", "episodes=12"]  # 18 steps: 9 chunks, a checkpoint each
+QUIET = ["--no-progress", "--no-clip"]  # runs other than the straight one film nothing (test time)
 CLI = [sys.executable, "-m", "ppt.train"]
 # Child processes share the tests' compilation cache (as under make test), so they compile little.
 CACHE = Path(os.environ.get("JAX_COMPILATION_CACHE_DIR", ROOT / ".cache" / "jax")).resolve()
@@ -53,6 +55,7 @@ def test_run_folder_has_everything(straight):
     assert "paper reward" in (straight / "evaluation.md").read_text()
     phases = json.loads((straight / "timing.json").read_text())  # compile apart from run time
     assert {"planes", "compile", "train", "evaluate", "checkpoint", "best_launch", "clip"} <= set(phases)
+    assert (straight / "figures" / "throws.gif").exists() or render.gl_problem()  # the end-of-run clip
     assert all(v >= 0 for v in phases.values()) and sum(v for k, v in phases.items() if k != "total") <= phases["total"]
 
 
@@ -80,7 +83,7 @@ def test_resume_from_an_earlier_checkpoint_reproduces_the_run(straight, tmp_path
     shutil.copytree(straight, run)
     for _, path in checkpoints(run)[1:]:
         shutil.rmtree(path)  # as if stopped after step 14
-    _run(["--resume", str(run), "--no-progress"])
+    _run(["--resume", str(run), *QUIET])
     assert (run / "metrics.csv").read_text() == (straight / "metrics.csv").read_text()
     assert (run / "eval.csv").read_text() == (straight / "eval.csv").read_text()
     timing = [line.split(",")[0] for line in (run / "timing.csv").read_text().splitlines()[1:]]
@@ -101,7 +104,7 @@ def test_corrupt_checkpoint_gives_one_line_and_earlier_ones_still_work(straight,
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and len(err.splitlines()) == 1, err
     assert "is corrupt" in err and "--from-step" in err and "[14, 16]" in err
-    _run(["--resume", str(run), "--from-step", "16", "--no-progress"])
+    _run(["--resume", str(run), "--from-step", "16", *QUIET])
     assert "deletes the later checkpoints (step 18)" in capsys.readouterr().out
     assert (run / "metrics.csv").read_text() == (straight / "metrics.csv").read_text()
 
@@ -119,9 +122,9 @@ def test_ctrl_c_before_the_first_checkpoint_says_one_line_and_resume_completes(s
     cmd = [*CLI, *TINY, "--run-dir", str(run), "checkpoint_every=9", "checkpoint_seconds=0"]  # one, at the end
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out = []
-    for line in proc.stdout:  # blocks until the child says it compiles: Ctrl-C lands before any checkpoint
+    for line in proc.stdout:  # its first line, once config.json is written: all of the run is still to come
         out.append(line)
-        if line.startswith("compiling"):
+        if line.startswith("run folder"):
             proc.send_signal(signal.SIGINT)
             break
     out += proc.stdout.read()
@@ -131,7 +134,7 @@ def test_ctrl_c_before_the_first_checkpoint_says_one_line_and_resume_completes(s
         f"interrupted; continue from step 0 (no checkpoint yet) with: python -m ppt.train --resume {run}"
     ]
     assert WARP not in "".join(out) + err
-    _run(["--resume", str(run), "--no-progress"])
+    _run(["--resume", str(run), *QUIET])
     assert (run / "metrics.csv").read_text() == (straight / "metrics.csv").read_text()
 
 
@@ -146,7 +149,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(straight, tmp_path)
     proc.wait()
     killed_at = checkpoints(run)[-1][0]
     assert 4 <= killed_at < 18, "the run finished before it could be killed"
-    _run(["--resume", str(run), "--no-progress"])  # in this process: the resume is the same code, one start-up less
+    _run(["--resume", str(run), *QUIET])  # in this process: the resume is the same code, one start-up less
     assert (run / "metrics.csv").read_text() == (Path(straight) / "metrics.csv").read_text()
 
 
