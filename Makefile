@@ -21,10 +21,10 @@ $(STAMP): pyproject.toml
 test: venv
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not smoke" --durations=15 tests
 
-# Every experiments/ script on a tiny setting (tests/test_experiments.py): their compiles take
+# Every experiments/ script on a tiny setting (tests/test_experiments.py) and the slower clips: their compiles take
 # minutes, so make test runs only the ones that reuse its shared sweep.
 smoke: venv
-	$(BIN)/python -m pytest -n 2 -m smoke --durations=0 tests/test_experiments.py
+	$(BIN)/python -m pytest -n 2 -m smoke --durations=0 tests
 
 lint: venv
 	$(BIN)/ruff check ppt experiments tests tools
