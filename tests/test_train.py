@@ -1,6 +1,7 @@
 """Run folders, resume exactness (after SIGKILL, after Ctrl-C before any checkpoint), checkpoint
 errors in one line, and quiet commands, on the tiny preset."""
 
+import ast
 import json
 import os
 import shutil
@@ -24,6 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--no-progress", "episodes=12"]  # 18 steps: 9 chunks, a checkpoint each
 QUIET = ["--no-progress", "--no-clip"]  # runs other than the straight one film nothing (test time)
 CLI = [sys.executable, "-m", "ppt.train"]
+# python -m ppt.train with Ctrl-C's KeyboardInterrupt on even where the test runs as a shell's background
+# job, whose children start with SIGINT ignored (Python then keeps it ignored).
+CLI_WITH_CTRL_C = [sys.executable, "-c", "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                   "runpy.run_module('ppt.train', run_name='__main__', alter_sys=True)"]  # fmt: skip
 # Child processes share the tests' compilation cache (as under make test), so they compile little.
 CACHE = Path(os.environ.get("JAX_COMPILATION_CACHE_DIR", ROOT / ".cache" / "jax")).resolve()
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CACHE)}
@@ -119,7 +124,14 @@ def test_resume_needs_a_run_folder(tmp_path, capsys):
 @STRAIGHT
 def test_ctrl_c_before_the_first_checkpoint_says_one_line_and_resume_completes(straight, tmp_path):
     run = tmp_path / "run"
-    cmd = [*CLI, *TINY, "--run-dir", str(run), "checkpoint_every=9", "checkpoint_seconds=0"]  # one, at the end
+    cmd = [
+        *CLI_WITH_CTRL_C,
+        *TINY,
+        "--run-dir",
+        str(run),
+        "checkpoint_every=9",
+        "checkpoint_seconds=0",
+    ]  # one, at the end
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out = []
     for line in proc.stdout:  # its first line, once config.json is written: all of the run is still to come
@@ -153,13 +165,29 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(straight, tmp_path)
     assert (run / "metrics.csv").read_text() == (Path(straight) / "metrics.csv").read_text()
 
 
+def _first_import(path: Path) -> str | None:
+    """Which a script imports first at top level: ppt, or MJX (whose import prints the probe)."""
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names = [f"{node.module}.{a.name}" for a in node.names]
+        else:
+            continue
+        for name in names:
+            if name == "ppt" or name.startswith("ppt."):
+                return "ppt"
+            if name.startswith("mujoco.mjx"):
+                return "mujoco.mjx"
+    return None
+
+
 def test_no_command_prints_the_warp_probe():
-    scripts = [["-m", "ppt.train"], *([str(p)] for p in sorted((ROOT / "experiments").glob("*.py")))]
-    procs = [subprocess.Popen([sys.executable, *s, "--help"], env=ENV, cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True) for s in scripts]  # fmt: skip
-    for script, proc in zip(scripts, procs):
-        out = proc.communicate()[0]
-        assert proc.returncode == 0 and "usage" in out and WARP not in out, (script, out[-2000:])
+    """ppt's import drops MJX's warp probe; a script that imported MJX before ppt would print it."""
+    scripts = sorted((ROOT / "experiments").glob("*.py"))
+    assert {s.name: _first_import(s) for s in scripts} == {s.name: "ppt" for s in scripts}
+    out = subprocess.run([*CLI, "--help"], env=ENV, cwd=ROOT, capture_output=True, text=True, check=True)
+    assert "usage" in out.stdout and WARP not in out.stdout + out.stderr
 
 
 def test_each_draw_has_its_own_key():
