@@ -56,8 +56,10 @@ PRESETS: dict[str, dict] = {
         "log_every": 6, "eval_every": 3, "checkpoint_every": 3, **REACHABLE,
         "sac": QUICK_SAC,
     },
-    # The embedded default without a GPU: minutes on two cores, long enough to learn visibly.
-    "cpu": {"sac": QUICK_SAC},
+    # The embedded default without a GPU: minutes on two cores, long enough to learn visibly. An
+    # evaluation flies 2 x 300 episodes (about 20 s there): three per run (a curve of 3 points)
+    # rather than six keeps the run within 10 minutes.
+    "cpu": {"eval_every": 8, "sac": QUICK_SAC},
     # For tests: tiny networks, short flights, seconds to compile.
     "tiny": _tiny(),
 }  # fmt: skip
