@@ -197,7 +197,7 @@ def plot(params: dict[str, np.ndarray], final: np.ndarray, best: np.ndarray | No
     if best is not None:
         panels.append(("best launch on the same throws", best))
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False)
-    top = float(np.quantile(np.concatenate([p for _, p in panels]), 0.95))
+    top = max(1.0, 2 * threshold)  # metres: the learned and the nearly learned apart, the rest darkest
     for ax, (title, miss) in zip(axes[0], panels):
         dots = ax.scatter(b, c, c=miss, cmap="viridis_r", vmin=0, vmax=top, s=40, edgecolors="none")
         ringed = miss < threshold
@@ -209,7 +209,7 @@ def plot(params: dict[str, np.ndarray], final: np.ndarray, best: np.ndarray | No
         ax.set_xlim(b.min() - 0.5, b.max() + 0.5)
         ax.set_ylim(c.min() - 0.5, c.max() + 0.5)
         ax.legend(loc="lower right", fontsize=7)
-        fig.colorbar(dots, ax=ax, label="mean miss (m)")
+        fig.colorbar(dots, ax=ax, label="mean miss (m)", extend="max")
     fig.suptitle(f"{final.size} designs, one agent each")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
