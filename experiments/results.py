@@ -40,7 +40,7 @@ from ppt.learn import learner
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
 from ppt.versions import versions
 
-SEARCHES = {"cheap": oracle.CHEAP, "thorough": oracle.THOROUGH, "none": None}
+SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "thorough": oracle.THOROUGH, "none": None}
 
 
 def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | None) -> dict:
