@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.metadata
 import json
 import os
 import platform
@@ -285,16 +284,6 @@ def _cpuinfo() -> list[str]:
     return []
 
 
-def baseline_versions() -> dict:
-    out = versions()
-    for name in BASELINE_PACKAGES:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def table(result: dict) -> str:
     """The markdown table of each learner's end and its time to each threshold."""
     names = list(result["thresholds"])
@@ -347,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": to_dict(config), "preset": args.preset, "command": ["experiments/baselines.py", *(argv or sys.argv[1:])],
         "budget_seconds": args.budget_seconds, "max_throws": args.max_throws,
         "eval_every_seconds": args.eval_every_seconds,
-        "date": time.strftime("%Y-%m-%d"), "device": device(), "versions": baseline_versions(),
+        "date": time.strftime("%Y-%m-%d"), "device": device(), "versions": versions(BASELINE_PACKAGES),
         "evaluation": {"eval_seed": config.eval_seed, "planes": unseen.num_designs, "episodes": evaluation.episodes},
         "learners": {},
     }  # fmt: skip

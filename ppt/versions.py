@@ -37,9 +37,10 @@ def git_commit(root: Path | None = None) -> str | None:
     return commit + ("+dirty" if dirty else "")
 
 
-def versions() -> dict[str, str | None]:
+def versions(extra: tuple[str, ...] = ()) -> dict[str, str | None]:
+    """Python, the commit and the installed version of ``PACKAGES`` and ``extra`` (None: not installed)."""
     out: dict[str, str | None] = {"python": platform.python_version(), "commit": git_commit()}
-    for name in PACKAGES:
+    for name in (*PACKAGES, *extra):
         try:
             out[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:

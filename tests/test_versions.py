@@ -1,5 +1,7 @@
 import subprocess
 
+import numpy as np
+
 from ppt.versions import git_commit, versions
 
 
@@ -21,3 +23,9 @@ def test_a_checkout_reports_its_head_and_whether_it_is_dirty(tmp_path):
     assert git_commit(tmp_path) == head + "+dirty"
     assert git_commit(tmp_path / "missing") is None
     assert {"python", "commit", "jax", "mujoco"} <= set(versions())
+
+
+def test_extra_packages_are_recorded_and_a_missing_one_is_none():
+    out = versions(("numpy", "no-such-package-ppt"))
+    assert out["numpy"] == np.__version__ and out["no-such-package-ppt"] is None
+    assert out["jax"] is not None  # the project's own packages stay
