@@ -183,6 +183,27 @@ def test_tuning_compare_gives_t_intervals_and_paired_differences():
     assert got["ref"]["difference_to_reference"] == 0 and got["other"]["mean_over_sets"] == 3.0
 
 
+@pytest.mark.xdist_group("tiny_sweep")
+def test_ablations_reproduce_the_sweep_they_run(tiny_sweep, tmp_path, capsys):
+    # One variant, conftest's sweep itself (identity=vae is the default): its programs come from the
+    # compilation cache, and its seeds, trained again, must land where the sweep's did on eval_seed 1.
+    out = tmp_path / "identity.json"
+    args = ["identity", *TINY, "--variants", "vae", "--seeds", "0", "1", "2", "3", "--eval-seeds", "1",
+            "--out", str(tmp_path / "runs"), "--json", str(out)]  # fmt: skip
+    assert script("ablations").main(args) == 0
+    result = _json(out)
+    variant = result["variants"]["vae"]
+    swept = [-_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
+    np.testing.assert_allclose(variant["unseen_seed_means"][0], swept, rtol=1e-5)
+    s = result["summary"]["vae"]
+    assert s["difference_to_reference"] == 0 and len(s["seed_means"]) == 4
+    low, high = s["interval_95"]
+    assert low < s["mean_over_sets"] < high  # four seeds that differ: an interval with width
+    capsys.readouterr()
+    assert script("ablations").main(["--table", str(out)]) == 0
+    assert "| identity | multistep | vae |" in capsys.readouterr().out
+
+
 @pytest.mark.smoke  # two tiny variants compiled cold and evaluated: over 2 minutes on 2 cores (make smoke)
 def test_ablations(tmp_path, capsys):
     out = tmp_path / "identity.json"

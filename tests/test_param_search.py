@@ -26,7 +26,7 @@ def _fleet(config, count=2):
     return build_fleet(sample_designs(run_keys(config).train_designs, count, config.ranges), config.physics)
 
 
-@pytest.mark.smoke  # the tiny program and a cheap search, compiled cold (make smoke)
+@pytest.mark.xdist_group("param_search")  # the tiny program compiles once, for both tests
 def test_script_writes_a_row_per_design_beside_its_best_launch(tmp_path):
     out = tmp_path / "ps.json"
     args = ["--preset", "tiny", "--designs", "2", "--iterations", "16", "--search", "cheap", "--threshold", "4",
@@ -52,7 +52,7 @@ def test_script_writes_a_row_per_design_beside_its_best_launch(tmp_path):
     assert (tmp_path / "param_search.png").stat().st_size > 0
 
 
-@pytest.mark.smoke  # the tiny program, from the compilation cache when the test above ran first (make smoke)
+@pytest.mark.xdist_group("param_search")
 def test_swapping_the_designs_swaps_the_agents():
     config = param_search.agent_config("tiny", 16, [])
     assert (config.designs, config.history, config.setting) == (1, 0, "onestep")
