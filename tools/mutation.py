@@ -5,7 +5,9 @@ comparison turned, a number changed, a condition negated) and runs that module's
 fault no test notices is a *survivor*. Cosmic-ray edits the files it mutates, so everything runs
 in a scratch copy of the tree (``.cache/mutation/tree``): an interrupted run never leaves a
 mutant in the checkout. Results: ``.cache/mutation/<module>.json`` (every survivor with its
-line, operator and diff) and a summary on stdout; ``docs/testing.md`` keeps the reasons.
+line, operator and diff) and a summary on stdout; ``docs/testing.md`` keeps the reasons. A run
+takes hours for the larger modules: Ctrl-C writes what finished (the rest ``pending``), and
+``--resume`` continues each session where it stopped.
 
 The operators are a focused set (arithmetic +-*/ swaps, & and |, comparisons against their
 negation and boundary, numbers, booleans, ``not``, and/or, loops run zero times): the rest of
@@ -60,6 +62,13 @@ def copy_tree(dest: Path) -> None:
             shutil.copy2(source, dest / name)
 
 
+def restore_modules(tree: Path) -> None:
+    """The mutated modules as copied (``WORK/pristine``): Ctrl-C during a mutant's tests can leave
+    that mutant in the tree, and a resumed session must start from the unmutated code."""
+    for module in MODULES:
+        shutil.copy2(WORK / "pristine" / f"{module}.py", tree / "ppt" / "learn" / f"{module}.py")
+
+
 def excluded_operators() -> list[str]:
     names = _run(_bin("cosmic-ray"), "operators", cwd=ROOT).stdout.split()
     return [f"^{re.escape(n)}$" for n in names if not KEEP.match(n)]
@@ -98,22 +107,31 @@ def survivors(tree: Path, session: Path) -> tuple[list[dict], dict]:
     return found, counts
 
 
-def mutate(module: str, tree: Path, timeout: float) -> dict:
+def mutate(module: str, tree: Path, timeout: float, resume: bool = False) -> dict:
+    """Run (or, with ``resume``, continue) ``module``'s session; its results are written even when
+    the run is interrupted (Ctrl-C): the mutants not reached count as ``pending``."""
     config = write_config(tree, module, timeout)
     session = WORK / f"{module}.sqlite"
-    session.unlink(missing_ok=True)
     started = time.perf_counter()
-    _run(_bin("cosmic-ray"), "init", str(config), str(session), cwd=tree)
-    _run(_bin("cr-filter-operators"), str(session), str(config), cwd=tree)
-    _run(_bin("cr-filter-pragma"), str(session), cwd=tree)
+    if not (resume and session.is_file()):
+        session.unlink(missing_ok=True)
+        _run(_bin("cosmic-ray"), "init", str(config), str(session), cwd=tree)
+        _run(_bin("cr-filter-operators"), str(session), str(config), cwd=tree)
+        _run(_bin("cr-filter-pragma"), str(session), cwd=tree)
     baseline = subprocess.run([_bin("cosmic-ray"), "baseline", str(config)], cwd=tree, capture_output=True, text=True)
     if baseline.returncode:
         raise SystemExit(f"error: the unmutated tests of {module} fail; fix them first:\n{baseline.stdout[-2000:]}")
-    subprocess.run([_bin("cosmic-ray"), "exec", str(config), str(session)], cwd=tree, check=True)
+    interrupted = False
+    try:
+        subprocess.run([_bin("cosmic-ray"), "exec", str(config), str(session)], cwd=tree, check=True)
+    except KeyboardInterrupt:
+        interrupted = True
     found, counts = survivors(tree, session)
     result = {"module": module, "tests": MODULES[module], "seconds": time.perf_counter() - started}
-    result.update(counts=counts, survivors=found)
+    result.update(counts=counts, survivors=found, interrupted=interrupted)
     (WORK / f"{module}.json").write_text(json.dumps(result, indent=2))
+    if interrupted:
+        raise KeyboardInterrupt
     return result
 
 
@@ -121,13 +139,25 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--modules", nargs="+", choices=list(MODULES), default=list(MODULES))
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant's test run")
+    p.add_argument(
+        "--resume", action="store_true", help="continue each module's interrupted session (on the tree it started from)"
+    )
     args = p.parse_args(argv)
     WORK.mkdir(parents=True, exist_ok=True)
     tree = WORK / "tree"
-    copy_tree(tree)
+    if not (args.resume and tree.is_dir()):
+        copy_tree(tree)
+        (WORK / "pristine").mkdir(exist_ok=True)
+        for module in MODULES:
+            shutil.copy2(tree / "ppt" / "learn" / f"{module}.py", WORK / "pristine" / f"{module}.py")
+    restore_modules(tree)
     for module in args.modules:
         print(f"mutating ppt/learn/{module}.py against {MODULES[module]} ...", flush=True)
-        r = mutate(module, tree, args.timeout)
+        try:
+            r = mutate(module, tree, args.timeout, args.resume)
+        except KeyboardInterrupt:
+            print(f"interrupted: {module}'s session so far is in {WORK / module}.json; --resume continues it")
+            return 130
         print(f"  {r['counts']} in {r['seconds']:.0f} s; survivors:", flush=True)
         for s in r["survivors"]:
             print(f"    line {s['line']}: {s['operator']}", flush=True)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ppt.learn import sac
-from ppt.learn.networks import Critics, sample_tanh_gaussian
+from ppt.learn.networks import Actor, Critics, sample_tanh_gaussian
 
 CONFIG = sac.SACConfig(hidden=(64, 64), batch_size=128, learning_rate=1e-3)
 
@@ -73,9 +73,70 @@ def test_terminal_transitions_regress_on_the_reward_alone():
     assert abs(float(open_metrics["critic_loss"]) - by_hand) > 1e-3 * by_hand
 
 
+def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas():
+    """Every loss of one update, written out by hand on a non-terminal batch with a non-zero entropy
+    target (Haarnoja et al. 2018, as stable-baselines3 computes them), with the update's own keys:
+    the critics regress on r + gamma (1 - done) (min_i Q'_i(s', a') - alpha log pi(a' | s')),
+    the actor minimizes alpha log pi(a | s) - min_i Q_i(s, a) under the updated critics, and the
+    temperature minimizes -log alpha (log pi(a | s) + target entropy)."""
+    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7, target_entropy=-1.5)
+    state = sac.init(jax.random.PRNGKey(0), 3, 3, config)
+    # Targets that differ from the critics (a Polyak step would leave them equal at init).
+    state = state.replace(target_critic=jax.tree.map(lambda x: 1.3 * x + 0.05, state.target_critic))
+    batch = _bandit_batch(jax.random.PRNGKey(1), 16)
+    batch = batch.replace(done=jnp.arange(16) % 4 == 0, next_obs=batch.obs[::-1])
+    rng = jax.random.PRNGKey(2)
+    new, metrics = sac.update(state, batch, rng, config)
+
+    actor, critics = Actor(config.hidden, 3), Critics(config.hidden)
+    pi_rng, next_rng = jax.random.split(rng)
+    alpha = config.initial_temperature
+
+    def policy(obs, key):
+        return sample_tanh_gaussian(key, *actor.apply({"params": state.actor}, obs))
+
+    next_action, next_log_prob = policy(batch.next_obs, next_rng)
+    next_q = critics.apply({"params": state.target_critic}, batch.next_obs, next_action).min(axis=0)
+    target = batch.reward + config.gamma * (1.0 - batch.done) * (next_q - alpha * next_log_prob)
+    q = critics.apply({"params": state.critic}, batch.obs, batch.action)
+    np.testing.assert_allclose(metrics["critic_loss"], 0.5 * jnp.sum(jnp.mean((q - target) ** 2, axis=1)), rtol=1e-5)
+
+    action, log_prob = policy(batch.obs, pi_rng)
+    q_pi = critics.apply({"params": new.critic}, batch.obs, action).min(axis=0)
+    np.testing.assert_allclose(metrics["actor_loss"], jnp.mean(alpha * log_prob - q_pi), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(metrics["entropy"], -jnp.mean(log_prob), rtol=1e-5)
+    t_loss = -jnp.mean(jnp.log(alpha) * (log_prob + config.target_entropy))
+    np.testing.assert_allclose(metrics["temperature_loss"], t_loss, rtol=1e-5)
+    np.testing.assert_allclose(metrics["temperature"], alpha, rtol=1e-6)  # the step uses the temperature before it
+
+
+def test_sampled_actions_are_the_squashed_gaussians_and_the_mode_without_a_key():
+    state = sac.init(jax.random.PRNGKey(0), 3, 3, CONFIG)
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (64, 3))
+    mean, log_std = Actor(CONFIG.hidden, 3).apply({"params": state.actor}, obs)
+    sampled = sac.act(state, obs, jax.random.PRNGKey(2), CONFIG)
+    np.testing.assert_allclose(sampled, sample_tanh_gaussian(jax.random.PRNGKey(2), mean, log_std)[0], rtol=1e-6)
+    np.testing.assert_allclose(sac.act(state, obs, None, CONFIG), jnp.tanh(mean), rtol=1e-6)
+
+
+def test_defaults_are_stable_baselines3s():
+    # The paper trained with stable-baselines3's SAC; its defaults are the documented ones.
+    c = sac.SACConfig()
+    assert (c.learning_rate, c.batch_size, c.tau, c.gamma, c.hidden) == (3e-4, 256, 0.005, 0.99, (256, 256))
+    assert (c.initial_temperature, c.target_entropy) == (1.0, None)
+
+
 @pytest.mark.parametrize(
-    "kwargs", [{"tau": 0.0}, {"gamma": 1.0}, {"batch_size": 0}, {"learning_rate": -1.0}, {"hidden": ()}]
-)
+    "kwargs",
+    [{"tau": 0.0}, {"tau": 1.5}, {"gamma": 1.0}, {"batch_size": 0}, {"learning_rate": -1.0},
+     {"learning_rate": float("nan")}, {"hidden": ()}, {"hidden": (8, 0)}, {"initial_temperature": 0.0},
+     {"initial_temperature": float("inf")}],
+)  # fmt: skip
 def test_bad_sac_configs_are_rejected(kwargs):
     with pytest.raises(ValueError):
         sac.SACConfig(**kwargs)
+
+
+def test_the_edges_of_the_valid_ranges_are_accepted():
+    # tau = 1 copies the critics into the targets (a hard update); one unit is a (poor) network.
+    sac.SACConfig(tau=1.0, gamma=0.0, hidden=(1,), batch_size=1)
