@@ -13,10 +13,8 @@ Each agent's config is the preset's with ``setting=onestep``, ``designs=1`` and 
 iteration is one throw (stable-baselines3's environment step, a one-step episode), so
 ``--iterations`` sets ``episodes``; the agent throws only its own plane; and it sees no history,
 because the paper's search ran before its VAE existed (the VAE was pretrained on the range it
-found) and one plane leaves a history nothing to tell apart. Its VAE trains unused, one Adam step
-on each step's throws (``vae_update_every=envs``, unless set on the command line): under ``vmap``
-the learner's ``cond`` on each agent's own throw count runs both branches, so an update that is
-rarely or never due would cost more, on more throws, every step.
+found) and one plane leaves a history nothing to tell apart (so its VAE is never trained:
+``ppt.learn.learner.trains_vae``).
 
 Designs come unfiltered (``design_filter`` is what this search informs) from the report's wing-tip
 and winglet z intervals (``REPORT_WING_TIP_Z``, ``REPORT_WINGLET_Z``), the ranges the paper
@@ -87,8 +85,6 @@ def agent_config(preset: str, iterations: int, overrides: list[str]) -> TrainCon
     fixed = ["setting=onestep", "designs=1", "history=0", "eval_designs=1", "design_filter=0",
              f"ranges.wing_tip_z={REPORT_WING_TIP_Z}", f"ranges.winglet_z={REPORT_WINGLET_Z}"]  # fmt: skip
     config = configure(preset, "onestep", [*fixed, *SIZES[preset][2], f"episodes={iterations}", *overrides])
-    if not any(o.split("=")[0].strip() == "vae_update_every" for o in overrides):
-        config = dataclasses.replace(config, vae_update_every=config.envs)  # the cheapest under vmap: see above
     if config.designs != 1 or config.setting != "onestep" or config.design_filter:
         raise ConfigError("the search trains one agent per design: designs=1, setting=onestep, design_filter=0")
     return config

@@ -283,8 +283,17 @@ def vae_update_ids(count: jax.Array, envs: int, every: int) -> tuple[jax.Array, 
     return due, ids.astype(jnp.int32)
 
 
+def trains_vae(config: TrainConfig) -> bool:
+    """Whether the agent's states read the VAE (``identity=vae`` with a history). When they do not,
+    the VAE is never updated: under ``vmap`` its ``cond`` would run the update every step for nothing."""
+    return config.identity == "vae" and config.history > 0
+
+
 def vae_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[vae.VAEState, jax.Array, dict]:
-    """The VAE after this step's due Adam steps, the updated step counter, and the mean loss."""
+    """The VAE after this step's due Adam steps, the updated step counter, and the mean loss (NaN
+    when none was due, and always where ``trains_vae`` is False)."""
+    if not trains_vae(config):
+        return state.vae, state.vae_updates, {"vae_loss": jnp.full((), jnp.nan, jnp.float32)}
     due, ids = vae_update_ids(state.replay.count, config.envs, config.vae_update_every)
 
     def one(v, run):

@@ -406,6 +406,14 @@ def test_history_zero_trains_and_evaluates():
     assert np.isfinite(metrics["critic_loss"][-1])
     rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
     assert rewards.shape == (config.eval_episodes, 1) and np.all(np.isfinite(rewards))
+    # Nothing reads the VAE, so it is never trained: it ends as it started.
+    start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    for a, b in zip(jax.tree.leaves(state.vae), jax.tree.leaves(start.vae)):
+        np.testing.assert_array_equal(a, b)
+    assert int(state.vae_updates) == 0 and np.all(np.isnan(metrics["vae_loss"]))
+    assert not learner.trains_vae(override(config, ["history=5", "identity=summary"])) and learner.trains_vae(
+        override(config, ["history=5"])
+    )
 
 
 def test_zero_gradient_steps_leave_the_agent_untouched():
