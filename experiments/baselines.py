@@ -1,7 +1,8 @@
-"""stable-baselines3's SAC (the paper's stack) on ppt's Gymnasium environment against ppt's learner, by wall time.
+"""Other SAC implementations on ppt's task against ppt's learner, by wall time and by throws.
 
     python experiments/baselines.py [--budget-seconds 540] [--eval-every-seconds 20] [--learners ppt sb3]
         [--max-throws N] [--preset cpu] [--search cheap] [--torch-threads 1] [--json PATH] [key=value ...]
+    python experiments/baselines.py --preset fast --learners ppt brax --search medium --json PATH   # GPU
 
 Both learners train on the one-step task with n = 0 previous throws (``history=0``) on the same 10
 training planes (``design_seed``), one after the other in this process, each for at most
@@ -20,6 +21,14 @@ ppt's reward (the miss in metres).
   on one thread (``--torch-threads``): on the shared 2-core machine, with another process busy, two
   threads took 0.91 s per throw and one 0.023 s (docs/baselines.md).
 
+- ``brax``: Brax's SAC (``brax.training.agents.sac.train``) on ``ppt.envs.brax_env.BraxEnv``, the
+  jittable environment over the same functions, with ppt's sizes (``brax_settings``: planes and
+  gradient steps per step, batch, replay, learning starts, learning rate, gamma, tau, widths) and
+  Brax's own temperature (starting at 1, target entropy -|A|/2). Brax's loop runs all the run's
+  throws (``--max-throws`` shortens it) and evaluates ``--brax-evals`` times with its own evaluator
+  (deterministic, ``eval_episodes`` throws on the same unseen planes at random targets), minus whose
+  time its clock runs; its final policy is scored on ppt's exact evaluation too (``final_exact``).
+
 Why n = 0: SB3's ``MlpPolicy`` needs a flat observation, which the environment gives with a
 pretrained VAE's latents or with no history. A VAE frozen inside the environment would not be the
 one ppt's learner keeps training, so n = 0 is the setting in which both learners see exactly the
@@ -33,13 +42,14 @@ and every ppt chunk of ``log_every`` steps), and at its end. The JSON (``--json`
 the versions, the device, both curves (clock seconds, throws, gradient steps, mean and std of the
 miss), each learner's phases, and the first clock time (and throws) at which each reached each
 threshold: the paper's one-step n = 5 miss, its n = 0 miss, and ppt's own final miss in this run.
-Needs ``pip install -e '.[baselines]'`` for the SB3 learner.
+Needs ``pip install -e '.[baselines]'`` for the SB3 learner (Brax is one of ppt's own dependencies).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -60,7 +70,7 @@ from ppt.learn.config import ConfigError, TrainConfig
 from ppt.sim.model import Fleet, build_fleet
 from ppt.versions import versions
 
-LEARNERS = ("ppt", "sb3")
+LEARNERS = ("ppt", "sb3", "brax")
 SEARCHES = {"cheap": oracle.CHEAP, "none": None}
 # The paper's one-step misses on unseen planes (FACTS.md: rewards -0.3676 and -0.4913).
 PAPER_MISS = {"paper_onestep_n5": 0.3676, "paper_onestep_n0": 0.4913}
@@ -270,6 +280,64 @@ def run_sb3(
     }  # fmt: skip
 
 
+def brax_settings(config: TrainConfig, evals: int) -> dict:
+    """Brax SAC's keywords with ppt's sizes: planes per step, gradient steps per step, batch, replay,
+    learning starts, learning rate, gamma, tau and the networks' widths (its temperature, which
+    starts at 1 and learns at 3e-4, and its target entropy -|A|/2 are Brax's own)."""
+    return {
+        "num_timesteps": config.throws, "episode_length": config.episode_throws, "num_envs": config.envs,
+        "num_eval_envs": config.eval_episodes, "deterministic_eval": True, "num_evals": evals,
+        "learning_rate": config.sac.learning_rate, "discounting": config.sac.gamma, "tau": config.sac.tau,
+        "batch_size": config.sac.batch_size, "grad_updates_per_step": config.gradient_steps,
+        "min_replay_size": config.learning_starts, "max_replay_size": min(config.buffer_size, config.throws),
+        "seed": config.seed, "hidden_layer_sizes": tuple(config.sac.hidden),
+    }  # fmt: skip
+
+
+def run_brax(
+    config: TrainConfig, evaluation: Evaluation, budget: float, eval_every: float, max_throws=None, say=print, evals=12
+) -> dict:
+    """Brax's SAC (``brax.training.agents.sac``) on ``ppt.envs.brax_env.BraxEnv`` for the run's throws
+    (or ``max_throws``): Brax's loop cannot stop on a clock, so ``budget`` and ``eval_every`` do not
+    apply; its ``evals`` evaluations (Brax's evaluator, deterministic, ``eval_episodes`` throws on the
+    unseen planes of ``eval_seed`` at random targets) make the curve, on the clock less their time.
+    The final policy is also scored on exactly ppt's evaluation (``final_exact``)."""
+    import functools
+
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as brax_sac
+
+    from ppt.envs.brax_env import BraxEnv
+
+    if max_throws is not None:
+        config = dataclasses.replace(config, episodes=min(config.episodes, max_throws))
+    clock = Stopwatch()
+    settings = brax_settings(config, evals)
+    keywords = {k: v for k, v in settings.items() if k != "hidden_layer_sizes"}
+    networks = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=settings["hidden_layer_sizes"])
+    train_env, eval_env = BraxEnv("onestep", config), BraxEnv("onestep", config, planes="unseen")
+    curve = []
+
+    def progress(step: int, metrics) -> None:
+        seconds = clock.elapsed() - float(metrics.get("eval/walltime", 0.0))
+        updates = max(0, step - config.learning_starts) // config.envs * config.gradient_steps
+        miss, std = float(metrics["eval/episode_miss"]), float(metrics.get("eval/episode_miss_std", np.nan))
+        curve.append({"seconds": seconds, "throws": int(step), "gradient_steps": int(updates),
+                      "miss_mean": miss, "miss_std": std})  # fmt: skip
+        say(f"brax: {seconds:.1f} s, {step} throws, miss {miss:.3f} m")
+
+    make_policy, params, _ = brax_sac.train(
+        train_env, eval_env=eval_env, network_factory=networks, progress_fn=progress, **keywords
+    )
+    actions, _ = make_policy(params, deterministic=True)(jnp.asarray(evaluation.observations), jax.random.PRNGKey(0))
+    misses = evaluation.misses(np.asarray(actions))
+    return {
+        "curve": curve, "throws": config.throws, "settings": {**settings, "hidden_layer_sizes": list(config.sac.hidden)},
+        "final_exact": {"miss_mean": float(misses.mean()), "miss_std": float(misses.std())},
+        "curve_evaluator": "brax's: deterministic policy, the unseen planes of eval_seed at random targets",
+    }  # fmt: skip
+
+
 def device() -> dict:
     """What the numbers ran on."""
     cpu = next(
@@ -307,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-throws", type=int, help="also stop each learner once it has thrown this many planes")
     p.add_argument("--eval-every-seconds", type=float, default=20.0, help="clock seconds between evaluations")
     p.add_argument("--torch-threads", type=int, default=1, help="SB3's torch threads (see docs/baselines.md)")
+    p.add_argument("--brax-evals", type=int, default=12, help="Brax's evaluations over its run (its curve)")
     p.add_argument("--search", choices=list(SEARCHES), default="cheap", help="the best launch on the same throws")
     p.add_argument("--json", type=Path, help="write everything here")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
@@ -316,10 +385,16 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("--budget-seconds and --eval-every-seconds must be > 0")
         if args.torch_threads < 1:
             raise ConfigError(f"--torch-threads must be >= 1, got {args.torch_threads}")
+        if args.brax_evals < 2:
+            raise ConfigError(f"--brax-evals must be >= 2 (a start and an end), got {args.brax_evals}")
         if args.max_throws is not None and args.max_throws < 1:
             raise ConfigError(f"--max-throws must be >= 1, got {args.max_throws}")
         config = configure(args.preset, "onestep", ["history=0", *args.overrides, *overrides])
         check_config(config)
+        if "brax" in args.learners and config.learning_starts >= config.throws:
+            raise ConfigError(
+                f"Brax's SAC needs more throws ({config.throws}) than learning_starts ({config.learning_starts})"
+            )
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -344,9 +419,9 @@ def main(argv: list[str] | None = None) -> int:
         best = best_launch_misses(config, unseen, evaluation.rng, SEARCHES[args.search])[:, -1]
         result["best_launch"] = {"search": args.search, "miss_mean": float(best.mean()), "miss_std": float(best.std())}
         print(f"best launch on the same unseen planes and targets ({args.search} search): {best.mean():.3f} m")
-    runners = {"ppt": run_ppt, "sb3": run_sb3}
+    runners = {"ppt": run_ppt, "sb3": run_sb3, "brax": run_brax}
     for name in args.learners:
-        extra = {"torch_threads": args.torch_threads} if name == "sb3" else {}
+        extra = {"sb3": {"torch_threads": args.torch_threads}, "brax": {"evals": args.brax_evals}}.get(name, {})
         load = os.getloadavg()
         run = runners[name](config, evaluation, args.budget_seconds, args.eval_every_seconds, args.max_throws, **extra)
         run["load_average_before_after"] = [load[0], os.getloadavg()[0]]  # 1-minute: other processes on the cores

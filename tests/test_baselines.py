@@ -36,6 +36,8 @@ TINY = ["--preset", "tiny", "--search", "none"]
         (["--max-throws", "0"], "--max-throws"),
         (["--torch-threads", "0"], "--torch-threads"),
         (["sac.learning_rat=1"], "unknown config key"),
+        (["--learners", "brax"], "more throws (8) than learning_starts (8)"),  # tiny: 8 throws, learning at 8
+        (["--brax-evals", "1"], "--brax-evals"),
     ],
 )
 def test_refuses_what_the_learners_cannot_share_before_compiling(args, message, capsys):
@@ -50,6 +52,16 @@ def test_reached_is_the_first_point_at_or_below_the_threshold():
     assert baselines.reached(curve, 0.5) == {"seconds": 5, "throws": 64}
     assert baselines.reached(curve, 0.45) == {"seconds": 9, "throws": 128}
     assert baselines.reached(curve, 0.3) is None
+
+
+def test_brax_trains_with_ppts_sizes():
+    config = configure("cpu", "onestep", ["history=0"])
+    got = baselines.brax_settings(config, evals=7)
+    assert (got["num_envs"], got["grad_updates_per_step"], got["batch_size"]) == (64, 16, 256)  # per step, as ppt's
+    assert (got["num_timesteps"], got["episode_length"], got["min_replay_size"]) == (config.throws, 1, 100)
+    assert got["max_replay_size"] == config.throws and got["hidden_layer_sizes"] == (256, 256)
+    assert (got["learning_rate"], got["discounting"], got["tau"]) == (1e-3, 0.99, 0.005)  # the cpu preset's
+    assert got["num_eval_envs"] == config.eval_episodes and got["deterministic_eval"] and got["num_evals"] == 7
 
 
 def test_stopwatch_leaves_out_paused_time():
@@ -108,3 +120,14 @@ def test_both_learners_on_a_tiny_setting(tmp_path):
     assert result["thresholds"]["ppt_final"] == ppt["curve"][-1]["miss_mean"]
     first = baselines.reached(ppt["curve"], ppt["curve"][-1]["miss_mean"])
     assert ppt["reached"]["ppt_final"] == first
+
+
+@pytest.mark.smoke  # Brax's SAC and ppt's tiny programs, compiled cold: about a minute (make smoke)
+def test_brax_on_a_tiny_setting(tmp_path):
+    out = tmp_path / "baselines.json"
+    args = [*TINY, "episodes=64", "--learners", "brax", "--brax-evals", "3", "--json", str(out)]
+    assert baselines.main(args) == 0
+    run = json.loads(out.read_text())["learners"]["brax"]
+    assert [p["throws"] for p in run["curve"]][0] == 0 and run["curve"][-1]["throws"] == run["throws"] == 64
+    assert all(math.isfinite(p["miss_mean"]) and p["miss_mean"] >= 0 for p in run["curve"])
+    assert math.isfinite(run["final_exact"]["miss_mean"]) and run["settings"]["num_envs"] == 4
