@@ -101,7 +101,7 @@ def init(rng: jax.Array, obs_dim: int, action_dim: int, config: SACConfig) -> SA
 
 
 def _action_dim(state: SACState) -> int:
-    return jax.tree.leaves(state.actor)[-1].shape[-1] // 2  # the last layer's bias: mean and log std
+    return jax.tree.leaves(state.actor)[-1].shape[-1] // 2  # the last layer's kernel (H, 2A): mean and log std
 
 
 def act(state: SACState, obs: jax.Array, rng: jax.Array | None, config: SACConfig) -> jax.Array:

@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,24 +75,31 @@ def test_terminal_transitions_regress_on_the_reward_alone():
     assert abs(float(open_metrics["critic_loss"]) - by_hand) > 1e-3 * by_hand
 
 
-def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas():
-    """Every loss of one update, written out by hand on a non-terminal batch with a non-zero entropy
-    target (Haarnoja et al. 2018, as stable-baselines3 computes them), with the update's own keys:
-    the critics regress on r + gamma (1 - done) (min_i Q'_i(s', a') - alpha log pi(a' | s')),
-    the actor minimizes alpha log pi(a | s) - min_i Q_i(s, a) under the updated critics, and the
-    temperature minimizes -log alpha (log pi(a | s) + target entropy)."""
-    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7, target_entropy=-1.5)
+@pytest.mark.parametrize(("target_entropy", "weights"), [(-1.5, "all"), (None, "one")])
+def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(target_entropy, weights):
+    """Every loss of one update, written out by hand on a non-terminal batch (Haarnoja et al. 2018,
+    as stable-baselines3 computes them), with the update's own keys: the critics regress on
+    r + gamma (1 - done) (min_i Q'_i(s', a') - alpha log pi(a' | s')), the actor minimizes
+    alpha log pi(a | s) - min_i Q_i(s, a) under the updated critics, and the temperature minimizes
+    -log alpha (log pi(a | s) + target entropy), the target -|A| by default. Means are over the
+    transitions of weight 1: all of them, or a single one."""
+    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7, target_entropy=target_entropy)
     state = sac.init(jax.random.PRNGKey(0), 3, 3, config)
     # Targets that differ from the critics (a Polyak step would leave them equal at init).
     state = state.replace(target_critic=jax.tree.map(lambda x: 1.3 * x + 0.05, state.target_critic))
     batch = _bandit_batch(jax.random.PRNGKey(1), 16)
-    batch = batch.replace(done=jnp.arange(16) % 4 == 0, next_obs=batch.obs[::-1])
+    w = jnp.ones(16) if weights == "all" else (jnp.arange(16) == 5).astype(jnp.float32)
+    batch = batch.replace(done=jnp.arange(16) % 4 == 0, next_obs=batch.obs[::-1], weight=w)
     rng = jax.random.PRNGKey(2)
     new, metrics = sac.update(state, batch, rng, config)
 
     actor, critics = Actor(config.hidden, 3), Critics(config.hidden)
     pi_rng, next_rng = jax.random.split(rng)
     alpha = config.initial_temperature
+    entropy_target = -3.0 if target_entropy is None else target_entropy
+
+    def mean(x):
+        return jnp.sum(x * w) / jnp.sum(w)
 
     def policy(obs, key):
         return sample_tanh_gaussian(key, *actor.apply({"params": state.actor}, obs))
@@ -99,13 +108,14 @@ def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas():
     next_q = critics.apply({"params": state.target_critic}, batch.next_obs, next_action).min(axis=0)
     target = batch.reward + config.gamma * (1.0 - batch.done) * (next_q - alpha * next_log_prob)
     q = critics.apply({"params": state.critic}, batch.obs, batch.action)
-    np.testing.assert_allclose(metrics["critic_loss"], 0.5 * jnp.sum(jnp.mean((q - target) ** 2, axis=1)), rtol=1e-5)
+    critic_loss = 0.5 * (mean((q[0] - target) ** 2) + mean((q[1] - target) ** 2))
+    np.testing.assert_allclose(metrics["critic_loss"], critic_loss, rtol=1e-5)
 
     action, log_prob = policy(batch.obs, pi_rng)
     q_pi = critics.apply({"params": new.critic}, batch.obs, action).min(axis=0)
-    np.testing.assert_allclose(metrics["actor_loss"], jnp.mean(alpha * log_prob - q_pi), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(metrics["entropy"], -jnp.mean(log_prob), rtol=1e-5)
-    t_loss = -jnp.mean(jnp.log(alpha) * (log_prob + config.target_entropy))
+    np.testing.assert_allclose(metrics["actor_loss"], mean(alpha * log_prob - q_pi), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(metrics["entropy"], -mean(log_prob), rtol=1e-5)
+    t_loss = -mean(jnp.log(alpha) * (log_prob + entropy_target))
     np.testing.assert_allclose(metrics["temperature_loss"], t_loss, rtol=1e-5)
     np.testing.assert_allclose(metrics["temperature"], alpha, rtol=1e-6)  # the step uses the temperature before it
 
@@ -124,11 +134,13 @@ def test_defaults_are_stable_baselines3s():
     c = sac.SACConfig()
     assert (c.learning_rate, c.batch_size, c.tau, c.gamma, c.hidden) == (3e-4, 256, 0.005, 0.99, (256, 256))
     assert (c.initial_temperature, c.target_entropy) == (1.0, None)
+    with pytest.raises(dataclasses.FrozenInstanceError):  # configs are jit's static arguments: immutable
+        c.tau = 0.01  # type: ignore[misc]
 
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"tau": 0.0}, {"tau": 1.5}, {"gamma": 1.0}, {"batch_size": 0}, {"learning_rate": -1.0},
+    [{"tau": 0.0}, {"tau": 1.5}, {"gamma": 1.0}, {"gamma": -0.5}, {"batch_size": 0}, {"learning_rate": 0.0},
      {"learning_rate": float("nan")}, {"hidden": ()}, {"hidden": (8, 0)}, {"initial_temperature": 0.0},
      {"initial_temperature": float("inf")}],
 )  # fmt: skip
