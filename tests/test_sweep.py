@@ -24,7 +24,7 @@ def test_seeds_that_do_not_divide_the_devices_are_warned_of():
 
 def _sweep(out: Path, devices: int) -> None:
     cache = Path(os.environ.get("JAX_COMPILATION_CACHE_DIR", ROOT / ".cache" / "jax")).resolve()
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4",
            "JAX_COMPILATION_CACHE_DIR": str(cache)}  # fmt: skip
     # The override right after --seeds: overrides may come anywhere.
     cmd = [sys.executable, str(ROOT / "experiments" / "sweep.py"), "--preset", "tiny", "--seeds", "0", "1", "2", "3",
