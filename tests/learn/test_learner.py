@@ -269,6 +269,20 @@ def test_fused_step_runs_and_fills_replay(setting):
     assert int(state.vae_updates) == config.throws // config.vae_update_every
 
 
+def test_train_is_init_then_every_chunk_in_one_program():
+    """``make_train``'s pure ``train(rng)`` (PureJaxRL's shape): one scan over the chunks gives the
+    state and the metrics, one row per step, of running them one by one."""
+    config, _, trainer = tiny("onestep")
+    state, metrics = trained("onestep")
+    whole_state, whole = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    assert set(whole) == set(metrics)
+    for k in metrics:
+        assert whole[k].shape == metrics[k].shape == (config.steps,), k
+        np.testing.assert_allclose(whole[k], metrics[k], rtol=1e-5, atol=1e-6, equal_nan=True, err_msg=k)
+    for a, b in zip(jax.tree.leaves(whole_state.sac), jax.tree.leaves(state.sac)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
 K_ABOVE_ENVS = ("vae_update_every=8", "gradient_steps=0")  # one run for two paths
 
 
