@@ -20,6 +20,7 @@ import argparse
 import json
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -107,6 +108,15 @@ def survivors(tree: Path, session: Path) -> tuple[list[dict], dict]:
     return found, counts
 
 
+def _interruptible(command: list[str], tree: Path) -> int:
+    """``command``'s exit status; 130 where Ctrl-C stopped it (or this process while it ran)."""
+    try:
+        code = subprocess.run(command, cwd=tree, capture_output=command[1] == "baseline").returncode
+    except KeyboardInterrupt:
+        return 130
+    return 130 if code == -signal.SIGINT else code
+
+
 def mutate(module: str, tree: Path, timeout: float, resume: bool = False) -> dict:
     """Run (or, with ``resume``, continue) ``module``'s session; its results are written even when
     the run is interrupted (Ctrl-C): the mutants not reached count as ``pending``."""
@@ -118,14 +128,14 @@ def mutate(module: str, tree: Path, timeout: float, resume: bool = False) -> dic
         _run(_bin("cosmic-ray"), "init", str(config), str(session), cwd=tree)
         _run(_bin("cr-filter-operators"), str(session), str(config), cwd=tree)
         _run(_bin("cr-filter-pragma"), str(session), cwd=tree)
-    baseline = subprocess.run([_bin("cosmic-ray"), "baseline", str(config)], cwd=tree, capture_output=True, text=True)
-    if baseline.returncode:
-        raise SystemExit(f"error: the unmutated tests of {module} fail; fix them first:\n{baseline.stdout[-2000:]}")
-    interrupted = False
-    try:
-        subprocess.run([_bin("cosmic-ray"), "exec", str(config), str(session)], cwd=tree, check=True)
-    except KeyboardInterrupt:
-        interrupted = True
+    code = _interruptible([_bin("cosmic-ray"), "baseline", str(config)], tree)
+    if code not in (0, 130):
+        raise SystemExit(f"error: the unmutated tests of {module} fail (status {code}); fix them first")
+    if not code:  # Ctrl-C reaches cosmic-ray too, which may exit first (status 130) or be stopped by it
+        code = _interruptible([_bin("cosmic-ray"), "exec", str(config), str(session)], tree)
+        if code not in (0, 130):
+            raise SystemExit(f"error: cosmic-ray exec failed with status {code}")
+    interrupted = code != 0
     found, counts = survivors(tree, session)
     result = {"module": module, "tests": MODULES[module], "seconds": time.perf_counter() - started}
     result.update(counts=counts, survivors=found, interrupted=interrupted)
