@@ -2,7 +2,7 @@
 
     python experiments/baselines.py [--budget-seconds 540] [--eval-every-seconds 20] [--learners ppt sb3]
         [--max-throws N] [--preset cpu] [--search cheap] [--torch-threads 1] [--json PATH] [key=value ...]
-    python experiments/baselines.py --preset fast --learners ppt brax --search medium --json PATH   # GPU
+    python experiments/baselines.py --preset fast --learners ppt brax --search cheap design_filter=0 --json PATH   # GPU
 
 Both learners train on the one-step task with n = 0 previous throws (``history=0``) on the same 10
 training planes (``design_seed``), one after the other in this process, each for at most
@@ -50,6 +50,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -302,8 +303,6 @@ def run_brax(
     apply; its ``evals`` evaluations (Brax's evaluator, deterministic, ``eval_episodes`` throws on the
     unseen planes of ``eval_seed`` at random targets) make the curve, on the clock less their time.
     The final policy is also scored on exactly ppt's evaluation (``final_exact``)."""
-    import functools
-
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as brax_sac
 

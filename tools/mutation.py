@@ -63,11 +63,13 @@ def copy_tree(dest: Path) -> None:
             shutil.copy2(source, dest / name)
 
 
-def restore_modules(tree: Path) -> None:
-    """The mutated modules as copied (``WORK/pristine``): Ctrl-C during a mutant's tests can leave
-    that mutant in the tree, and a resumed session must start from the unmutated code."""
+def copy_modules(source: Path, dest: Path) -> None:
+    """The mutated modules' files from one tree to another. ``WORK/pristine`` keeps them as copied:
+    Ctrl-C during a mutant's tests can leave that mutant in the tree, and a resumed session must
+    start from the unmutated code."""
     for module in MODULES:
-        shutil.copy2(WORK / "pristine" / f"{module}.py", tree / "ppt" / "learn" / f"{module}.py")
+        (dest / "ppt" / "learn").mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source / "ppt" / "learn" / f"{module}.py", dest / "ppt" / "learn" / f"{module}.py")
 
 
 def excluded_operators() -> list[str]:
@@ -157,10 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     tree = WORK / "tree"
     if not (args.resume and tree.is_dir()):
         copy_tree(tree)
-        (WORK / "pristine").mkdir(exist_ok=True)
-        for module in MODULES:
-            shutil.copy2(tree / "ppt" / "learn" / f"{module}.py", WORK / "pristine" / f"{module}.py")
-    restore_modules(tree)
+        copy_modules(tree, WORK / "pristine")
+    copy_modules(WORK / "pristine", tree)
     for module in args.modules:
         print(f"mutating ppt/learn/{module}.py against {MODULES[module]} ...", flush=True)
         try:
