@@ -7,7 +7,8 @@ in a scratch copy of the tree (``.cache/mutation/tree``): an interrupted run nev
 mutant in the checkout. Results: ``.cache/mutation/<module>.json`` (every survivor with its
 line, operator and diff) and a summary on stdout; ``docs/testing.md`` keeps the reasons. A run
 takes hours for the larger modules: Ctrl-C writes what finished (the rest ``pending``), and
-``--resume`` continues each session where it stopped.
+``--resume`` continues each session where it stopped. ``--workers N`` tests N mutants at a time,
+each in its own copy of the tree (cosmic-ray's HTTP workers), for the machine's N cores.
 
 The operators are a focused set (arithmetic +-*/ swaps, & and |, comparisons against their
 negation and boundary, numbers, booleans, ``not``, and/or, loops run zero times): the rest of
@@ -21,6 +22,7 @@ import json
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -28,6 +30,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / ".cache" / "mutation"
+HTTP_LIMIT = 300.0  # seconds: the HTTP distributor's request limit (aiohttp's default), one mutant's whole test
 MODULES = {
     "replay": "tests/learn/test_replay.py",
     "task": "tests/learn/test_task.py",
@@ -77,17 +80,58 @@ def excluded_operators() -> list[str]:
     return [f"^{re.escape(n)}$" for n in names if not KEEP.match(n)]
 
 
-def write_config(tree: Path, module: str, timeout: float) -> Path:
+def trees(workers: int) -> list[Path]:
+    """One scratch tree per worker: ``WORK/tree`` (where the session lives), then ``WORK/tree-1``..."""
+    return [WORK / "tree"] + [WORK / f"tree-{i}" for i in range(1, workers)]
+
+
+def write_config(tree: Path, module: str, timeout: float, urls: list[str]) -> Path:
+    """Cosmic-ray's config: mutants tested in ``tree`` itself, or (``urls``) by the HTTP workers there."""
     tests = MODULES[module]
     config = tree / f"mutation-{module}.toml"
     excluded = ", ".join(json.dumps(e) for e in excluded_operators())
+    distributor = (
+        f'name = "http"\n\n[cosmic-ray.distributor.http]\nworker-urls = {json.dumps(urls)}'
+        if urls
+        else 'name = "local"'
+    )
     config.write_text(
         f'[cosmic-ray]\nmodule-path = "ppt/learn/{module}.py"\ntimeout = {timeout}\nexcluded-modules = []\n'
         f'test-command = "{sys.executable} -m pytest -x -q -p no:cacheprovider -p no:xdist {tests}"\n\n'
-        '[cosmic-ray.distributor]\nname = "local"\n\n'
+        f"[cosmic-ray.distributor]\n{distributor}\n\n"
         f"[cosmic-ray.filters.operators-filter]\nexclude-operators = [{excluded}]\n"
     )
     return config
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_workers(worker_trees: list[Path]) -> tuple[list[subprocess.Popen], list[str]]:
+    """An HTTP worker in each tree (each mutates and tests its own copy), and their URLs."""
+    procs, urls = [], []
+    for tree in worker_trees:
+        port = _free_port()
+        procs.append(subprocess.Popen(
+            [_bin("cosmic-ray"), "http-worker", "--port", str(port)], cwd=tree,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        ))  # fmt: skip
+        urls.append(f"http://127.0.0.1:{port}")
+    for url in urls:  # ready once it accepts connections
+        port = int(url.rsplit(":", 1)[1])
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise SystemExit(f"error: the mutation worker at {url} did not start") from None
+                time.sleep(0.2)
+    return procs, urls
 
 
 def survivors(tree: Path, session: Path) -> tuple[list[dict], dict]:
@@ -119,10 +163,11 @@ def _interruptible(command: list[str], tree: Path) -> int:
     return 130 if code == -signal.SIGINT else code
 
 
-def mutate(module: str, tree: Path, timeout: float, resume: bool = False) -> dict:
-    """Run (or, with ``resume``, continue) ``module``'s session; its results are written even when
-    the run is interrupted (Ctrl-C): the mutants not reached count as ``pending``."""
-    config = write_config(tree, module, timeout)
+def mutate(module: str, tree: Path, timeout: float, resume: bool = False, urls: list[str] = ()) -> dict:
+    """Run (or, with ``resume``, continue) ``module``'s session, its mutants tested in ``tree`` or by
+    the workers at ``urls``; its results are written even when the run is interrupted (Ctrl-C): the
+    mutants not reached count as ``pending``."""
+    config = write_config(tree, module, timeout, list(urls))
     session = WORK / f"{module}.sqlite"
     started = time.perf_counter()
     if not (resume and session.is_file()):
@@ -151,20 +196,41 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--modules", nargs="+", choices=list(MODULES), default=list(MODULES))
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant's test run")
+    p.add_argument("--workers", type=int, default=1, help="mutants tested at a time, each in its own tree")
     p.add_argument(
         "--resume", action="store_true", help="continue each module's interrupted session (on the tree it started from)"
     )
     args = p.parse_args(argv)
+    if args.workers < 1:
+        raise SystemExit(f"error: --workers must be at least 1, got {args.workers}")
+    if args.workers > 1 and args.timeout >= HTTP_LIMIT:
+        args.timeout = HTTP_LIMIT - 20.0  # a worker's answer must come within the HTTP request's limit
     WORK.mkdir(parents=True, exist_ok=True)
-    tree = WORK / "tree"
+    tree, *others = trees(args.workers)
     if not (args.resume and tree.is_dir()):
         copy_tree(tree)
         copy_modules(tree, WORK / "pristine")
-    copy_modules(WORK / "pristine", tree)
+    elif not all((WORK / "pristine" / "ppt" / "learn" / f"{m}.py").is_file() for m in MODULES):
+        raise SystemExit(f"error: {WORK / 'pristine'} lacks the unmutated modules; start afresh (without --resume)")
+    for other in others:
+        if not other.is_dir():
+            shutil.copytree(tree, other)
+    for t in (tree, *others):
+        copy_modules(WORK / "pristine", t)
+    procs, urls = start_workers([tree, *others]) if others else ([], [])
+    try:
+        return run_modules(args, tree, urls)
+    finally:
+        for proc in procs:
+            proc.terminate()
+            proc.wait()
+
+
+def run_modules(args: argparse.Namespace, tree: Path, urls: list[str]) -> int:
     for module in args.modules:
         print(f"mutating ppt/learn/{module}.py against {MODULES[module]} ...", flush=True)
         try:
-            r = mutate(module, tree, args.timeout, args.resume)
+            r = mutate(module, tree, args.timeout, args.resume, urls)
         except KeyboardInterrupt:
             print(f"interrupted: {module}'s session so far is in {WORK / module}.json; --resume continues it")
             return 130
