@@ -147,7 +147,7 @@ def push_store(store: jax.Array, design: jax.Array, ids: jax.Array) -> jax.Array
     later = jnp.take_along_axis(after, design[:, None], 1)[:, 0]
     shift = jnp.minimum(onehot.sum(0), n)  # (D,)
     src = jnp.arange(n)[None] + shift[:, None]
-    kept = jnp.where(src < n, jnp.take_along_axis(store, jnp.minimum(src, n - 1), 1), rb.MISSING)
+    kept = jnp.take_along_axis(store, jnp.minimum(src, n - 1), 1)  # slots from beyond n: overwritten below
     position = jnp.where(later < n, n - 1 - later, n)  # n: dropped, older than the newest n
     return kept.at[design, position].set(ids, mode="drop")
 

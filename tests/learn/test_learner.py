@@ -9,6 +9,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from ppt.config import override, preset
@@ -425,9 +426,34 @@ def test_history_zero_trains_and_evaluates():
     for a, b in zip(jax.tree.leaves(state.vae), jax.tree.leaves(start.vae)):
         np.testing.assert_array_equal(a, b)
     assert int(state.vae_updates) == 0 and np.all(np.isnan(metrics["vae_loss"]))
-    assert not learner.trains_vae(override(config, ["history=5", "identity=summary"])) and learner.trains_vae(
-        override(config, ["history=5"])
-    )
+
+
+@pytest.mark.parametrize("identity", ["vae", "summary", "privileged", "none"])
+@pytest.mark.parametrize("history", [0, 1, 5])
+def test_the_vae_trains_exactly_when_the_states_read_its_latents(identity, history):
+    config = _config("onestep", history=history, identity=identity)
+    assert learner.trains_vae(config) == (identity == "vae" and history >= 1)
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_sac_updates_take_g_steps_once_learning_starts(steps):
+    """Every G >= 1 (the paper preset's G = 1 included) updates the agent once ``learning_starts``
+    throws are held, and leaves it untouched before."""
+    config, _, _ = tiny("onestep")
+    state, _ = trained("onestep")
+    config = override(config, [f"gradient_steps={steps}"])
+    update = jax.jit(functools.partial(learner.sac_updates, config=config))
+    agent, metrics = update(state, jax.random.PRNGKey(1))
+    adam_steps = lambda a: int(optax.tree_utils.tree_get(a.critic_opt, "count"))  # noqa: E731
+    assert adam_steps(agent) == adam_steps(state.sac) + steps
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    assert not np.array_equal(jax.tree.leaves(agent.actor)[0], jax.tree.leaves(state.sac.actor)[0])
+    held = jnp.asarray(config.learning_starts - 1, state.replay.count.dtype)
+    early = state.replace(replay=state.replay.replace(count=held))
+    agent, metrics = update(early, jax.random.PRNGKey(1))
+    for a, b in zip(jax.tree.leaves(agent), jax.tree.leaves(state.sac)):
+        np.testing.assert_array_equal(a, b)
+    assert all(np.isnan(float(v)) for v in metrics.values())
 
 
 def test_zero_gradient_steps_leave_the_agent_untouched():
