@@ -212,6 +212,24 @@ def plot(params: dict[str, np.ndarray], final: np.ndarray, best: np.ndarray | No
     plt.close(fig)
 
 
+def winglet_table(result: dict, edges_mm: list[float]) -> str:
+    """Markdown: the designs of a written ``result`` binned by winglet height above the wing tips
+    (``C z - B z (mean)``, bins [low, high) in mm), each bin's learned count and median misses."""
+    rows = result["per_design"]
+    lift = np.array([r["C z - B z (mean)"] for r in rows]) * 1000
+    final = np.array([r["final_miss"] for r in rows])
+    best = np.array([np.nan if r["best_launch_miss"] is None else r["best_launch_miss"] for r in rows])
+    learned = np.array([r["learned"] for r in rows])
+    lines = ["| winglet z - wing-tip z | designs | learned | median final miss (m) | median best launch (m) |",
+             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    cells = [(f"{lo:+g} to {hi:+g} mm", (lift >= lo) & (lift < hi)) for lo, hi in zip(edges_mm, edges_mm[1:])]
+    for name, sel in [*cells, ("all", np.ones_like(learned))]:
+        if sel.any():
+            lines.append(f"| {name} | {sel.sum()} | {learned[sel].sum()} | {np.median(final[sel]):.3f} | "
+                         f"{np.median(best[sel]):.3f} |")  # fmt: skip
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("overrides", nargs="*", help="config overrides key=value of every agent (ppt.train's keys)")
@@ -226,8 +244,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="write the results here (default OUT/param_search.json)")
     p.add_argument("--figure", type=Path, help="the figure's path (default OUT/param_search.png)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--table", type=Path, help="print the markdown table of a written JSON by winglet height, and exit")
+    p.add_argument(
+        "--edges", type=float, nargs="+", default=[-20, -2, 0, 2, 5, 8, 11, 14, 20], help="--table's bins (mm)"
+    )
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
+    if args.table:
+        print(winglet_table(json.loads(args.table.read_text()), args.edges))
+        return 0
     preset = default_preset() if args.preset == "auto" else args.preset
     designs_count = args.designs or SIZES[preset][0]
     iterations = args.iterations or SIZES[preset][1]

@@ -229,3 +229,41 @@ def test_ablations(tmp_path, capsys):
     assert script("ablations").main(["--table", str(out)]) == 0
     table = capsys.readouterr().out
     assert "| identity | multistep | none |" in table and "reference" in table
+
+
+def _eval_csv(folder: Path, rows: list[tuple]) -> None:
+    folder.mkdir(parents=True)
+    lines = ["step,throws,split,throw_number,mean,std"] + [",".join(map(str, r)) for r in rows]
+    (folder / "eval.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_paired_takes_each_seeds_last_unseen_evaluation_of_the_last_throw(tmp_path):
+    paired = script("paired")
+    for sweep, misses in (("a", [1.0, 2.0, 4.0]), ("b", [2.0, 3.0, 6.0])):
+        for seed, miss in enumerate(misses):
+            _eval_csv(tmp_path / sweep / f"seed_{seed}", [
+                (4, 8, 1, 1, -9.0, 0), (4, 8, 1, 2, -9.0, 0),  # an earlier evaluation
+                (8, 16, 0, 2, -7.0, 0),  # the training planes
+                (8, 16, 1, 1, -5.0, 0), (8, 16, 1, 2, -miss, 0),
+            ])  # fmt: skip
+    got = paired.paired(tmp_path / "a", tmp_path / "b")
+    assert got["seeds"] == ["seed_0", "seed_1", "seed_2"] and got["a_miss"] == [1.0, 2.0, 4.0]
+    np.testing.assert_allclose(got["difference"], [-1.0, -1.0, -2.0])
+    half = 4.302652729911275 * np.std([-1.0, -1.0, -2.0], ddof=1) / np.sqrt(3)
+    np.testing.assert_allclose(got["difference_95"], [-4 / 3 - half, -4 / 3 + half])
+    np.testing.assert_allclose(got["relative_change"], (-4 / 3) / (11 / 3))
+    _eval_csv(tmp_path / "c" / "seed_7", [(8, 16, 1, 1, -1.0, 0)])
+    with pytest.raises(ValueError, match="different seeds"):
+        paired.paired(tmp_path / "a", tmp_path / "c")
+    assert paired.main([str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
+
+
+@pytest.mark.xdist_group("tiny_sweep")
+def test_paired_reads_a_sweeps_own_evaluations(tiny_sweep, tmp_path):
+    paired = script("paired")
+    out = tmp_path / "paired.json"
+    assert paired.main([str(tiny_sweep), str(tiny_sweep), "--json", str(out)]) == 0
+    got = _json(out)
+    swept = [-_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
+    np.testing.assert_allclose(got["a_miss"], swept, rtol=1e-5)
+    assert got["difference"] == [0.0] * 4

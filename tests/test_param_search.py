@@ -79,3 +79,22 @@ def test_a_lane_trains_as_its_design_trained_alone():
     lane = jax.tree.map(lambda x: x[1], states.sac.actor)
     for a, b in zip(jax.tree.leaves(lane), jax.tree.leaves(state.sac.actor)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def test_the_winglet_table_bins_the_written_designs(tmp_path, capsys):
+    rows = [  # winglet height above the tips (m), final miss, best launch
+        (-0.005, 1.5, 1.4),
+        (0.001, 0.2, 0.05),
+        (0.003, 0.1, 0.03),
+        (0.004, 0.4, 0.02),
+        (0.015, 0.5, None),
+    ]
+    result = {"per_design": [{"C z - B z (mean)": h, "final_miss": f, "best_launch_miss": b, "learned": f < 0.3}
+                             for h, f, b in rows]}  # fmt: skip
+    path = tmp_path / "search.json"
+    path.write_text(json.dumps(result))
+    assert param_search.main(["--table", str(path), "--edges", "-10", "0", "5", "10"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[2] == "| -10 to +0 mm | 1 | 0 | 1.500 | 1.400 |"
+    assert lines[3] == "| +0 to +5 mm | 3 | 2 | 0.200 | 0.030 |"
+    assert lines[4] == "| all | 5 | 2 | 0.400 | nan |"  # the design above +10 mm counts only here

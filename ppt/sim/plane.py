@@ -135,7 +135,10 @@ class DesignRanges:
     Intervals: vertices not named stay at the base design. Defaults: B/B' z in (0.045, 0.05) and
     C/C' z in (0.055, 0.062), the part of the report's (0.04, 0.06) and (0.043, 0.063) whose
     designs reach the targets (winglets below the wing tips dive, far above them stall short;
-    ``REPORT_WING_TIP_Z``, ``REPORT_WINGLET_Z``); B, C x and y within 5 mm of the base; M, M'
+    ``REPORT_WING_TIP_Z``, ``REPORT_WINGLET_Z``) and are learned: in the paper's parameter-range
+    search (130 designs of the report's ranges, an agent each, docs/studies.md) 63 of the 64 designs
+    with winglets 0 to 14 mm above the wing tips were learned to within 0.3 m, 1 of 35 more than 2 mm
+    below, and all 9 inside these defaults; B, C x and y within 5 mm of the base; M, M'
     within 1 cm (x) and 2 cm (y). The z of M and M' is not free (they stay on the wing).
     ``wing_tip_z`` and ``winglet_z``, the two parameters the report names, replace the z intervals
     of B, B' and C, C' (so they can be set from the command line); ``scale`` shrinks (< 1) or widens
