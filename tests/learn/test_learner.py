@@ -243,9 +243,10 @@ def _reference_push(store, design, ids):
     return np.array(store)
 
 
-def test_plane_store_keeps_each_designs_last_throws_in_order():
+@pytest.mark.parametrize("n", [1, 3])  # n = 1: the history ablation's shortest history
+def test_plane_store_keeps_each_designs_last_throws_in_order(n):
     rng = np.random.default_rng(0)
-    store = jnp.full((4, 3), rb.MISSING, jnp.int32)
+    store = jnp.full((4, n), rb.MISSING, jnp.int32)
     count = 0
     for batch in (1, 5, 2, 9, 3):
         design = jnp.asarray(rng.integers(0, 4, batch), jnp.int32)
