@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import signal
@@ -117,8 +118,8 @@ def start_workers(worker_trees: list[Path]) -> tuple[list[subprocess.Popen], lis
         port = _free_port()
         procs.append(subprocess.Popen(
             [_bin("cosmic-ray"), "http-worker", "--port", str(port)], cwd=tree,
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        ))  # fmt: skip
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        ))  # fmt: skip  # its own group: stopping it stops the mutant's tests it runs
         urls.append(f"http://127.0.0.1:{port}")
     for url in urls:  # ready once it accepts connections
         port = int(url.rsplit(":", 1)[1])
@@ -221,8 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run_modules(args, tree, urls)
     finally:
-        for proc in procs:
-            proc.terminate()
+        for proc in procs:  # the worker and the tests it runs; --resume restores their trees
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
             proc.wait()
 
 
