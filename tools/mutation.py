@@ -18,6 +18,7 @@ cosmic-ray's operators (bit shifts, ``**``, ``is``) make mutants that only crash
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -119,7 +120,7 @@ def start_workers(worker_trees: list[Path]) -> tuple[list[subprocess.Popen], lis
         procs.append(subprocess.Popen(
             [_bin("cosmic-ray"), "http-worker", "--port", str(port)], cwd=tree,
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-        ))  # fmt: skip  # its own group: stopping it stops the mutant's tests it runs
+        ))  # fmt: skip  # its own session: a terminal's Ctrl-C reaches this process, which stops it
         urls.append(f"http://127.0.0.1:{port}")
     for url in urls:  # ready once it accepts connections
         port = int(url.rsplit(":", 1)[1])
@@ -222,10 +223,31 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run_modules(args, tree, urls)
     finally:
-        for proc in procs:  # the worker and the tests it runs; --resume restores their trees
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-            proc.wait()
+        for proc in procs:
+            stop_worker(proc)
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux's /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def stop_worker(proc: subprocess.Popen) -> None:
+    """Stop an HTTP worker and the mutant's tests it runs (cosmic-ray starts each test command in a
+    session of its own, so only its group reaches pytest); ``--resume`` restores their trees."""
+    for child in _children(proc.pid):
+        with contextlib.suppress(ProcessLookupError):  # it may have ended meanwhile
+            os.killpg(child, signal.SIGKILL)
+    proc.kill()
+    proc.wait()
 
 
 def run_modules(args: argparse.Namespace, tree: Path, urls: list[str]) -> int:

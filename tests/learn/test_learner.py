@@ -487,6 +487,8 @@ def test_fresh_designs_walk_the_pool_one_episode_each():
     config = _config("multistep", designs=10, envs=4, design_draw="fresh")
     rounds = [np.asarray(learner.episode_designs(jax.random.PRNGKey(e), jnp.asarray(e), config)) for e in range(5)]
     np.testing.assert_array_equal(np.concatenate(rounds)[:10], np.arange(10))  # no design twice before the pool ends
+    first = learner.new_envs(jax.random.PRNGKey(0), config)  # training's first round starts the walk
+    np.testing.assert_array_equal(first.design, np.arange(config.envs))
     store = _config("multistep", designs=10, envs=4)
     drawn = np.asarray(learner.episode_designs(jax.random.PRNGKey(0), jnp.asarray(0), store))
     assert drawn.min() >= 0 and drawn.max() < 10
