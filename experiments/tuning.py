@@ -46,6 +46,8 @@ VARIANTS: dict[str, list[str]] = {
     "history_0": ["history=0"],
     "designs_100_history_0": ["designs=100", "history=0"],
     "designs_100_gradient_steps_x4": ["designs=100", "gradient_steps=512"],
+    "designs_1000_episodes_x2": ["designs=1000", "episodes=61440"],
+    "identity_summary": ["identity=summary"],  # each previous throw's launch and touchdown, not its latent
 }
 
 

@@ -39,8 +39,8 @@ class TrainConfig:
       one plane, the history empty at the start of each episode).
     history: n, the number of previous throws whose latents the agent sees.
     identity: what the agent's state tells of its plane besides the task features: ``vae`` (the
-      paper: the VAE latents of the n previous throws), ``summary`` (per previous throw its last
-      valid point's x and y and its flight time, from the stored trajectory), ``privileged`` (the
+      paper: the VAE latents of the n previous throws), ``summary`` (per previous throw its launch
+      velocity, its last valid point's x and y and its flight time, from the stored trajectory), ``privileged`` (the
       plane's true design parameters, ``ppt.learn.task.design_parameters``; the history goes
       unused) or ``none`` (the task features alone). The history still sets a multistep episode's
       length, so ``none`` and ``privileged`` throw the same episodes as ``vae``.

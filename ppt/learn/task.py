@@ -30,7 +30,7 @@ from ppt.sim.plane import DesignRanges
 from ppt.sim.throw import ActionBounds, Flight
 
 TASK_FEATURES = 6  # z_initial, z_target, d, v (3)
-SUMMARY_FEATURES = 3  # x, y of the last valid point, flight time
+SUMMARY_FEATURES = 6  # launch velocity (3); x, y of the last valid point; flight time
 
 
 def _check_interval(name: str, interval: tuple[float, float], low: float, high: float) -> None:
@@ -87,13 +87,16 @@ def observation(task: jax.Array, latents: jax.Array) -> jax.Array:
 
 
 def throw_summary(trajectory: jax.Array, mask: jax.Array, interval: float) -> jax.Array:
-    """(..., 3) of trajectories (..., T, 10) with masks (..., T): the x and y of the last valid
-    point (the touchdown) and the flight time, valid points x ``interval`` (seconds per recorded
-    point); zeros where no point is valid (a missing throw)."""
+    """(..., 6) of trajectories (..., T, 10) with masks (..., T): what went in and where it came
+    down. The first point's velocity (the launch: its direction and speed), the x and y of the last
+    valid point (the touchdown) and the flight time, valid points x ``interval`` (seconds per
+    recorded point); zeros where no point is valid (a missing throw). Without the launch a
+    touchdown says little of the plane: the launch decides most of where it lands."""
     valid = jnp.sum(mask, axis=-1)
     last = jnp.take_along_axis(trajectory[..., :2], jnp.maximum(valid - 1, 0)[..., None, None], axis=-2)[..., 0, :]
-    summary = jnp.concatenate([last, (valid * interval)[..., None].astype(trajectory.dtype)], axis=-1)
-    return jnp.where((valid > 0)[..., None], summary, 0.0)
+    launch = trajectory[..., 0, 3:6]
+    time = (valid * interval)[..., None].astype(trajectory.dtype)
+    return jnp.where((valid > 0)[..., None], jnp.concatenate([launch, last, time], axis=-1), 0.0)
 
 
 def free_coordinates(ranges: DesignRanges) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

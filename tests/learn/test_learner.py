@@ -527,14 +527,15 @@ def test_training_planes_pass_the_design_filter():
 
 
 def _plain_summary(ids, r, config):
-    """NumPy reference: per id the x, y of its last valid point and valid points x the record interval."""
+    """NumPy reference: per id its first point's velocity, the x, y of its last valid point and
+    valid points x the record interval."""
     interval = config.flight.record_every(config.physics.timestep) * config.physics.timestep
     out = np.zeros((len(ids), task.SUMMARY_FEATURES), np.float32)
     for j, i in enumerate(ids):
         if i >= 0 and int(r.slot_id[i % r.capacity]) == i:
             traj, mask = _trajectory(i)
             last = np.flatnonzero(mask)[-1]
-            out[j] = (traj[last, 0], traj[last, 1], mask.sum() * interval)
+            out[j] = (*traj[0, 3:6], traj[last, 0], traj[last, 1], mask.sum() * interval)
     return out
 
 
@@ -555,7 +556,9 @@ def test_summary_states_are_plain_summaries_of_the_referenced_throws(setting):
         np.testing.assert_allclose(got_next, _plain_summary(next_history, r, config), rtol=1e-6)
     np.testing.assert_array_equal(batch.weight, [0.0, 1.0, 1.0, 1.0])  # throw 2 refers to the lost 0 and 1
     acting = np.asarray(learner.history_features(v, r, jnp.array([[-1, 0], [4, 5]]), config))
-    np.testing.assert_allclose(acting.reshape(-1, 3), _plain_summary([-1, 0, 4, 5], r, config), rtol=1e-6)
+    np.testing.assert_allclose(
+        acting.reshape(-1, task.SUMMARY_FEATURES), _plain_summary([-1, 0, 4, 5], r, config), rtol=1e-6
+    )
     assert np.all(acting[1] != 0)
 
 

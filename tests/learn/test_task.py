@@ -82,3 +82,14 @@ def test_target_heights_span_the_papers_range_and_configs_are_frozen():
     assert t[:, 2].min() < 0.52 and t[:, 2].max() > 2.18 and abs(t[:, 2].mean() - 1.35) < 0.02
     with pytest.raises(dataclasses.FrozenInstanceError):
         task.TaskConfig().radius = (1.0, 2.0)  # configs are hashed as static arguments of jitted functions
+
+
+def test_a_throws_summary_is_its_launch_velocity_touchdown_and_flight_time():
+    rng = np.random.default_rng(0)
+    trajectory = rng.normal(size=(2, 8, 10)).astype(np.float32)
+    mask = np.zeros((2, 8), bool)
+    mask[0, :5] = True  # a flight of 5 valid points; the second throw is missing
+    got = np.asarray(task.throw_summary(jnp.asarray(trajectory), jnp.asarray(mask), 0.1))
+    assert got.shape == (2, task.SUMMARY_FEATURES)
+    np.testing.assert_allclose(got[0], [*trajectory[0, 0, 3:6], *trajectory[0, 4, :2], 0.5], rtol=1e-6)
+    np.testing.assert_array_equal(got[1], 0.0)
