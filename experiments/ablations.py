@@ -15,7 +15,7 @@ overrides, and ``REFERENCES`` names the variant the others are compared with):
 - ``identity``: where the agent's knowledge of the plane comes from (``identity``): the VAE's
   latents, a trivial summary of each previous throw, the true design parameters, nothing;
 - ``kl``: the VAE's KL weight ``vae.beta`` = 0.1, 0.3, 1, 3;
-- ``designs``: a store of 10 or 100 training designs, and (multistep) a fresh design every episode
+- ``designs``: a store of 10, 100 or 1,000 training designs, and (multistep) a fresh design every episode
   (``design_draw=fresh`` with as many designs as the run has episodes).
 
 Every variant runs as ``experiments/tuning.py`` runs one (``tuning.variant_result``): its seeds train
@@ -66,7 +66,7 @@ def study_variants(study: str, config: TrainConfig) -> dict[str, list[str]]:
     if study == "kl":
         return {f"beta_{b:g}": [f"vae.beta={b}"] for b in (0.1, 0.3, 1.0, 3.0)}
     if study == "designs":
-        variants = {"store_10": ["designs=10"], "store_100": ["designs=100"]}
+        variants = {"store_10": ["designs=10"], "store_100": ["designs=100"], "store_1000": ["designs=1000"]}
         if config.setting == "multistep":
             variants["fresh"] = ["design_draw=fresh", f"designs={fresh_designs(config)}"]
         return variants

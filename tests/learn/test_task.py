@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ppt.learn import task
+from ppt.sim.plane import DesignRanges, sample_designs
 from ppt.sim.throw import ActionBounds, Flight
 
 
@@ -86,10 +87,74 @@ def test_target_heights_span_the_papers_range_and_configs_are_frozen():
 
 def test_a_throws_summary_is_its_launch_velocity_touchdown_and_flight_time():
     rng = np.random.default_rng(0)
-    trajectory = rng.normal(size=(2, 8, 10)).astype(np.float32)
-    mask = np.zeros((2, 8), bool)
-    mask[0, :5] = True  # a flight of 5 valid points; the second throw is missing
+    trajectory = rng.normal(size=(3, 8, 10)).astype(np.float32)
+    mask = np.zeros((3, 8), bool)
+    mask[0, :5] = True  # a flight of 5 valid points, one of a single point, a missing throw
+    mask[1, :1] = True
     got = np.asarray(task.throw_summary(jnp.asarray(trajectory), jnp.asarray(mask), 0.1))
-    assert got.shape == (2, task.SUMMARY_FEATURES)
+    assert got.shape == (3, task.SUMMARY_FEATURES)
     np.testing.assert_allclose(got[0], [*trajectory[0, 0, 3:6], *trajectory[0, 4, :2], 0.5], rtol=1e-6)
-    np.testing.assert_array_equal(got[1], 0.0)
+    np.testing.assert_allclose(got[1], [*trajectory[1, 0, 3:6], *trajectory[1, 0, :2], 0.1], rtol=1e-6)
+    np.testing.assert_array_equal(got[2], 0.0)
+    # Any leading axes: a (2, 3) batch of throws summarizes each as the flat batch does.
+    tiled = task.throw_summary(
+        jnp.asarray(np.stack([trajectory, trajectory[::-1]])), jnp.asarray(np.stack([mask, mask[::-1]])), 0.1
+    )
+    np.testing.assert_allclose(np.asarray(tiled), np.stack([got, got[::-1]]), rtol=1e-6)
+
+
+def test_task_features_and_states_keep_any_leading_axes():
+    """Evaluation builds states of (throws, episodes, ...) arrays: every axis but the last is a batch."""
+    rng = np.random.default_rng(1)
+    launch = rng.uniform(0, 3, (4, 5, 3)).astype(np.float32)
+    target = rng.uniform(-10, 10, (4, 5, 3)).astype(np.float32)
+    latents = rng.normal(size=(4, 5, 2, 3)).astype(np.float32)
+    features = np.asarray(task.task_features(jnp.asarray(launch), jnp.asarray(target)))
+    flat = np.asarray(task.task_features(jnp.asarray(launch.reshape(-1, 3)), jnp.asarray(target.reshape(-1, 3))))
+    np.testing.assert_allclose(features.reshape(-1, task.TASK_FEATURES), flat, rtol=1e-6)
+    obs = np.asarray(task.observation(jnp.asarray(features), jnp.asarray(latents)))
+    np.testing.assert_array_equal(obs, np.concatenate([features, latents.reshape(4, 5, 6)], axis=-1))
+
+
+def test_a_short_direction_is_still_normalized():
+    """A target 0.1 m from the launch: the L1 guard only keeps a zero vector finite."""
+    f = np.asarray(task.task_features(jnp.zeros((1, 3)), jnp.array([[0.0, 0.1, 0.0]])))[0]
+    np.testing.assert_allclose(f[3:], [0.0, 1.0, 0.0], rtol=1e-6)
+    assert np.all(np.isfinite(np.asarray(task.task_features(jnp.zeros((1, 3)), jnp.zeros((1, 3))))))
+
+
+def test_positive_angles_turn_the_target_towards_minus_x():
+    t = np.asarray(task.sample_targets(jax.random.PRNGKey(0), 50, task.TaskConfig(angle=(10.0, 20.0))))
+    assert np.all(t[:, 0] < 0) and np.all(t[:, 1] > 0)
+
+
+def test_the_default_task_is_the_papers():
+    config = task.TaskConfig()
+    assert (config.radius, config.angle, config.height, config.launch_height) == (
+        (4.0, 10.0), (-30.0, 30.0), (0.5, 2.2), (3.0, 3.0)
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("name", "low", "high"),
+    [("radius", 0.5, 50.0), ("angle", -90.0, 90.0), ("height", 0.0, 20.0), ("launch_height", 0.1, 20.0)],
+)
+def test_the_edges_of_the_valid_ranges_are_accepted_and_beyond_them_refused(name, low, high):
+    task.TaskConfig(**{name: (low, high)})
+    for bad in [(low - 0.05, high), (low, high + 0.05)]:
+        with pytest.raises(ValueError):
+            task.TaskConfig(**{name: bad})
+
+
+def test_design_parameters_put_each_free_coordinate_on_minus_one_to_one():
+    ranges = DesignRanges()
+    low, high = ranges.bounds()
+    free, mid, half = task.free_coordinates(ranges)
+    assert free.sum() == 16 and np.array_equal(free, high > low)
+    np.testing.assert_allclose(mid, (low + high) / 2)
+    np.testing.assert_allclose(half[free], ((high - low) / 2)[free])
+    corners = jnp.asarray(np.stack([low, high, (low + high) / 2]), jnp.float32)
+    got = np.asarray(task.design_parameters(corners, ranges))
+    np.testing.assert_allclose(got, np.stack([-np.ones(16), np.ones(16), np.zeros(16)]), atol=1e-5)
+    drawn = np.asarray(task.design_parameters(sample_designs(jax.random.key(0), 64, ranges).vertices, ranges))
+    assert drawn.shape == (64, 16) and np.all(np.abs(drawn) < 1.2) and drawn.std(axis=0).min() > 0.2
