@@ -1,12 +1,18 @@
-"""Two sweeps' training seeds paired: each seed's final miss on the unseen planes (the last throw of
-an episode, from the seed's ``eval.csv``), the per-seed difference and its 95% t-interval.
+"""Two runs' training seeds paired: each seed's final miss on the unseen planes (the last throw of
+an episode), the per-seed difference and its 95% t-interval.
 
-The sweeps' folders are those of ``experiments/sweep.py`` (or ``experiments/results.py --out``):
-one ``seed_<k>`` folder per training seed. Seeds are paired by name, so both sweeps must have
-trained the same seeds; the unseen planes are those of the configs' ``eval_seed``.
+A run is one of:
+- a sweep's folder (``experiments/sweep.py``, ``experiments/results.py --out``): one ``seed_<k>``
+  folder per training seed, its miss the last periodic evaluation in ``eval.csv`` (the unseen
+  planes of the config's ``eval_seed``);
+- a ``results.py --json`` file: each seed's miss averaged over the file's evaluation sets;
+- ``FILE.json#VARIANT`` of a ``tuning.py`` or ``ablations.py`` JSON: likewise, for that variant.
+Several runs of disjoint seeds join with ``+`` (``a.json#v+b.json#v``). Seeds are paired by
+number, so both sides must hold the same seeds, and JSON runs the same evaluation sets.
 
     python experiments/paired.py docs/results/gpu_h200/sweeps/onestep_n5 docs/results/gpu_h200/sweeps/onestep_n0 \
         --json docs/results/gpu_h200/paired_n5_n0.json
+    python experiments/paired.py "docs/tuning/a.json#designs_1000" docs/results/cpu_onestep/onestep_n5.json
 """
 
 from __future__ import annotations
@@ -32,24 +38,61 @@ def final_unseen_miss(run: Path) -> float:
     return float(-rows["mean"][rows["throw_number"] == rows["throw_number"].max()][0])
 
 
-def seed_misses(sweep: Path) -> dict[str, float]:
+def sweep_misses(sweep: Path) -> dict[int, float]:
     runs = sorted(p for p in sweep.glob("seed_*") if (p / "eval.csv").is_file())
     if not runs:
         raise ValueError(f"{sweep} holds no seed_*/eval.csv")
-    return {p.name: final_unseen_miss(p) for p in runs}
+    return {int(p.name.split("_")[1]): final_unseen_miss(p) for p in runs}
 
 
-def paired(a: Path, b: Path) -> dict:
-    """Per seed the misses of sweeps ``a`` and ``b``, and ``a - b`` with its mean's 95% t-interval."""
-    ma, mb = seed_misses(a), seed_misses(b)
+def json_misses(path: Path, variant: str | None) -> tuple[dict[int, float], list[int]]:
+    """Each seed's last-throw miss averaged over the evaluation sets of a results JSON, or of
+    ``variant`` in a tuning or ablations JSON; and those sets' ``eval_seed``s."""
+    data = json.loads(path.read_text())
+    if variant is None:
+        if "sets" not in data:
+            raise ValueError(f"{path} is no results.py JSON: name a variant as {path}#VARIANT")
+        per_set = [[seed[-1] for seed in s["agent_seed_means"]] for s in data["sets"]]  # (sets, seeds)
+        eval_seeds = [s["eval_seed"] for s in data["sets"]]
+    else:
+        if variant not in data.get("variants", {}):
+            raise ValueError(f"{path} has no variant {variant!r}; it has {', '.join(data.get('variants', {}))}")
+        per_set, eval_seeds = data["variants"][variant]["unseen_seed_means"], data["eval_seeds"]
+    return dict(zip(data["seeds"], np.mean(np.asarray(per_set, float), axis=0).tolist())), eval_seeds
+
+
+def seed_misses(source: str | Path) -> tuple[dict[int, float], list[int] | None]:
+    """Per training seed the final unseen miss of ``source`` (see the module's docstring) and the
+    evaluation sets it averages (None for a sweep's folder)."""
+    misses, sets = {}, set()
+    for part in str(source).split("+"):
+        path, _, variant = part.partition("#")
+        found, eval_seeds = (
+            (sweep_misses(Path(path)), None) if Path(path).is_dir() else json_misses(Path(path), variant or None)
+        )
+        if set(found) & set(misses):
+            raise ValueError(f"{part} repeats seeds {sorted(set(found) & set(misses))} of the runs joined before it")
+        misses.update(found)
+        sets.add(None if eval_seeds is None else tuple(eval_seeds))
+    if len(sets) > 1:
+        raise ValueError(f"the runs joined in {source} were evaluated on different sets: {sorted(map(str, sets))}")
+    only = sets.pop()
+    return misses, None if only is None else list(only)
+
+
+def paired(a: str | Path, b: str | Path) -> dict:
+    """Per seed the misses of runs ``a`` and ``b``, and ``a - b`` with its mean's 95% t-interval."""
+    (ma, sets_a), (mb, sets_b) = seed_misses(a), seed_misses(b)
     if set(ma) != set(mb):
-        raise ValueError(f"the sweeps trained different seeds: {sorted(ma)} against {sorted(mb)}")
-    seeds = sorted(ma, key=lambda s: int(s.split("_")[1]))
+        raise ValueError(f"the runs trained different seeds: {sorted(ma)} against {sorted(mb)}")
+    if sets_a != sets_b:
+        raise ValueError(f"the runs were evaluated on different sets: {sets_a} against {sets_b}")
+    seeds = sorted(ma)
     diff = np.array([ma[s] - mb[s] for s in seeds])
     mean, low, high = t_interval(diff)
     reference = float(np.mean([mb[s] for s in seeds]))
     return {
-        "a": str(a), "b": str(b), "seeds": seeds,
+        "a": str(a), "b": str(b), "seeds": [f"seed_{s}" for s in seeds], "eval_seeds": sets_a,
         "a_miss": [ma[s] for s in seeds], "b_miss": [mb[s] for s in seeds],
         "difference": diff.tolist(), "difference_mean": mean, "difference_95": [low, high],
         "relative_change": mean / reference,
@@ -58,8 +101,8 @@ def paired(a: Path, b: Path) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("a", type=Path, help="a sweep folder (seed_<k>/eval.csv)")
-    p.add_argument("b", type=Path, help="the sweep it is compared with, same seeds")
+    p.add_argument("a", help="a sweep folder, a results JSON or TUNING.json#VARIANT; several joined with +")
+    p.add_argument("b", help="the run it is compared with, same seeds")
     p.add_argument("--json", type=Path, help="write the result here")
     args = p.parse_args(argv)
     try:

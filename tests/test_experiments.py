@@ -258,6 +258,34 @@ def test_paired_takes_each_seeds_last_unseen_evaluation_of_the_last_throw(tmp_pa
     assert paired.main([str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
 
 
+def test_paired_reads_results_and_tuning_jsons_each_seed_averaged_over_the_sets(tmp_path):
+    paired = script("paired")
+    results = {"seeds": [0, 1], "sets": [
+        {"eval_seed": 1, "agent_seed_means": [[9.0, 1.0], [9.0, 2.0]]},  # per seed, per throw: the last counts
+        {"eval_seed": 2, "agent_seed_means": [[9.0, 3.0], [9.0, 6.0]]},
+    ]}  # fmt: skip
+    (tmp_path / "results.json").write_text(json.dumps(results))
+    for name, seeds, per_set in (("t0.json", [0], [[1.0], [1.0]]), ("t1.json", [1], [[3.0], [1.0]])):
+        tuning = {"seeds": seeds, "eval_seeds": [1, 2], "variants": {"v": {"unseen_seed_means": per_set}, "w": {}}}
+        (tmp_path / name).write_text(json.dumps(tuning))
+    joined = f"{tmp_path / 't0.json'}#v+{tmp_path / 't1.json'}#v"
+    got = paired.paired(joined, tmp_path / "results.json")
+    assert got["seeds"] == ["seed_0", "seed_1"] and got["eval_seeds"] == [1, 2]
+    np.testing.assert_allclose(got["b_miss"], [2.0, 4.0])
+    np.testing.assert_allclose(got["a_miss"], [1.0, 2.0])
+    np.testing.assert_allclose(got["difference"], [-1.0, -2.0])
+    with pytest.raises(ValueError, match="repeats seeds"):
+        paired.paired(f"{tmp_path / 't0.json'}#v+{tmp_path / 't0.json'}#v", tmp_path / "results.json")
+    with pytest.raises(ValueError, match="no variant 'x'"):
+        paired.paired(f"{tmp_path / 't0.json'}#x", tmp_path / "results.json")
+    with pytest.raises(ValueError, match="name a variant"):
+        paired.paired(tmp_path / "t0.json", tmp_path / "results.json")
+    results["sets"][1]["eval_seed"] = 3
+    (tmp_path / "other_sets.json").write_text(json.dumps(results))
+    with pytest.raises(ValueError, match="different sets"):
+        paired.paired(joined, tmp_path / "other_sets.json")
+
+
 @pytest.mark.xdist_group("tiny_sweep")
 def test_paired_reads_a_sweeps_own_evaluations(tiny_sweep, tmp_path):
     paired = script("paired")
