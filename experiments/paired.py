@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from tuning import t_interval
+from tuning import seed_means, t_interval
 
 UNSEEN = 1  # eval.csv's split column: 0 the training planes, 1 the unseen planes
 
@@ -52,13 +52,14 @@ def json_misses(path: Path, variant: str | None) -> tuple[dict[int, float], list
     if variant is None:
         if "sets" not in data:
             raise ValueError(f"{path} is no results.py JSON: name a variant as {path}#VARIANT")
-        per_set = [[seed[-1] for seed in s["agent_seed_means"]] for s in data["sets"]]  # (sets, seeds)
+        # A results run in the form of a tuning variant: (sets, seeds) misses of the last throw.
+        run = {"unseen_seed_means": [[seed[-1] for seed in s["agent_seed_means"]] for s in data["sets"]]}
         eval_seeds = [s["eval_seed"] for s in data["sets"]]
     else:
         if variant not in data.get("variants", {}):
             raise ValueError(f"{path} has no variant {variant!r}; it has {', '.join(data.get('variants', {}))}")
-        per_set, eval_seeds = data["variants"][variant]["unseen_seed_means"], data["eval_seeds"]
-    return dict(zip(data["seeds"], np.mean(np.asarray(per_set, float), axis=0).tolist())), eval_seeds
+        run, eval_seeds = data["variants"][variant], data["eval_seeds"]
+    return dict(zip(data["seeds"], seed_means(run).tolist())), eval_seeds
 
 
 def seed_misses(source: str | Path) -> tuple[dict[int, float], list[int] | None]:
@@ -109,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
         result = paired(args.a, args.b)
     except (OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyError as err:
+        print(f"error: {args.a} or {args.b} is no results, tuning or ablations JSON: it lacks {err}", file=sys.stderr)
         return 2
     low, high = result["difference_95"]
     print(

@@ -284,6 +284,8 @@ def test_paired_reads_results_and_tuning_jsons_each_seed_averaged_over_the_sets(
     (tmp_path / "other_sets.json").write_text(json.dumps(results))
     with pytest.raises(ValueError, match="different sets"):
         paired.paired(joined, tmp_path / "other_sets.json")
+    (tmp_path / "other.json").write_text(json.dumps({"sets": [{"eval_seed": 1}]}))
+    assert paired.main([str(tmp_path / "other.json"), str(tmp_path / "results.json")]) == 2
 
 
 @pytest.mark.xdist_group("tiny_sweep")
