@@ -49,6 +49,10 @@ class TrainConfig:
     gradient_steps: SAC gradient steps per training step (G); ``learning_starts`` throws with
       uniform random actions come first.
     vae_update_every: k; the VAE takes an Adam step on every k consecutive throws' trajectories.
+    relabel: the fraction of every SAC batch whose targets are redrawn from the task's target
+      distribution, each reward recomputed from the stored trajectory (``ppt.learn.learner.relabel``;
+      0: the paper). A throw's flight does not depend on its target, so one throw tells how well its
+      launch would have served any target: hindsight relabelling, exact up to the record interval.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
@@ -75,6 +79,7 @@ class TrainConfig:
     learning_starts: int = 100
     buffer_size: int = 1_000_000
     vae_update_every: int = 64
+    relabel: float = 0.0
     vae_checkpoint: str = ""
     seed: int = 0
     log_every: int = 12
@@ -124,6 +129,8 @@ class TrainConfig:
             raise ConfigError(
                 f"learning_starts ({self.learning_starts}) must not exceed the run's {self.throws} throws, or nothing is learned"
             )
+        if not (0.0 <= self.relabel <= 1.0):
+            raise ConfigError(f"relabel must be a fraction in [0, 1], got {self.relabel}")
         if not (np.isfinite(self.checkpoint_seconds) and self.checkpoint_seconds >= 0):
             raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
         try:

@@ -210,12 +210,42 @@ def uses_latent_table(config: TrainConfig) -> bool:
     )
 
 
+def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array, config: TrainConfig) -> tuple[jax.Array, jax.Array]:
+    """State task features (N, task_dim) and rewards (N,) of the transitions in ``slots`` (N,), a
+    ``config.relabel`` fraction of them aimed at new targets from the task's distribution.
+
+    A throw's flight does not depend on its target, so its stored trajectory says what its launch
+    would have scored against any target (``task.path_distance``); the next state does not depend
+    on it either (a new throw's target, or none). Launches are above the origin (``sample_launches``),
+    so the stored launch height is the whole launch. A diverged throw (none in training so far) is
+    scored on the points it recorded before it diverged.
+    """
+    features, reward = replay.task[slots], replay.reward[slots]
+    if config.relabel == 0.0:
+        return features, reward
+    pick_rng, target_rng = jax.random.split(rng)
+    N = slots.shape[0]
+    target = task.sample_targets(target_rng, N, config.task)
+    height = features[:, 0]
+    launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
+    miss = task.path_distance(replay.trajectory[slots][..., :3], replay.mask[slots], target)
+    new = features.at[:, : task.TASK_FEATURES].set(task.task_features(launch, target))
+    swap = jax.random.uniform(pick_rng, (N,)) < config.relabel
+    return jnp.where(swap[:, None], new, features), jnp.where(swap, -miss, reward)
+
+
 def sac_batch(
-    vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig, table: jax.Array | None = None
+    vae_state: vae.VAEState,
+    replay: rb.Replay,
+    ids: jax.Array,
+    config: TrainConfig,
+    table: jax.Array | None = None,
+    rng: jax.Array | None = None,
 ) -> sac.Transitions:
     """Transitions of throws ``ids`` (N,), their histories encoded with the current VAE (or read
     from that VAE's ``latent_table``: the same numbers), or summarized, as ``config.identity`` says.
-    A state that refers to no throw (``throw_dim`` 0) is never stale: weight 1."""
+    A state that refers to no throw (``throw_dim`` 0) is never stale: weight 1. With ``rng`` and
+    ``config.relabel`` > 0, part of the batch is aimed at new targets (``relabel``)."""
     n = config.history
     slots = ids % replay.capacity
     history = replay.history[slots]
@@ -227,10 +257,13 @@ def sac_batch(
         z = throw_features(vae_state, trajectory, mask, available, config)
     else:
         z = jnp.where(available[..., None], table[jnp.where(wanted >= 0, wanted, 0) % replay.capacity], 0.0)
-    obs = task.observation(replay.task[slots], z[:, :n])
+    features, reward = (
+        (replay.task[slots], replay.reward[slots]) if rng is None else relabel(replay, slots, rng, config)
+    )
+    obs = task.observation(features, z[:, :n])
     next_obs = obs if config.setting == "onestep" else task.observation(replay.next_task[slots], z[:, 1:])
     return sac.Transitions(
-        obs=obs, action=replay.action[slots], reward=replay.reward[slots], next_obs=next_obs,
+        obs=obs, action=replay.action[slots], reward=reward, next_obs=next_obs,
         done=replay.done[slots],
         weight=fresh_weight(history, available[:, :n]) if throw_dim(config) else jnp.ones(ids.shape, jnp.float32),
     )  # fmt: skip
@@ -256,7 +289,9 @@ def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple
         def one(agent, key):
             s_rng, u_rng = jax.random.split(key)
             ids = rb.sample(state.replay, s_rng, config.sac.batch_size)
-            return sac.update(agent, sac_batch(state.vae, state.replay, ids, config, table), u_rng, config.sac)
+            # folded, not split: without relabelling every other draw stays what it was
+            batch = sac_batch(state.vae, state.replay, ids, config, table, jax.random.fold_in(key, 2))
+            return sac.update(agent, batch, u_rng, config.sac)
 
         agent, m = jax.lax.scan(one, agent, jax.random.split(rng, config.gradient_steps))
         return agent, jax.tree.map(jnp.mean, m)

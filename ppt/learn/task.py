@@ -121,6 +121,20 @@ def scale_action(action: jax.Array, bounds: ActionBounds) -> jax.Array:
     return low + (jnp.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
 
 
+def path_distance(points: jax.Array, mask: jax.Array, target: jax.Array) -> jax.Array:
+    """(...,) the least distance from ``target`` (..., 3) to the polyline through the valid points
+    (..., T, 3) of a trajectory (masks (..., T), a prefix): the reward's miss recomputed from a
+    stored trajectory for any target. Between two recorded points the flight is taken as straight,
+    so this overestimates the per-step miss by at most the path's sagitta over one record
+    interval (millimetres for a glide); a throw with one valid point is that point's distance."""
+    a, b = points[..., :-1, :], points[..., 1:, :]
+    ab, at = b - a, target[..., None, :] - a
+    t = jnp.clip(jnp.sum(at * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+    segment = jnp.linalg.norm(at - t[..., None] * ab, axis=-1)
+    first = jnp.linalg.norm(target - points[..., 0, :], axis=-1)
+    return jnp.minimum(first, jnp.min(jnp.where(mask[..., 1:], segment, jnp.inf), axis=-1))
+
+
 def reward(flight: Flight, task: jax.Array) -> jax.Array:
     """(B,) minus the miss distance; a diverged throw misses by the launch-to-target distance."""
     return -jnp.where(flight.diverged, task[..., 2], flight.min_distance)
