@@ -50,6 +50,9 @@ def test_overrides_are_typed_and_nested():
         ("learning_starts=10000000", "nothing is learned"),
         ("identity=latent", "identity must be one of ('vae', 'summary', 'privileged', 'none')"),
         ("vae.parts=wings", "parts must be one of ('all', 'position', 'velocity', 'orientation')"),
+        ("relabel=1.5", "relabel must be a fraction in [0, 1], got 1.5"),
+        ("relabel=-0.1", "relabel must be a fraction in [0, 1]"),
+        ("relabel=nan", "relabel must be a number"),
     ],
 )
 def test_bad_overrides_give_one_clear_error(assignment, message):

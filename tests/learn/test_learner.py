@@ -118,6 +118,90 @@ def test_sac_batch_states_see_the_referenced_throws(setting, use_table):
     assert np.abs(np.asarray(batch.obs[:, task.TASK_FEATURES :])).sum() > 0  # latents are not all zero
 
 
+def _launch_and_target(features):
+    """The launch (0, 0, h) and target that task features (N, 6) were computed from."""
+    launch = np.stack([np.zeros(len(features)), np.zeros(len(features)), features[:, 0]], axis=-1)
+    direction = features[:, 3:6]
+    return launch, launch + direction * (features[:, 2] / np.linalg.norm(direction, axis=-1))[:, None]
+
+
+def _relabel_replay(count=64, extra=2):
+    """Straight flights from (0, 0, 3), stored with task features of targets of their own and
+    ``extra`` numbers more per state (the privileged identity's design parameters)."""
+    rng = np.random.default_rng(1)
+    launch = np.tile([0.0, 0.0, 3.0], (count, 1))
+    ends = np.stack([rng.uniform(-4, 4, count), rng.uniform(3, 11, count), np.zeros(count)], axis=-1)
+    t = np.linspace(0, 1, POINTS)[None, :, None]
+    trajectory = np.zeros((count, POINTS, 10), np.float32)
+    trajectory[..., :3] = launch[:, None] + t * (ends - launch)[:, None]
+    target = np.asarray(task.sample_targets(jax.random.PRNGKey(5), count, task.TaskConfig()))
+    features = np.concatenate([task.task_features(launch, target), rng.normal(size=(count, extra))], axis=-1)
+    r = rb.init(count, 2, 3, POINTS, 10, 6 + extra)
+    r = rb.add(
+        r, jnp.asarray(features, jnp.float32), jnp.zeros((count, 6 + extra)), jnp.zeros((count, 3)),
+        -jnp.arange(count, dtype=jnp.float32), jnp.zeros(count, bool), jnp.full((count, 2), -1, jnp.int32),
+        jnp.asarray(trajectory), jnp.ones((count, POINTS), bool),
+    )[0]  # fmt: skip
+    return r, ends
+
+
+def test_relabelled_transitions_score_their_flights_against_new_targets():
+    r, ends = _relabel_replay()
+    slots = jnp.arange(64)
+    config = _config("onestep", relabel=1.0)
+    features, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(0), config))
+    stored = np.asarray(r.task)
+    np.testing.assert_array_equal(features[:, 6:], stored[:, 6:])  # what else a state holds is kept
+    np.testing.assert_array_equal(features[:, 0], 3.0)  # the launch height is the throw's own
+    launch, target = _launch_and_target(features)
+    old_launch, old_target = _launch_and_target(stored)
+    np.testing.assert_allclose(launch, old_launch)
+    assert np.all(np.linalg.norm(target - old_target, axis=-1) > 1e-3)  # every target is new
+    radius, angle = np.hypot(target[:, 0], target[:, 1]), np.degrees(np.arctan2(-target[:, 0], target[:, 1]))
+    lo, hi = config.task.radius
+    assert np.all((radius > lo - 1e-4) & (radius < hi + 1e-4)) and np.all(np.abs(angle) < 30.01)
+    # the reward is the miss of the straight flight from the launch to its end, by plain geometry
+    along = np.clip(np.sum((target - launch) * (ends - launch), -1) / np.sum((ends - launch) ** 2, -1), 0, 1)
+    miss = np.linalg.norm(launch + along[:, None] * (ends - launch) - target, axis=-1)
+    np.testing.assert_allclose(reward, -miss, rtol=1e-4, atol=1e-4)
+
+
+def test_a_relabel_fraction_replaces_that_share_and_leaves_the_rest_as_stored():
+    r, _ = _relabel_replay(count=512)
+    slots = jnp.arange(512)
+    stored_features, stored_reward = np.asarray(r.task), np.asarray(r.reward)
+    for fraction in (0.0, 0.3):
+        config = _config("onestep", relabel=fraction)
+        features, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(2), config))
+        kept = np.all(features == stored_features, axis=-1)
+        np.testing.assert_array_equal(reward[kept], stored_reward[kept])
+        assert np.all(reward[~kept] != stored_reward[~kept])
+        assert abs((~kept).mean() - fraction) < 0.07
+
+
+def test_relabelling_reaches_the_sac_updates():
+    config, _, _ = tiny("onestep")
+    state, _ = trained("onestep")
+    agents = {}
+    for fraction in (0.0, 1.0):
+        c = override(config, [f"relabel={fraction}"])
+        agents[fraction], _ = jax.jit(functools.partial(learner.sac_updates, config=c))(state, jax.random.PRNGKey(1))
+    critic = lambda a: jax.tree.leaves(a.critic)[0]  # noqa: E731
+    assert not np.array_equal(critic(agents[0.0]), critic(agents[1.0]))
+
+
+def test_a_stored_throw_relabelled_at_its_own_target_scores_what_it_scored():
+    """The path through the recorded points misses each training throw's own target by what the
+    simulator measured at every physics step, to within a centimetre or two."""
+    config, _, _ = tiny("onestep")
+    state, _ = trained("onestep")
+    r = state.replay
+    held = min(int(r.count), r.capacity)
+    _, target = _launch_and_target(np.asarray(r.task[:held, :6]))
+    miss = task.path_distance(r.trajectory[:held, :, :3], r.mask[:held], jnp.asarray(target, jnp.float32))
+    np.testing.assert_allclose(np.asarray(miss), -np.asarray(r.reward[:held]), rtol=0, atol=0.025)
+
+
 @pytest.mark.parametrize("use_table", [False, True], ids=["encoded", "table"])
 def test_transitions_whose_history_was_overwritten_get_weight_zero(use_table):
     # Capacity 4, six throws: ids 0 and 1 are overwritten by 4 and 5.

@@ -158,3 +158,30 @@ def test_design_parameters_put_each_free_coordinate_on_minus_one_to_one():
     np.testing.assert_allclose(got, np.stack([-np.ones(16), np.ones(16), np.zeros(16)]), atol=1e-5)
     drawn = np.asarray(task.design_parameters(sample_designs(jax.random.key(0), 64, ranges).vertices, ranges))
     assert drawn.shape == (64, 16) and np.all(np.abs(drawn) < 1.2) and drawn.std(axis=0).min() > 0.2
+
+
+def _dense_distance(points, mask, target, per_segment=2001):
+    """Reference: the least distance to many points along each segment between valid points."""
+    valid = points[mask]
+    if len(valid) == 1:
+        return np.linalg.norm(valid[0] - target)
+    t = np.linspace(0, 1, per_segment)[:, None, None]
+    dense = valid[:-1][None] + t * (valid[1:] - valid[:-1])[None]
+    return np.linalg.norm(dense - target, axis=-1).min()
+
+
+def test_path_distance_is_the_least_distance_to_the_path_through_the_valid_points():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(2, 3, 7, 3)).cumsum(axis=-2).astype(np.float32)
+    valid = np.array([[7, 4, 1], [2, 6, 3]])  # a prefix of each trajectory, one point for one of them
+    mask = np.arange(7) < valid[..., None]
+    target = rng.normal(size=(2, 3, 3)).astype(np.float32) * 2
+    got = np.asarray(task.path_distance(jnp.asarray(points), jnp.asarray(mask), jnp.asarray(target)))
+    assert got.shape == (2, 3)
+    for i in np.ndindex(2, 3):
+        np.testing.assert_allclose(got[i], _dense_distance(points[i], mask[i], target[i]), rtol=0, atol=1e-3)
+    # between two points, not at either: a straight path from (0, 0, 0) to (4, 0, 0), a target 1 m off it
+    line = jnp.array([[0.0, 0, 0], [4.0, 0, 0], [4.0, 9, 0]])
+    np.testing.assert_allclose(task.path_distance(line, jnp.array([True, True, False]), jnp.array([1.5, 1.0, 0])), 1.0)
+    # a masked point is no part of the path, however close it lies
+    assert float(task.path_distance(line, jnp.array([True, True, False]), jnp.array([4.0, 9.0, 0]))) == 9.0
