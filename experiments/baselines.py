@@ -51,7 +51,6 @@ import argparse
 import contextlib
 import dataclasses
 import functools
-import json
 import os
 import platform
 import sys
@@ -68,6 +67,7 @@ from ppt.config import PRESETS, configure, split_overrides, to_dict
 from ppt.host import best_launch_misses, build_fleets, run_keys, sample_plane_sets
 from ppt.learn import learner, task
 from ppt.learn.config import ConfigError, TrainConfig
+from ppt.report import write_json
 from ppt.sim.model import Fleet, build_fleet
 from ppt.versions import versions
 
@@ -434,8 +434,7 @@ def main(argv: list[str] | None = None) -> int:
     result["seconds"] = time.perf_counter() - started
     print(table(result))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_json(args.json, result)
     return 0
 
 

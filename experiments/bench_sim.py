@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import platform
 import time
@@ -25,6 +24,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
+from ppt.report import write_json
 from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model
 from ppt.sim.plane import sample_designs
 from ppt.sim.throw import FlightConfig, launch_from_action, throw
@@ -143,8 +143,7 @@ def main() -> None:
         "rows": rows,
     }
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=2)
+        write_json(args.json, report)
         print(f"wrote {args.json}")
 
 

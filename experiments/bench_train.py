@@ -25,6 +25,7 @@ import numpy as np
 from ppt.config import PRESETS, configure, default_preset, split_overrides, to_dict
 from ppt.host import build_fleets
 from ppt.learn.learner import make_train
+from ppt.report import write_json
 from ppt.versions import versions
 
 CPU_DEFAULT = ["episodes=256"]  # before the user's overrides, which win
@@ -90,8 +91,7 @@ def main(argv: list[str] | None = None) -> int:
                                 "throws_per_s": args.seeds * config.throws / run_many}  # fmt: skip
         print(json.dumps(result["many_seeds"]), flush=True)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_json(args.json, result)
     return 0
 
 

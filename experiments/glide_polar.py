@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import json
 from pathlib import Path
 
 import jax
@@ -31,6 +30,7 @@ import numpy as np
 
 from ppt.config import to_dict
 from ppt.oracle import action_grid
+from ppt.report import write_json
 from ppt.sim.fluid import fluid_qfrc
 from ppt.sim.model import Fleet, PhysicsConfig, build_fleet
 from ppt.sim.plane import DesignRanges, PlaneDesign, base_design, sample_designs
@@ -189,8 +189,7 @@ def main(argv: list[str] | None = None) -> int:
             "ranges": to_dict(DesignRanges()),
             "versions": versions(),
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(summary, indent=2))
+        write_json(args.json, summary)
         print(f"wrote {args.json}")
     if not args.no_plot:
         out = args.out or Path(f"runs/glide-polar-{datetime.datetime.now():%Y%m%d-%H%M%S}")

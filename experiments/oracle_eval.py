@@ -64,8 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     }  # fmt: skip
     print(json.dumps({k: v for k, v in result.items() if k != "versions"}, indent=2))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        report.write_json(args.json, result)
     return 0
 
 

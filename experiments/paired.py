@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 from tuning import seed_means, t_interval
 
+from ppt.report import write_json
+
 UNSEEN = 1  # eval.csv's split column: 0 the training planes, 1 the unseen planes
 
 
@@ -120,8 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         f"(95% interval {low:+.3f} to {high:+.3f}; {100 * result['relative_change']:+.0f}%)"
     )
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_json(args.json, result)
     return 0
 
 

@@ -38,6 +38,7 @@ from ppt.config import PRESETS, configure, split_overrides, to_dict
 from ppt.host import best_launch_misses, build_fleets, run_keys, stage
 from ppt.learn import learner
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
+from ppt.report import write_json
 from ppt.versions import versions
 
 SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "thorough": oracle.THOROUGH, "none": None}
@@ -105,8 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         "devices": [str(d) for d in mesh.devices.flat], "config": to_dict(config), "versions": versions(),
     }  # fmt: skip
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_json(args.json, result)
     if args.summary and args.search != "none":
         args.summary.touch()
         with open(args.summary, "r+") as f:  # several runs may share one summary: one writer at a time

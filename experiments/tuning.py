@@ -28,6 +28,7 @@ from sweep import run_sweep
 
 from ppt.config import PRESETS, configure, split_overrides, to_dict
 from ppt.learn.config import SETTINGS, ConfigError
+from ppt.report import write_json
 from ppt.versions import versions
 
 # Each variant changes one thing against ``base`` (the preset as it is), so its row reads as the
@@ -183,8 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: unseen {np.round(result['variants'][name]['unseen_mean_miss'], 3).tolist()} m, "
               f"training planes {result['variants'][name]['train_mean_miss']:.3f} m", flush=True)  # fmt: skip
         if args.json:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps(result, indent=2))
+            write_json(args.json, result)
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import matplotlib
@@ -17,6 +18,14 @@ PAPER_MULTISTEP = {
     1: (-2.1175, 1.2290), 2: (-1.9544, 0.8115), 3: (-2.0931, 0.8646),
     4: (-2.1432, 0.5443), 5: (-2.1525, 0.9796), 6: (-2.3030, 1.0560),
 }  # fmt: skip
+
+
+def write_json(path: Path | str, data) -> Path:
+    """Write ``data`` to ``path`` as indented JSON, making its folder first; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2))
+    return path
 
 
 def summarize(rewards: np.ndarray) -> dict:

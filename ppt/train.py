@@ -156,7 +156,7 @@ class Runner:
         table += "\n\nBest launch on the same unseen planes and targets (an achievable miss, metres): " + ", ".join(
             f"throw {t}: {-s['mean']:.4f}" for t, s in summary["unseen_best_launch"].items()
         )
-        (self.run_dir / "evaluation.json").write_text(json.dumps(summary, indent=2))
+        report.write_json(self.run_dir / "evaluation.json", summary)
         (self.run_dir / "evaluation.md").write_text(
             f"# Evaluation on {self.config.eval_designs} unseen planes, {self.config.eval_episodes} episodes\n\n"
             f"{table}\n\nTraining planes: "
@@ -224,15 +224,14 @@ def write_timing(run_dir: Path, clock: Clock, planes_seconds: float, total_secon
     compile, train, evaluate, checkpoint, best_launch, clip) and in all; ``timing.csv`` has each
     chunk's. A resumed run rewrites it with its own invocation's."""
     phases = {"planes": planes_seconds, **clock.seconds}
-    (run_dir / "timing.json").write_text(json.dumps({**phases, "total": total_seconds}, indent=2))
+    report.write_json(run_dir / "timing.json", {**phases, "total": total_seconds})
 
 
 def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     vae_state = load_vae(config)
     if not args.resume:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(to_dict(config), indent=2))
-        (run_dir / "versions.json").write_text(json.dumps(versions(), indent=2))
+        report.write_json(run_dir / "config.json", to_dict(config))
+        report.write_json(run_dir / "versions.json", versions())
     print(f"run folder: {run_dir}  ({config.setting}, {config.throws} throws, {jax.default_backend()})", flush=True)
     started = time.perf_counter()
     fleets = build_fleets(config, progress=True)

@@ -185,8 +185,7 @@ def _first_import(path: Path) -> str | None:
 def test_no_command_prints_the_warp_probe():
     """ppt's import drops MJX's warp probe; a script that imported MJX before ppt would print it."""
     firsts = {s.name: _first_import(s) for s in sorted((ROOT / "experiments").glob("*.py"))}
-    # paired.py only reads CSVs (its tuning import is itself checked here): it imports neither.
-    assert {name: first for name, first in firsts.items() if first != "ppt"} == {"paired.py": None}
+    assert {name: first for name, first in firsts.items() if first != "ppt"} == {}
     out = subprocess.run([*CLI, "--help"], env=ENV, cwd=ROOT, capture_output=True, text=True, check=True)
     assert "usage" in out.stdout and WARP not in out.stdout + out.stderr
 
