@@ -52,6 +52,8 @@ VARIANTS: dict[str, list[str]] = {
     # hindsight: part of every SAC batch aimed at new targets, rewards from the stored trajectories
     "designs_1000_relabel_0.5": ["designs=1000", "relabel=0.5"],
     "designs_1000_relabel_0.9": ["designs=1000", "relabel=0.9"],
+    "designs_1000_gradient_steps_64": ["designs=1000", "gradient_steps=64"],  # x4 the cpu preset's
+    "designs_1000_gradient_steps_64_relabel_0.9": ["designs=1000", "gradient_steps=64", "relabel=0.9"],
 }
 
 
