@@ -54,6 +54,7 @@ VARIANTS: dict[str, list[str]] = {
     "designs_1000_relabel_0.9": ["designs=1000", "relabel=0.9"],
     "designs_1000_gradient_steps_64": ["designs=1000", "gradient_steps=64"],  # x4 the cpu preset's
     "designs_1000_gradient_steps_64_relabel_0.9": ["designs=1000", "gradient_steps=64", "relabel=0.9"],
+    "designs_1000_gradient_steps_256_relabel_0.9": ["designs=1000", "gradient_steps=256", "relabel=0.9"],
 }
 
 
