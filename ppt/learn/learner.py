@@ -228,7 +228,7 @@ def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array, config: TrainCo
     target = task.sample_targets(target_rng, N, config.task)
     height = features[:, 0]
     launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
-    miss = task.path_distance(replay.trajectory[slots][..., :3], replay.mask[slots], target)
+    miss = task.path_distance(replay.trajectory[slots, :, :3], replay.mask[slots], target)
     new = features.at[:, : task.TASK_FEATURES].set(task.task_features(launch, target))
     swap = jax.random.uniform(pick_rng, (N,)) < config.relabel
     return jnp.where(swap[:, None], new, features), jnp.where(swap, -miss, reward)

@@ -125,8 +125,10 @@ def path_distance(points: jax.Array, mask: jax.Array, target: jax.Array) -> jax.
     """(...,) the least distance from ``target`` (..., 3) to the polyline through the valid points
     (..., T, 3) of a trajectory (masks (..., T), a prefix): the reward's miss recomputed from a
     stored trajectory for any target. Between two recorded points the flight is taken as straight,
-    so this overestimates the per-step miss by at most the path's sagitta over one record
-    interval (millimetres for a glide); a throw with one valid point is that point's distance."""
+    so this differs from the per-step miss by up to the path's sagitta over one record interval,
+    either way (a chord passes nearer or farther than the arc; centimetres at most for a glide).
+    A throw with one valid point is that point's distance, and so is one with none (which no
+    flight records: its launch point is always valid)."""
     a, b = points[..., :-1, :], points[..., 1:, :]
     ab, at = b - a, target[..., None, :] - a
     t = jnp.clip(jnp.sum(at * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)

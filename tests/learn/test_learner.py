@@ -129,7 +129,7 @@ def _relabel_replay(count=64, extra=2):
     """Straight flights from (0, 0, 3), stored with task features of targets of their own and
     ``extra`` numbers more per state (the privileged identity's design parameters)."""
     rng = np.random.default_rng(1)
-    launch = np.tile([0.0, 0.0, 3.0], (count, 1))
+    launch = np.stack([np.zeros(count), np.zeros(count), rng.uniform(1.0, 5.0, count)], axis=-1)
     ends = np.stack([rng.uniform(-4, 4, count), rng.uniform(3, 11, count), np.zeros(count)], axis=-1)
     t = np.linspace(0, 1, POINTS)[None, :, None]
     trajectory = np.zeros((count, POINTS, 10), np.float32)
@@ -152,7 +152,7 @@ def test_relabelled_transitions_score_their_flights_against_new_targets():
     features, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(0), config))
     stored = np.asarray(r.task)
     np.testing.assert_array_equal(features[:, 6:], stored[:, 6:])  # what else a state holds is kept
-    np.testing.assert_array_equal(features[:, 0], 3.0)  # the launch height is the throw's own
+    np.testing.assert_array_equal(features[:, 0], stored[:, 0])  # the launch height is the throw's own
     launch, target = _launch_and_target(features)
     old_launch, old_target = _launch_and_target(stored)
     np.testing.assert_allclose(launch, old_launch)
@@ -179,6 +179,24 @@ def test_a_relabel_fraction_replaces_that_share_and_leaves_the_rest_as_stored():
         assert abs((~kept).mean() - fraction) < 0.07
 
 
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_relabelling_changes_a_states_target_and_reward_and_nothing_else(setting):
+    """The history's latents, the action, the weights and (multistep) the next state are the stored
+    ones: a throw's flight, and so everything after it, does not depend on its target. (A one-step
+    transition is terminal: its next state is its state, never bootstrapped.)"""
+    config = _config(setting, relabel=1.0)
+    r, v = _replay(16, EPISODE_HISTORIES), _vae(config)
+    ids = jnp.array([0, 1, 2, 4, 5], jnp.int32)
+    stored = learner.sac_batch(v, r, ids, config)
+    relabelled = learner.sac_batch(v, r, ids, config, rng=jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(relabelled.obs[:, task.TASK_FEATURES :], stored.obs[:, task.TASK_FEATURES :])
+    for name in ("action", "done", "weight", *(("next_obs",) if setting == "multistep" else ())):
+        np.testing.assert_array_equal(getattr(relabelled, name), getattr(stored, name))
+    assert np.all(np.asarray(relabelled.obs[:, 1:6] != stored.obs[:, 1:6]).any(axis=-1))
+    np.testing.assert_array_equal(relabelled.obs[:, 0], stored.obs[:, 0])
+    assert np.all(np.asarray(relabelled.reward != stored.reward))
+
+
 def test_relabelling_reaches_the_sac_updates():
     config, _, _ = tiny("onestep")
     state, _ = trained("onestep")
@@ -190,9 +208,10 @@ def test_relabelling_reaches_the_sac_updates():
     assert not np.array_equal(critic(agents[0.0]), critic(agents[1.0]))
 
 
-def test_a_stored_throw_relabelled_at_its_own_target_scores_what_it_scored():
-    """The path through the recorded points misses each training throw's own target by what the
-    simulator measured at every physics step, to within a centimetre or two."""
+def test_the_recorded_path_of_each_stored_throw_gives_back_its_reward():
+    """What relabelling scores a throw by, the path through its recorded points, misses each
+    training throw's own target by what the simulator measured at every physics step, to within a
+    centimetre or two."""
     config, _, _ = tiny("onestep")
     state, _ = trained("onestep")
     r = state.replay
