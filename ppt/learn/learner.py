@@ -210,9 +210,12 @@ def uses_latent_table(config: TrainConfig) -> bool:
     )
 
 
-def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array, config: TrainConfig) -> tuple[jax.Array, jax.Array]:
+def relabel(
+    replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: TrainConfig
+) -> tuple[jax.Array, jax.Array]:
     """State task features (N, task_dim) and rewards (N,) of the transitions in ``slots`` (N,), a
-    ``config.relabel`` fraction of them aimed at new targets from the task's distribution.
+    ``config.relabel`` fraction of them aimed at new targets from the task's distribution (none
+    without ``rng``: the stored ones).
 
     A throw's flight does not depend on its target, so its stored trajectory says what its launch
     would have scored against any target (``task.path_distance``); the next state does not depend
@@ -221,7 +224,7 @@ def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array, config: TrainCo
     scored on the points it recorded before it diverged.
     """
     features, reward = replay.task[slots], replay.reward[slots]
-    if config.relabel == 0.0:
+    if config.relabel == 0.0 or rng is None:
         return features, reward
     pick_rng, target_rng = jax.random.split(rng)
     N = slots.shape[0]
@@ -257,9 +260,7 @@ def sac_batch(
         z = throw_features(vae_state, trajectory, mask, available, config)
     else:
         z = jnp.where(available[..., None], table[jnp.where(wanted >= 0, wanted, 0) % replay.capacity], 0.0)
-    features, reward = (
-        (replay.task[slots], replay.reward[slots]) if rng is None else relabel(replay, slots, rng, config)
-    )
+    features, reward = relabel(replay, slots, rng, config)
     obs = task.observation(features, z[:, :n])
     next_obs = obs if config.setting == "onestep" else task.observation(replay.next_task[slots], z[:, 1:])
     return sac.Transitions(
