@@ -2,7 +2,9 @@
 
 For each module (``ppt/learn/<name>.py``) cosmic-ray plants one fault at a time (an operator swapped, a
 comparison turned, a number changed, a condition negated) and runs that module's fast tests; a
-fault no test notices is a *survivor*. Cosmic-ray edits the files it mutates, so everything runs
+fault no test notices is a *survivor*. Only the tests that reach the function a fault is in run
+(``tools/test_selection.py`` records once, on the unmutated code, which test reaches which
+function); ``--all-tests`` runs the whole test file for every mutant instead. Cosmic-ray edits the files it mutates, so everything runs
 in a scratch copy of the tree (``.cache/mutation/tree``): an interrupted run never leaves a
 mutant in the checkout. Results: ``.cache/mutation/<module>.json`` (every survivor with its
 line, operator and diff) and a summary on stdout; ``docs/testing.md`` keeps the reasons. A run
@@ -29,6 +31,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import test_selection  # tools/, beside this script
 
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / ".cache" / "mutation"
@@ -87,9 +91,42 @@ def trees(workers: int) -> list[Path]:
     return [WORK / "tree"] + [WORK / f"tree-{i}" for i in range(1, workers)]
 
 
-def write_config(tree: Path, module: str, timeout: float, urls: list[str]) -> Path:
+def reach_map(module: str) -> Path:
+    """Where ``module``'s map of which tests reach which of its functions is kept."""
+    return WORK / f"{module}-tests.json"
+
+
+def test_command(module: str, select: bool) -> str:
+    """The command that tests a mutant of ``module``: only the tests that reach the function it
+    changes (``tools/test_selection.py``), or with ``select`` off the whole test file."""
+    pytest_args = f"-q -p no:cacheprovider -p no:xdist {MODULES[module]}"
+    if not select:
+        return f"{sys.executable} -m pytest -x {pytest_args}"
+    pristine = WORK / "pristine" / "ppt" / "learn" / f"{module}.py"
+    return (
+        f"{sys.executable} tools/test_selection.py run --module ppt/learn/{module}.py --pristine {pristine} "
+        f"--map {reach_map(module)} -- {pytest_args}"
+    )
+
+
+def recorded_on_pristine(module: str) -> bool:
+    """Whether ``module``'s map was recorded on the unmutated code of this run."""
+    path, pristine = reach_map(module), WORK / "pristine" / "ppt" / "learn" / f"{module}.py"
+    return path.is_file() and json.loads(path.read_text()).get("source_sha256") == test_selection.source_hash(pristine)
+
+
+def record_reach(tree: Path, module: str) -> None:
+    """Run ``module``'s tests once, unmutated, noting which tests reach which function."""
+    code = subprocess.run(
+        [sys.executable, "tools/test_selection.py", "record", "--module", f"ppt/learn/{module}.py",
+         "--map", str(reach_map(module)), "--", MODULES[module]], cwd=tree, capture_output=True, text=True,
+    ).returncode  # fmt: skip
+    if code:
+        raise SystemExit(f"error: recording which tests reach {module}'s functions failed (status {code})")
+
+
+def write_config(tree: Path, module: str, timeout: float, urls: list[str], select: bool = True) -> Path:
     """Cosmic-ray's config: mutants tested in ``tree`` itself, or (``urls``) by the HTTP workers there."""
-    tests = MODULES[module]
     config = tree / f"mutation-{module}.toml"
     excluded = ", ".join(json.dumps(e) for e in excluded_operators())
     distributor = (
@@ -99,7 +136,7 @@ def write_config(tree: Path, module: str, timeout: float, urls: list[str]) -> Pa
     )
     config.write_text(
         f'[cosmic-ray]\nmodule-path = "ppt/learn/{module}.py"\ntimeout = {timeout}\nexcluded-modules = []\n'
-        f'test-command = "{sys.executable} -m pytest -x -q -p no:cacheprovider -p no:xdist {tests}"\n\n'
+        f'test-command = "{test_command(module, select)}"\n\n'
         f"[cosmic-ray.distributor]\n{distributor}\n\n"
         f"[cosmic-ray.filters.operators-filter]\nexclude-operators = [{excluded}]\n"
     )
@@ -165,13 +202,18 @@ def _interruptible(command: list[str], tree: Path) -> int:
     return 130 if code == -signal.SIGINT else code
 
 
-def mutate(module: str, tree: Path, timeout: float, resume: bool = False, urls: list[str] = ()) -> dict:
+def mutate(
+    module: str, tree: Path, timeout: float, resume: bool = False, urls: list[str] = (), select: bool = True
+) -> dict:
     """Run (or, with ``resume``, continue) ``module``'s session, its mutants tested in ``tree`` or by
     the workers at ``urls``; its results are written even when the run is interrupted (Ctrl-C): the
     mutants not reached count as ``pending``."""
-    config = write_config(tree, module, timeout, list(urls))
     session = WORK / f"{module}.sqlite"
     started = time.perf_counter()
+    if select and not recorded_on_pristine(module):
+        print(f"  recording which of {MODULES[module]} reach which function ...", flush=True)
+        record_reach(tree, module)
+    config = write_config(tree, module, timeout, list(urls), select)
     if not (resume and session.is_file()):
         session.unlink(missing_ok=True)
         _run(_bin("cosmic-ray"), "init", str(config), str(session), cwd=tree)
@@ -186,7 +228,7 @@ def mutate(module: str, tree: Path, timeout: float, resume: bool = False, urls: 
             raise SystemExit(f"error: cosmic-ray exec failed with status {code}")
     interrupted = code != 0
     found, counts = survivors(tree, session)
-    result = {"module": module, "tests": MODULES[module], "seconds": time.perf_counter() - started}
+    result = {"module": module, "tests": MODULES[module], "selected": select, "seconds": time.perf_counter() - started}
     result.update(counts=counts, survivors=found, interrupted=interrupted)
     (WORK / f"{module}.json").write_text(json.dumps(result, indent=2))
     if interrupted:
@@ -198,6 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--modules", nargs="+", choices=list(MODULES), default=list(MODULES))
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant's test run")
+    p.add_argument(
+        "--all-tests",
+        action="store_true",
+        help="test every mutant against its whole test file, not only the tests that reach it",
+    )
     p.add_argument("--workers", type=int, default=1, help="mutants tested at a time, each in its own tree")
     p.add_argument(
         "--resume", action="store_true", help="continue each module's interrupted session (on the tree it started from)"
@@ -254,7 +301,7 @@ def run_modules(args: argparse.Namespace, tree: Path, urls: list[str]) -> int:
     for module in args.modules:
         print(f"mutating ppt/learn/{module}.py against {MODULES[module]} ...", flush=True)
         try:
-            r = mutate(module, tree, args.timeout, args.resume, urls)
+            r = mutate(module, tree, args.timeout, args.resume, urls, select=not args.all_tests)
         except KeyboardInterrupt:
             print(f"interrupted: {module}'s session so far is in {WORK / module}.json; --resume continues it")
             return 130
