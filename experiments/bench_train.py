@@ -63,35 +63,36 @@ def main(argv: list[str] | None = None) -> int:
     result = {"config": to_dict(config), "device": str(jax.devices()[0]), "date": time.strftime("%Y-%m-%d"),
               "versions": versions(), "throws_per_run": config.throws, "steps_per_run": config.steps}  # fmt: skip
 
+    def record(stage: str, figures: dict) -> None:
+        """A stage's figures, printed and written at once: a run cut short keeps the stages it finished."""
+        result[stage] = figures
+        print(json.dumps(figures), flush=True)
+        if args.json:
+            write_json(args.json, result)
+
     state = jax.jit(trainer.init)(key)
     chunk, compile_chunk = _compile(trainer.chunk, state)
     (state, _), _ = _timed(chunk, state)  # warm
     (state, _), seconds = _timed(chunk, state)
-    result["fused_step"] = {
+    record("fused_step", {
         "compile_s": compile_chunk, "steps": config.log_every, "seconds": seconds,
         "seconds_per_step": seconds / config.log_every, "throws_per_s": config.log_every * config.envs / seconds,
-    }  # fmt: skip
-    print(json.dumps(result["fused_step"]), flush=True)
+    })  # fmt: skip
 
     if not args.skip_full:
         started = time.perf_counter()
         train, compile_one = _compile(trainer.train, key)
         (_, metrics), run_one = _timed(train, key)
-        result["one_seed"] = {"compile_s": compile_one, "run_s": run_one, "end_to_end_s": time.perf_counter() - started,
-                              "throws_per_s": config.throws / run_one,
-                              "final_miss_m": float(np.mean(np.asarray(metrics["miss"])[-config.episode_throws :]))}  # fmt: skip
-        print(json.dumps(result["one_seed"]), flush=True)
+        record("one_seed", {"compile_s": compile_one, "run_s": run_one, "end_to_end_s": time.perf_counter() - started,
+                            "throws_per_s": config.throws / run_one,
+                            "final_miss_m": float(np.mean(np.asarray(metrics["miss"])[-config.episode_throws :]))})  # fmt: skip
         keys = jax.random.split(key, args.seeds)
         started = time.perf_counter()
         train_many, compile_many = _compile(jax.vmap(trainer.train), keys)
         _, run_many = _timed(train_many, keys)
-        result["many_seeds"] = {"seeds": args.seeds, "compile_s": compile_many, "run_s": run_many,
-                                "end_to_end_s": time.perf_counter() - started,
-                                "time_ratio_vs_one_seed": run_many / run_one,
-                                "throws_per_s": args.seeds * config.throws / run_many}  # fmt: skip
-        print(json.dumps(result["many_seeds"]), flush=True)
-    if args.json:
-        write_json(args.json, result)
+        record("many_seeds", {"seeds": args.seeds, "compile_s": compile_many, "run_s": run_many,
+                              "end_to_end_s": time.perf_counter() - started, "time_ratio_vs_one_seed": run_many / run_one,
+                              "throws_per_s": args.seeds * config.throws / run_many})  # fmt: skip
     return 0
 
 

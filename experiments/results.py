@@ -15,7 +15,8 @@ training seeds, each seed's mean, the best launch's mean miss, the fraction of t
 launch brings within 0.10 m; the config, versions, device and wall times). ``--summary`` merges
 ``{eval_seeds, agent_mean_miss, best_launch_mean_miss}`` under ``--name`` into a summary file:
 one number per evaluation set (the last throw, the one with the full history) for one-step runs,
-one list per throw for multistep ones.
+one list per throw for multistep ones; with the seeds, search, devices, commit and the config's
+main choices. ``--from-json PATH --summary FILE`` merges an earlier run's ``--json`` the same way.
 """
 
 from __future__ import annotations
@@ -67,6 +68,35 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
     }
 
 
+def summary_entry(result: dict, source: Path | None) -> dict:
+    """A results JSON's summary: per evaluation set, the agent's and the best launch's mean miss
+    (the last throw for one-step, every throw for multistep), with what produced them."""
+    config, sets = result["config"], result["sets"]
+    pick = (lambda v: v) if config["setting"] == "multistep" else (lambda v: v[-1])  # the full history
+    return {
+        "eval_seeds": [s["eval_seed"] for s in sets],
+        "agent_mean_miss": [pick(s["agent_mean_miss"]) for s in sets],
+        "best_launch_mean_miss": [pick(s["best_launch_mean_miss"]) for s in sets],
+        "source": str(source) if source else None,
+        "training_seeds": result["seeds"], "search": result["search"], "devices": result["devices"],
+        "commit": result["versions"]["commit"],
+        "config": {k: config.get(k) for k in ("setting", "history", "designs", "design_filter", "gradient_steps", "relabel")},
+    }  # fmt: skip
+
+
+def merge_summary(path: Path, name: str, entry: dict) -> None:
+    """``entry`` under ``name`` in the summary file ``path``, the other names kept."""
+    path.touch()
+    with open(path, "r+") as f:  # several runs may share one summary: one writer at a time
+        fcntl.flock(f, fcntl.LOCK_EX)
+        text = f.read()
+        summary = json.loads(text) if text.strip() else {}
+        summary[name] = entry
+        f.seek(0)
+        f.truncate()
+        f.write(json.dumps(summary, indent=2))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("overrides", nargs="*", help="config overrides key=value, anywhere on the line")
@@ -79,8 +109,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="the sweep's folder (default runs/results-<name>-<time>)")
     p.add_argument("--json", type=Path, help="write everything here")
     p.add_argument("--summary", type=Path, help="merge the summary under --name into this JSON file")
+    p.add_argument("--from-json", type=Path, help="train nothing: merge this earlier --json's summary (with --summary)")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
+    if args.from_json:
+        if not args.summary:
+            p.error("--from-json needs --summary")
+        try:
+            result = json.loads(args.from_json.read_text())
+            entry = summary_entry(result, args.from_json)
+        except (OSError, ValueError, KeyError) as err:
+            print(f"error: {args.from_json} is not a results JSON ({err})", file=sys.stderr)
+            return 2
+        merge_summary(args.summary, args.name, entry)
+        return 0
     try:
         config = configure(args.preset, args.setting, args.overrides + overrides)
     except ConfigError as err:
@@ -94,7 +136,6 @@ def main(argv: list[str] | None = None) -> int:
     for eval_seed in args.eval_seeds:
         with stage(f"evaluating on the unseen planes of eval_seed={eval_seed}, with their best launches"):
             sets.append(evaluation_set(dataclasses.replace(config, eval_seed=eval_seed), states, SEARCHES[args.search]))
-    last = -1  # the throw with the full history
     for s in sets:
         print(
             f"eval_seed {s['eval_seed']}: agent {np.round(s['agent_mean_miss'], 3).tolist()} m, "
@@ -108,21 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         write_json(args.json, result)
     if args.summary and args.search != "none":
-        args.summary.touch()
-        with open(args.summary, "r+") as f:  # several runs may share one summary: one writer at a time
-            fcntl.flock(f, fcntl.LOCK_EX)
-            text = f.read()
-            summary = json.loads(text) if text.strip() else {}
-            pick = (lambda v: v) if config.setting == "multistep" else (lambda v: v[last])
-            summary[args.name] = {
-                "eval_seeds": args.eval_seeds,
-                "agent_mean_miss": [pick(s["agent_mean_miss"]) for s in sets],
-                "best_launch_mean_miss": [pick(s["best_launch_mean_miss"]) for s in sets],
-                "source": str(args.json) if args.json else None,
-            }
-            f.seek(0)
-            f.truncate()
-            f.write(json.dumps(summary, indent=2))
+        merge_summary(args.summary, args.name, summary_entry(result, args.json))
     return 0
 
 

@@ -75,6 +75,29 @@ def test_results(tmp_path):
     assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
 
 
+def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp_path):
+    results = script("results")
+    sets = [{"eval_seed": e, "agent_mean_miss": [e + 0.5, e + 0.25], "best_launch_mean_miss": [e / 10, e / 20]}
+            for e in (1, 2)]  # fmt: skip
+    config = {"setting": "onestep", "history": 1, "designs": 10, "design_filter": 0.0, "gradient_steps": 4}
+    run = {"seeds": [0, 1], "search": "cheap", "devices": ["cpu:0"], "versions": {"commit": "abc"}, "sets": sets}
+    (tmp_path / "one.json").write_text(json.dumps({**run, "config": config}))
+    (tmp_path / "multi.json").write_text(json.dumps({**run, "config": {**config, "setting": "multistep"}}))
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"kept": {"eval_seeds": [9]}}))
+    for name, source in (("one", "one.json"), ("multi", "multi.json")):
+        assert results.main(["--name", name, "--from-json", str(tmp_path / source), "--summary", str(summary)]) == 0
+    got = _json(summary)
+    assert got["kept"] == {"eval_seeds": [9]}
+    assert got["one"]["agent_mean_miss"] == [1.25, 2.25] and got["one"]["best_launch_mean_miss"] == [0.05, 0.1]
+    assert got["multi"]["agent_mean_miss"] == [[1.5, 1.25], [2.5, 2.25]]
+    assert (
+        got["one"]["eval_seeds"] == [1, 2] and got["one"]["commit"] == "abc" and got["one"]["config"]["relabel"] is None
+    )
+    (tmp_path / "bad.json").write_text("{")
+    assert results.main(["--name", "x", "--from-json", str(tmp_path / "bad.json"), "--summary", str(summary)]) == 2
+
+
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_oracle_eval(tmp_path):
     out = tmp_path / "oracle.json"

@@ -1,0 +1,27 @@
+"""docs/results_summary.json, the machine-readable results table: the keys and shapes it promises,
+and every entry traceable to a committed results JSON that holds the same numbers."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SUMMARY = json.loads((ROOT / "docs" / "results_summary.json").read_text())
+
+
+@pytest.mark.parametrize("name", ["onestep_n0", "onestep_n5", "multistep"])
+def test_each_row_holds_one_number_per_evaluation_set_from_its_source(name):
+    entry = SUMMARY[name]
+    sets = entry["eval_seeds"]
+    assert len(sets) >= 3 and len(entry["training_seeds"]) >= 3
+    shape = (len(sets), 6) if name == "multistep" else (len(sets),)
+    for key in ("agent_mean_miss", "best_launch_mean_miss"):
+        values = np.asarray(entry[key])
+        assert values.shape == shape and np.all(np.isfinite(values)) and np.all(values >= 0)
+    source = json.loads((ROOT / entry["source"]).read_text())
+    assert [s["eval_seed"] for s in source["sets"]] == sets and source["versions"]["commit"] == entry["commit"]
+    pick = (lambda v: v) if name == "multistep" else (lambda v: v[-1])
+    np.testing.assert_allclose([pick(s["agent_mean_miss"]) for s in source["sets"]], entry["agent_mean_miss"])
+    assert source["config"]["history"] == {"onestep_n0": 0, "onestep_n5": 5, "multistep": 5}[name]
