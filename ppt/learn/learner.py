@@ -137,19 +137,27 @@ def state_task(fleet: Fleet, design: jax.Array, launch: jax.Array, target: jax.A
     return jnp.concatenate([features, task.design_parameters(fleet.vertices[design], config.ranges)], axis=-1)
 
 
+def store_positions(onehot: jax.Array, design: jax.Array, n: int) -> jax.Array:
+    """(B,) each throw's slot in its design's row of an n-slot plane store after its batch: n - 1
+    for the design's last throw of the batch, n - 2 for the one before, and n (out of range: not
+    stored) for those older than its newest n. Never two kept throws of a design in one slot, so the
+    store's scatter does not depend on the order a device applies it in. ``onehot`` (B, D) is
+    ``design`` (B,) one-hot."""
+    after = jnp.flip(jnp.cumsum(jnp.flip(onehot, 0), 0), 0) - onehot  # same-design throws later in the batch
+    later = jnp.take_along_axis(after, design[:, None], 1)[:, 0]
+    return jnp.where(later < n, n - 1 - later, n)
+
+
 def push_store(store: jax.Array, design: jax.Array, ids: jax.Array) -> jax.Array:
     """The plane store (D, n) after throws ``ids`` (B,) of designs ``design`` (B,), in env order."""
     D, n = store.shape
     if n == 0:
         return store
     onehot = (design[:, None] == jnp.arange(D)[None]).astype(jnp.int32)  # (B, D)
-    after = jnp.flip(jnp.cumsum(jnp.flip(onehot, 0), 0), 0) - onehot  # same-design throws later in the batch
-    later = jnp.take_along_axis(after, design[:, None], 1)[:, 0]
     shift = jnp.minimum(onehot.sum(0), n)  # (D,)
     src = jnp.arange(n)[None] + shift[:, None]
     kept = jnp.take_along_axis(store, jnp.minimum(src, n - 1), 1)  # slots from beyond n: overwritten below
-    position = jnp.where(later < n, n - 1 - later, n)  # n: dropped, older than the newest n
-    return kept.at[design, position].set(ids, mode="drop")
+    return kept.at[design, store_positions(onehot, design, n)].set(ids, mode="drop")
 
 
 def acting_history(state: TrainState, config: TrainConfig) -> jax.Array:

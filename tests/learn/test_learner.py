@@ -360,6 +360,16 @@ def test_plane_store_keeps_each_designs_last_throws_in_order(n):
         count += batch
 
 
+def test_store_positions_put_each_designs_newest_throws_last_and_drop_the_rest():
+    """Design 0 throws four times in the batch, into a store of 2: its last two throws take slots 0
+    and 1, the two before are out of range (2), never a slot a kept throw takes (a negative slot
+    would: a device that applies the scatter out of order would then store a dropped throw)."""
+    design = jnp.asarray([0, 1, 0, 0, 2, 0], jnp.int32)
+    onehot = (design[:, None] == jnp.arange(3)[None]).astype(jnp.int32)
+    np.testing.assert_array_equal(learner.store_positions(onehot, design, 2), [2, 1, 2, 0, 1, 1])
+    np.testing.assert_array_equal(learner.store_positions(onehot, design, 4), [0, 3, 1, 2, 3, 3])
+
+
 # --- the assembled program -----------------------------------------------------------------------
 
 
