@@ -117,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
             p.error("--from-json needs --summary")
         try:
             result = json.loads(args.from_json.read_text())
+            if result.get("search") == "none":
+                raise ValueError("it was run with --search none: no best launch to summarize")
             entry = summary_entry(result, args.from_json)
         except (OSError, ValueError, KeyError) as err:
             print(f"error: {args.from_json} is not a results JSON ({err})", file=sys.stderr)

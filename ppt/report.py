@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from pathlib import Path
 
 import matplotlib
@@ -21,10 +22,13 @@ PAPER_MULTISTEP = {
 
 
 def write_json(path: Path | str, data) -> Path:
-    """Write ``data`` to ``path`` as indented JSON, making its folder first; returns the path."""
+    """Write ``data`` to ``path`` as indented JSON, making its folder first; returns the path.
+    Written beside it and renamed over it, so a run stopped mid-write keeps the previous file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2))
+    partial = path.with_name(f".{path.name}.partial")
+    partial.write_text(json.dumps(data, indent=2))
+    os.replace(partial, path)
     return path
 
 

@@ -96,6 +96,11 @@ def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp
     )
     (tmp_path / "bad.json").write_text("{")
     assert results.main(["--name", "x", "--from-json", str(tmp_path / "bad.json"), "--summary", str(summary)]) == 2
+    (tmp_path / "unsearched.json").write_text(json.dumps({**run, "search": "none", "config": config}))
+    assert (
+        results.main(["--name", "x", "--from-json", str(tmp_path / "unsearched.json"), "--summary", str(summary)]) == 2
+    )
+    assert "x" not in _json(summary)
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it

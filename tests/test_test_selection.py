@@ -54,6 +54,10 @@ SOURCE = textwrap.dedent("""\
     @jax.jit
     def jitted_square(x):
         return square(x)
+
+
+    def at_import(x):
+        return x - 1
 """)
 
 TESTS = textwrap.dedent("""\
@@ -100,6 +104,13 @@ TESTS = textwrap.dedent("""\
 
     def test_jitted_again():  # a second call reuses the first one's trace
         assert mod.jitted_square(2.0) == 4.0
+
+
+    FIXED = mod.at_import(3)  # at collection: no test is running
+
+
+    def test_fixed():
+        assert FIXED == 2
 """)
 
 
@@ -143,7 +154,7 @@ def test_the_map_counts_calls_hidden_by_caches_and_fixtures(project):
 
     found = json.loads((project / "map.json").read_text())
     reached, test = found["reached"], "test_mod.py::"
-    assert len(found["seconds"]) == 7 and all(t >= 0 for t in found["seconds"].values())  # the order run takes
+    assert len(found["seconds"]) == 8 and all(t >= 0 for t in found["seconds"].values())  # the order run takes
     # test_doubled_again only reads a cache that test_doubled filled, test_jitted_again a trace that
     # test_jitted made: alone, each calls square itself
     assert reached["square:6"] == sorted(test + t for t in ["test_doubled", "test_doubled_again", "test_summed",
@@ -151,6 +162,8 @@ def test_the_map_counts_calls_hidden_by_caches_and_fixtures(project):
     assert reached["cached_sum:17"] == [test + "test_summed", test + "test_summed_again"]  # the fixture's users
     assert reached["area:25"] == [test + "test_area"]
     assert "unused:29" not in reached
+    # called at collection, by no test (beside the module's and the class's bodies, at import)
+    assert reached[ts.OUTSIDE] == ["<module>:1", "Box:22", "at_import:41"]
 
 
 def test_a_mutant_gets_the_tests_that_reach_its_function_and_whole_file_otherwise(project):
@@ -160,6 +173,7 @@ def test_a_mutant_gets_the_tests_that_reach_its_function_and_whole_file_otherwis
     assert ts.tests_for(SOURCE, [_line("return self.size")], reached) == ["test_mod.py::test_area"]
     assert ts.tests_for(SOURCE, [_line("return x + 1")], reached) == []  # no test calls it
     assert ts.tests_for(SOURCE, [_line("LIMIT = 3")], reached) is None
+    assert ts.tests_for(SOURCE, [_line("return x - 1")], reached) is None  # runs at collection: every test
     assert ts.tests_for(SOURCE, None, reached) is None
     assert ts.changed_lines(SOURCE, SOURCE.replace("x * x", "x + x")) == [_line("return x * x")]
     assert ts.changed_lines(SOURCE, SOURCE + "\n") is None  # lines cannot be matched
@@ -181,5 +195,17 @@ def test_run_fails_a_mutant_that_its_tests_notice_and_passes_one_no_test_reaches
     assert caught.returncode == 1 and "1 failed in" in caught.stdout, caught.stdout  # test_area alone ran
     missed = _run_mutant(project, "return x + 1", "return x - 1")
     assert missed.returncode == 0 and "no test reaches" in missed.stdout
+    collected = _run_mutant(project, "return x - 1", "return x + 2")  # at collection: the whole file
+    assert collected.returncode == 1 and "1 failed, 7 passed" in collected.stdout, collected.stdout
     at_import = _run_mutant(project, "size = 2", "size = 3")  # a class body: the whole file
     assert at_import.returncode == 1 and "1 failed, 4 passed" in at_import.stdout, at_import.stdout  # the 5th test
+
+
+def test_recording_refuses_a_map_when_another_profiler_took_the_hook(tmp_path):
+    (tmp_path / "mod.py").write_text(SOURCE)
+    (tmp_path / "test_mod.py").write_text("import sys\n\nimport mod\n\n\ndef test_a():\n    sys.setprofile(None)\n"
+                                          "    assert mod.square(2) == 4\n")  # fmt: skip
+    cmd = [sys.executable, str(ROOT / "tools" / "test_selection.py"), "record", "--module", "mod.py",
+           "--map", "map.json", "--", "test_mod.py"]  # fmt: skip
+    done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 1 and "another profiler" in done.stderr and not (tmp_path / "map.json").exists()

@@ -110,9 +110,10 @@ def test_command(module: str, select: bool) -> str:
 
 
 def recorded_on_pristine(module: str) -> bool:
-    """Whether ``module``'s map was recorded on the unmutated code of this run."""
+    """Whether ``module``'s map was recorded on the unmutated code and the tests of this run."""
     path, pristine = reach_map(module), WORK / "pristine" / "ppt" / "learn" / f"{module}.py"
-    return path.is_file() and json.loads(path.read_text()).get("source_sha256") == test_selection.source_hash(pristine)
+    now = test_selection.source_hash(pristine, WORK / "tree" / MODULES[module])
+    return path.is_file() and json.loads(path.read_text()).get("source_sha256") == now
 
 
 def record_reach(tree: Path, module: str) -> None:
@@ -262,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     elif not all((WORK / "pristine" / "ppt" / "learn" / f"{m}.py").is_file() for m in MODULES):
         raise SystemExit(f"error: {WORK / 'pristine'} lacks the unmutated modules; start afresh (without --resume)")
     for other in others:
-        if not other.is_dir():
+        if not (args.resume and other.is_dir()):  # a fresh run gives every worker today's tree
+            shutil.rmtree(other, ignore_errors=True)
             shutil.copytree(tree, other)
     for t in (tree, *others):
         copy_modules(WORK / "pristine", t)

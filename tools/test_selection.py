@@ -32,6 +32,7 @@ from pathlib import Path
 import pytest
 
 EVERY_TEST = "*"  # the map's key for "changed outside any function body"
+OUTSIDE = "<outside tests>"  # calls at import, collection or parametrization: no test of its own
 
 
 def function_key(name: str, first_line: int) -> str:
@@ -55,9 +56,12 @@ def enclosing_function(tree: ast.Module, line: int) -> str:
     return function_key(inner.name, min([inner.lineno] + [d.lineno for d in inner.decorator_list]))
 
 
-def source_hash(path: Path) -> str:
-    """The module's SHA-256: a map belongs to the source it was recorded on."""
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def source_hash(*paths: Path) -> str:
+    """The files' SHA-256: a map belongs to the module and the tests it was recorded on."""
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
 
 
 def changed_lines(pristine: str, mutated: str) -> list[int] | None:
@@ -78,7 +82,7 @@ def tests_for(source: str, lines: list[int] | None, reached: dict[str, list[str]
     selected: set[str] = set()
     for line in lines:
         key = enclosing_function(tree, line)
-        if key == EVERY_TEST:
+        if key == EVERY_TEST or key in reached.get(OUTSIDE, []):  # runs at import or collection
             return None
         selected.update(reached.get(key, []))
     return sorted(selected)
@@ -94,20 +98,35 @@ class Recorder:
         self.fixtures: dict[str, list[str]] = {}
         self.context: list[str] = []
         self.seconds: dict[str, float] = {}  # each test's setup, call and teardown
+        self.broken: list[str] = []  # tests during which another profiler replaced the hook
 
     def _profile(self, frame, event, _arg):
-        if event != "call" or not self.context:
+        if event != "call":
             return
         code = frame.f_code
         name = code.co_filename
         if name not in self.is_module:
             self.is_module[name] = os.path.realpath(name) == self.module
         if self.is_module[name]:
-            self.calls.setdefault(self.context[-1], set()).add(function_key(code.co_name, code.co_firstlineno))
+            key = function_key(code.co_name, code.co_firstlineno)
+            for context in self.context or [OUTSIDE]:  # a fixture's calls count for the test it runs in too
+                self.calls.setdefault(context, set()).add(key)
 
-    def pytest_sessionstart(self, session):
+    def install(self) -> None:
         sys.setprofile(self._profile)
         threading.setprofile(self._profile)
+
+    def pytest_sessionstart(self, session):
+        self.install()
+
+    def pytest_collection_modifyitems(self, session, config, items):
+        self.install()  # a plugin or an imported test module may have set a profiler of its own
+
+    @pytest.hookimpl(trylast=True)
+    def pytest_runtest_teardown(self, item, nextitem):
+        if sys.getprofile() != self._profile:  # something replaced the hook during the test
+            self.broken.append(item.nodeid)
+            self.install()
 
     @pytest.hookimpl(tryfirst=True)
     def pytest_runtest_setup(self, item):
@@ -142,7 +161,8 @@ class Recorder:
         self.seconds[report.nodeid] = self.seconds.get(report.nodeid, 0.0) + report.duration
 
     def reached(self) -> dict[str, list[str]]:
-        """Function key -> the tests that entered it, their fixtures' calls included."""
+        """Function key -> the tests that entered it, their fixtures' calls included; calls made
+        outside every test are under ``OUTSIDE``."""
         out: dict[str, set[str]] = {}
         for test, fixtures in self.fixtures.items():
             keys = set(self.calls.get(test, ()))
@@ -150,6 +170,7 @@ class Recorder:
                 keys |= self.calls.get(f"fixture:{f}", set())
             for key in keys:
                 out.setdefault(key, set()).add(test)
+        out[OUTSIDE] = self.calls.get(OUTSIDE, set())
         return {k: sorted(v) for k, v in sorted(out.items())}
 
 
@@ -162,7 +183,13 @@ def record(module: Path, out: Path, pytest_args: list[str]) -> int:
     if code != 0:
         print(f"error: the unmutated tests fail (status {code}); no map written", file=sys.stderr)
         return int(code)
-    found = {"module": str(module), "source_sha256": source_hash(module), "reached": recorder.reached()}
+    if recorder.broken or not any(recorder.is_module.values()):
+        what = f"another profiler replaced the hook during {recorder.broken[0]}" if recorder.broken else (
+            f"no test ran code of {module} (is it imported from elsewhere?)")  # fmt: skip
+        print(f"error: {what}; no map written", file=sys.stderr)
+        return 1
+    tests = [Path(a) for a in pytest_args if a.endswith(".py")]
+    found = {"module": str(module), "source_sha256": source_hash(module, *tests), "reached": recorder.reached()}
     out.write_text(json.dumps({**found, "seconds": recorder.seconds}, indent=1))
     return 0
 
@@ -179,13 +206,14 @@ def run(module: Path, pristine: Path, map_path: Path, pytest_args: list[str]) ->
         print(f"no test reaches the function changed at lines {lines}: survived")
         return 0
     options = [a for a in pytest_args if not a.endswith(".py")]  # the test files' names end in .py
+    files = [a for a in pytest_args if a.endswith(".py")]
     # the quickest first: a mutant that a test notices stops at its first failure (-x)
-    targets = (
-        [a for a in pytest_args if a.endswith(".py")]
-        if selected is None
-        else sorted(selected, key=lambda t: seconds.get(t, 0.0))
-    )
-    return subprocess.run([sys.executable, "-m", "pytest", "-x", *options, *targets]).returncode
+    targets = files if selected is None else sorted(selected, key=lambda t: seconds.get(t, 0.0))
+    code = subprocess.run([sys.executable, "-m", "pytest", "-x", *options, *targets]).returncode
+    if code in (4, 5) and selected is not None:  # a test id the map names is gone: not a kill
+        print("the map names tests that no longer exist: the whole file instead", flush=True)
+        code = subprocess.run([sys.executable, "-m", "pytest", "-x", *options, *files]).returncode
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:
