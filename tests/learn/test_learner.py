@@ -236,7 +236,7 @@ def test_transitions_whose_history_was_overwritten_get_weight_zero(use_table):
     assert expected == [0.0, 1.0, 1.0, 1.0]
 
 
-@pytest.mark.parametrize("filled", [5, 7, 9, 13])  # partly, one throw past a chunk, exactly full, wrapped
+@pytest.mark.parametrize("filled", [1, 5, 7, 9, 13])  # one throw, partly, one past a chunk, full, wrapped
 def test_latent_table_encodes_every_held_slot_once_and_nothing_beyond(filled, monkeypatch):
     monkeypatch.setattr(learner, "LATENT_CHUNK", 3)  # several chunks, the last overlapping
     config = _config("multistep")
