@@ -67,7 +67,7 @@ pretrain-vae: venv
 results: venv
 	$(BIN)/python experiments/results.py $(ARGS)
 
-# Tens of minutes on two cores; not part of make test. Survivors: docs/testing.md.
+# Hours on two cores (the learner alone: 1 h 47 min with ARGS="--modules learner --workers 2"); not part of make test. Survivors: docs/testing.md.
 mutation: venv
 	$(BIN)/pip install --quiet -e '.[dev,mutation]'
 	$(BIN)/python tools/mutation.py $(ARGS)
