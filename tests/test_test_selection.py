@@ -4,6 +4,7 @@ file kills, so the recording is checked on a project whose tests hide their call
 and fixtures."""
 
 import ast
+import json
 import subprocess
 import sys
 import textwrap
@@ -209,3 +210,19 @@ def test_recording_refuses_a_map_when_another_profiler_took_the_hook(tmp_path):
            "--map", "map.json", "--", "test_mod.py"]  # fmt: skip
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True)
     assert done.returncode == 1 and "another profiler" in done.stderr and not (tmp_path / "map.json").exists()
+
+
+def test_a_map_is_recorded_again_when_the_module_or_its_tests_change(tmp_path, monkeypatch):
+    import mutation
+
+    monkeypatch.setattr(mutation, "WORK", tmp_path)
+    module = tmp_path / "pristine" / "ppt" / "learn" / "replay.py"
+    tests = tmp_path / "tree" / mutation.MODULES["replay"]
+    for path, text in ((module, SOURCE), (tests, TESTS)):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    assert not mutation.recorded_on_pristine("replay")  # no map yet
+    mutation.reach_map("replay").write_text(json.dumps({"source_sha256": ts.source_hash(module, tests)}))
+    assert mutation.recorded_on_pristine("replay")
+    tests.write_text(TESTS + "\n\ndef test_new():\n    pass\n")  # a test added to kill a survivor
+    assert not mutation.recorded_on_pristine("replay")
