@@ -151,7 +151,6 @@ def test_a_line_belongs_to_the_innermost_function_whose_body_holds_it(text, key)
 
 
 def test_the_map_counts_calls_hidden_by_caches_and_fixtures(project):
-    import json
 
     found = json.loads((project / "map.json").read_text())
     reached, test = found["reached"], "test_mod.py::"
@@ -168,7 +167,6 @@ def test_the_map_counts_calls_hidden_by_caches_and_fixtures(project):
 
 
 def test_a_mutant_gets_the_tests_that_reach_its_function_and_whole_file_otherwise(project):
-    import json
 
     reached = json.loads((project / "map.json").read_text())["reached"]
     assert ts.tests_for(SOURCE, [_line("return self.size")], reached) == ["test_mod.py::test_area"]
