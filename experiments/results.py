@@ -71,6 +71,8 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
 def summary_entry(result: dict, source: Path | None) -> dict:
     """A results JSON's summary: per evaluation set, the agent's and the best launch's mean miss
     (the last throw for one-step, every throw for multistep), with what produced them."""
+    if result["search"] == "none":
+        raise ValueError("it was run with --search none: no best launch to summarize")
     config, sets = result["config"], result["sets"]
     pick = (lambda v: v) if config["setting"] == "multistep" else (lambda v: v[-1])  # the full history
     return {
@@ -116,10 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.summary:
             p.error("--from-json needs --summary")
         try:
-            result = json.loads(args.from_json.read_text())
-            if result.get("search") == "none":
-                raise ValueError("it was run with --search none: no best launch to summarize")
-            entry = summary_entry(result, args.from_json)
+            entry = summary_entry(json.loads(args.from_json.read_text()), args.from_json)
         except (OSError, ValueError, KeyError) as err:
             print(f"error: {args.from_json} is not a results JSON ({err})", file=sys.stderr)
             return 2

@@ -91,6 +91,11 @@ def trees(workers: int) -> list[Path]:
     return [WORK / "tree"] + [WORK / f"tree-{i}" for i in range(1, workers)]
 
 
+def pristine_module(module: str) -> Path:
+    """``module``'s unmutated code, as this run copied it."""
+    return WORK / "pristine" / "ppt" / "learn" / f"{module}.py"
+
+
 def reach_map(module: str) -> Path:
     """Where ``module``'s map of which tests reach which of its functions is kept."""
     return WORK / f"{module}-tests.json"
@@ -102,28 +107,28 @@ def test_command(module: str, select: bool) -> str:
     pytest_args = f"-q -p no:cacheprovider -p no:xdist {MODULES[module]}"
     if not select:
         return f"{sys.executable} -m pytest -x {pytest_args}"
-    pristine = WORK / "pristine" / "ppt" / "learn" / f"{module}.py"
     return (
-        f"{sys.executable} tools/test_selection.py run --module ppt/learn/{module}.py --pristine {pristine} "
+        f"{sys.executable} tools/test_selection.py run --module ppt/learn/{module}.py --pristine {pristine_module(module)} "
         f"--map {reach_map(module)} -- {pytest_args}"
     )
 
 
 def recorded_on_pristine(module: str) -> bool:
     """Whether ``module``'s map was recorded on the unmutated code and the tests of this run."""
-    path, pristine = reach_map(module), WORK / "pristine" / "ppt" / "learn" / f"{module}.py"
-    now = test_selection.source_hash(pristine, WORK / "tree" / MODULES[module])
+    path = reach_map(module)
+    now = test_selection.source_hash(pristine_module(module), WORK / "tree" / MODULES[module])
     return path.is_file() and json.loads(path.read_text()).get("source_sha256") == now
 
 
 def record_reach(tree: Path, module: str) -> None:
     """Run ``module``'s tests once, unmutated, noting which tests reach which function."""
-    code = subprocess.run(
+    done = subprocess.run(
         [sys.executable, "tools/test_selection.py", "record", "--module", f"ppt/learn/{module}.py",
          "--map", str(reach_map(module)), "--", MODULES[module]], cwd=tree, capture_output=True, text=True,
-    ).returncode  # fmt: skip
-    if code:
-        raise SystemExit(f"error: recording which tests reach {module}'s functions failed (status {code})")
+    )  # fmt: skip
+    if done.returncode:
+        why = (done.stderr.strip().splitlines() or [f"status {done.returncode}"])[-1]
+        raise SystemExit(f"error: recording which tests reach {module}'s functions failed: {why}")
 
 
 def write_config(tree: Path, module: str, timeout: float, urls: list[str], select: bool = True) -> Path:
@@ -260,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.resume and tree.is_dir()):
         copy_tree(tree)
         copy_modules(tree, WORK / "pristine")
-    elif not all((WORK / "pristine" / "ppt" / "learn" / f"{m}.py").is_file() for m in MODULES):
+    elif not all(pristine_module(m).is_file() for m in MODULES):
         raise SystemExit(f"error: {WORK / 'pristine'} lacks the unmutated modules; start afresh (without --resume)")
     for other in others:
         if not (args.resume and other.is_dir()):  # a fresh run gives every worker today's tree

@@ -6,11 +6,13 @@ of the module it entered (``sys.setprofile``), and ``run`` (cosmic-ray's test co
 function a mutant changed and runs only the tests that entered it, with ``pytest -x``.
 
 What makes the map a safe over-estimate: each test is recorded as if it ran alone. JAX's trace
-and compile caches and the test module's ``functools.cache`` helpers are cleared before it, so a
+and compile caches and the tree's module-level ``functools`` caches are cleared before it, so a
 function that a cached program or an earlier test's result would have skipped is still entered
 and noted; a fixture's calls count for every test that uses it. A change outside every function
-body (module level, a class body, a signature's defaults, a decorator) runs at import, so it gets
-the whole test file, and so does a mutant whose lines cannot be matched.
+body (module level, a class body, a signature's defaults, a decorator), in a function called at
+collection, or whose lines cannot be matched gets the whole test file. Not seen: caches kept
+elsewhere (a method's ``lru_cache``, a memo on a shared object), and a fixture requested with
+``request.getfixturevalue`` after another test set it up.
 
     python tools/test_selection.py record --module ppt/learn/learner.py --map MAP -- TESTFILE
     python tools/test_selection.py run --module ppt/learn/learner.py --pristine FILE --map MAP -- PYTEST_ARGS
