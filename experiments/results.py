@@ -17,6 +17,7 @@ launch brings within 0.10 m; the config, versions, device and wall times). ``--s
 one number per evaluation set (the last throw, the one with the full history) for one-step runs,
 one list per throw for multistep ones; with the seeds, search, devices, commit and the config's
 main choices. ``--from-json PATH --summary FILE`` merges an earlier run's ``--json`` the same way.
+``--best-launch-cache DIR`` lets runs that differ only in their training search each set once.
 """
 
 from __future__ import annotations
@@ -45,9 +46,10 @@ from ppt.versions import versions
 SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "thorough": oracle.THOROUGH, "none": None}
 
 
-def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | None) -> dict:
+def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | None, cache: Path | None = None) -> dict:
     """The agents' and the best launch's misses (metres) on the unseen planes of ``config.eval_seed``
-    (without ``search``, the agents' alone: for quick comparisons of training settings)."""
+    (without ``search``, the agents' alone: for quick comparisons of training settings), the search
+    shared through ``cache`` with other runs on the same episodes (``ppt.host.best_launch_misses``)."""
     unseen = build_fleets(config)[1]
     rng = run_keys(config).evaluation
     evaluate = jax.jit(jax.vmap(functools.partial(learner.evaluate, config=config), in_axes=(0, None, None)))
@@ -60,7 +62,7 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
     }
     if search is None:
         return agent
-    best = best_launch_misses(config, unseen, rng, search)  # (E, T), like the agent's
+    best = best_launch_misses(config, unseen, rng, search, cache)  # (E, T), like the agent's
     return {
         **agent,
         "best_launch_mean_miss": best.mean(axis=0).tolist(),
@@ -110,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--search", choices=list(SEARCHES), default="thorough")
     p.add_argument("--out", type=Path, help="the sweep's folder (default runs/results-<name>-<time>)")
     p.add_argument("--json", type=Path, help="write everything here")
+    p.add_argument(
+        "--best-launch-cache", type=Path, help="share the best-launch searches with other runs through this folder"
+    )
     p.add_argument("--summary", type=Path, help="merge the summary under --name into this JSON file")
     p.add_argument("--from-json", type=Path, help="train nothing: merge this earlier --json's summary (with --summary)")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
@@ -136,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     sets = []
     for eval_seed in args.eval_seeds:
         with stage(f"evaluating on the unseen planes of eval_seed={eval_seed}, with their best launches"):
-            sets.append(evaluation_set(dataclasses.replace(config, eval_seed=eval_seed), states, SEARCHES[args.search]))
+            set_config = dataclasses.replace(config, eval_seed=eval_seed)
+            sets.append(evaluation_set(set_config, states, SEARCHES[args.search], args.best_launch_cache))
     for s in sets:
         print(
             f"eval_seed {s['eval_seed']}: agent {np.round(s['agent_mean_miss'], 3).tolist()} m, "

@@ -9,6 +9,9 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import fcntl
+import hashlib
+import re
 import time
 import typing
 from collections.abc import Callable, Iterator
@@ -123,9 +126,43 @@ def evaluation_best_launch(
     )  # fmt: skip
 
 
-def best_launch_misses(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig) -> np.ndarray:
-    """(E, T) the best launch's miss (metres), shaped like an evaluation's rewards."""
-    return np.asarray(evaluation_best_launch(config, fleet, rng, search).miss).T
+def best_launch_misses(
+    config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig, cache: Path | None = None
+) -> np.ndarray:
+    """(E, T) the best launch's miss (metres), shaped like an evaluation's rewards.
+
+    The search does not depend on any agent, so runs that evaluate on the same episodes may share
+    it: with a ``cache`` folder, a search already made on exactly these inputs is read back (see
+    ``best_launch_key``), and while one process searches, others after the same key wait for it."""
+    if cache is None:
+        return np.asarray(evaluation_best_launch(config, fleet, rng, search).miss).T
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"{best_launch_key(config, fleet, rng, search)}.npy"
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists():
+            return np.load(path)
+        misses = best_launch_misses(config, fleet, rng, search)
+        partial = path.with_suffix(".partial.npy")
+        np.save(partial, misses)
+        partial.replace(path)  # a search cut off mid-write leaves no entry
+        return misses
+
+
+def best_launch_key(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig) -> str:
+    """A digest of everything the best-launch search reads: the fleet's arrays and static fields,
+    the episodes' designs, launch points and targets, the task's bounds, the flight, the physics and
+    the search; a run that differs only in its training shares it."""
+    tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves((fleet, tasks)):
+        array = np.asarray(leaf)
+        digest.update(f"{array.dtype}{array.shape}".encode())
+        digest.update(array.tobytes())
+    # the treedef names MJX's static NumPy fields by address: those come from the physics config
+    structure = re.sub(r" at 0x[0-9a-f]+", "", repr(jax.tree.structure(fleet)))
+    digest.update(repr((structure, config.task.bounds, config.flight, config.physics, search)).encode())
+    return digest.hexdigest()[:24]
 
 
 def _vae_like(config: vae_lib.VAEConfig, points: int) -> Any:

@@ -64,8 +64,10 @@ def test_results(tmp_path):
     out, summary = tmp_path / "results.json", tmp_path / "summary.json"
     # The sweep's seeds and config: its training program comes from the compilation cache.
     args = [*TINY, "--name", "smoke", "--seeds", "0", "1", "2", "3", "--eval-seeds", "1", "2", "--search", "cheap",
-            "--out", str(tmp_path / "sweep"), "--json", str(out), "--summary", str(summary)]  # fmt: skip
+            "--out", str(tmp_path / "sweep"), "--json", str(out), "--summary", str(summary),
+            "--best-launch-cache", str(tmp_path / "best")]  # fmt: skip
     assert script("results").main(args) == 0
+    assert len(list((tmp_path / "best").glob("*.npy"))) == 2  # one search per set, kept for the next run
     result = _json(out)
     assert result["seeds"] == [0, 1, 2, 3] and [s["eval_seed"] for s in result["sets"]] == [1, 2]
     for s in result["sets"]:
