@@ -53,6 +53,9 @@ def test_overrides_are_typed_and_nested():
         ("relabel=1.5", "relabel must be a fraction in [0, 1], got 1.5"),
         ("relabel=-0.1", "relabel must be a fraction in [0, 1]"),
         ("relabel=nan", "relabel must be a number"),
+        ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
+        ("reward_scale=0", "reward_scale must be > 0 metres"),
+        ("reward_scale=-0.1", "reward_scale must be > 0 metres"),
     ],
 )
 def test_bad_overrides_give_one_clear_error(assignment, message):

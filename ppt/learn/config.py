@@ -24,6 +24,7 @@ from ppt.sim.throw import FlightConfig
 SETTINGS = ("onestep", "multistep")
 DESIGN_DRAWS = ("store", "fresh")
 IDENTITIES = ("vae", "summary", "privileged", "none")
+REWARD_SHAPES = ("linear", "log")
 
 
 class ConfigError(ValueError):
@@ -53,6 +54,11 @@ class TrainConfig:
       distribution, each reward recomputed from the stored trajectory (``ppt.learn.learner.relabel``;
       0: the paper). A throw's flight does not depend on its target, so one throw tells how well its
       launch would have served any target: hindsight relabelling, exact up to the record interval.
+    reward_shape, reward_scale: what SAC maximizes per throw: ``linear`` (the paper: minus the miss
+      in metres) or ``log`` (minus log(1 + miss / reward_scale), ``ppt.learn.task.learning_reward``).
+      Both rank launches alike; ``log`` spreads the near misses and squeezes the far ones, so the
+      critic's squared error weighs centimetres near a target as much as metres far from it.
+      Metrics and evaluations report the miss either way.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
@@ -80,6 +86,8 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     vae_update_every: int = 64
     relabel: float = 0.0
+    reward_shape: str = "linear"
+    reward_scale: float = 0.1
     vae_checkpoint: str = ""
     seed: int = 0
     log_every: int = 12
@@ -131,6 +139,10 @@ class TrainConfig:
             )
         if not (0.0 <= self.relabel <= 1.0):
             raise ConfigError(f"relabel must be a fraction in [0, 1], got {self.relabel}")
+        if self.reward_shape not in REWARD_SHAPES:
+            raise ConfigError(f"reward_shape must be one of {REWARD_SHAPES}, got {self.reward_shape!r}")
+        if not (np.isfinite(self.reward_scale) and self.reward_scale > 0):
+            raise ConfigError(f"reward_scale must be > 0 metres, got {self.reward_scale}")
         if not (np.isfinite(self.checkpoint_seconds) and self.checkpoint_seconds >= 0):
             raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
         try:

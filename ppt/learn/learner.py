@@ -256,7 +256,8 @@ def sac_batch(
     """Transitions of throws ``ids`` (N,), their histories encoded with the current VAE (or read
     from that VAE's ``latent_table``: the same numbers), or summarized, as ``config.identity`` says.
     A state that refers to no throw (``throw_dim`` 0) is never stale: weight 1. With ``rng`` and
-    ``config.relabel`` > 0, part of the batch is aimed at new targets (``relabel``)."""
+    ``config.relabel`` > 0, part of the batch is aimed at new targets (``relabel``). Rewards are
+    what the learner maximizes (``task.learning_reward``)."""
     n = config.history
     slots = ids % replay.capacity
     history = replay.history[slots]
@@ -272,7 +273,8 @@ def sac_batch(
     obs = task.observation(features, z[:, :n])
     next_obs = obs if config.setting == "onestep" else task.observation(replay.next_task[slots], z[:, 1:])
     return sac.Transitions(
-        obs=obs, action=replay.action[slots], reward=reward, next_obs=next_obs,
+        obs=obs, action=replay.action[slots], next_obs=next_obs,
+        reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
         done=replay.done[slots],
         weight=fresh_weight(history, available[:, :n]) if throw_dim(config) else jnp.ones(ids.shape, jnp.float32),
     )  # fmt: skip

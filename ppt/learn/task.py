@@ -140,3 +140,14 @@ def path_distance(points: jax.Array, mask: jax.Array, target: jax.Array) -> jax.
 def reward(flight: Flight, task: jax.Array) -> jax.Array:
     """(B,) minus the miss distance; a diverged throw misses by the launch-to-target distance."""
     return -jnp.where(flight.diverged, task[..., 2], flight.min_distance)
+
+
+def learning_reward(reward: jax.Array, shape: str, scale: float) -> jax.Array:
+    """What the learner maximizes for a throw of ``reward`` (minus the miss, metres): the reward
+    itself (``linear``) or minus log(1 + miss / scale) (``log``), equal at no miss, in the same
+    order for every miss, and steepest within ``scale`` of the target."""
+    if shape == "linear":
+        return reward
+    if shape == "log":
+        return -jnp.log1p(-reward / scale)
+    raise ValueError(f"unknown reward shape {shape!r}")
