@@ -152,7 +152,8 @@ def best_launch_misses(
 def best_launch_key(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig) -> str:
     """A digest of everything the best-launch search reads: the fleet's arrays and static fields,
     the episodes' designs, launch points and targets, the task's bounds, the flight, the physics and
-    the search; a run that differs only in its training shares it."""
+    the search, and the kind of device that searches (another rounds differently); a run that
+    differs only in its training shares it."""
     tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
     digest = hashlib.sha256()
     for leaf in jax.tree.leaves((fleet, tasks)):
@@ -161,7 +162,8 @@ def best_launch_key(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: o
         digest.update(array.tobytes())
     # the treedef names MJX's static NumPy fields by address: those come from the physics config
     structure = re.sub(r" at 0x[0-9a-f]+", "", repr(jax.tree.structure(fleet)))
-    digest.update(repr((structure, config.task.bounds, config.flight, config.physics, search)).encode())
+    device = jax.devices()[0].device_kind
+    digest.update(repr((structure, config.task.bounds, config.flight, config.physics, search, device)).encode())
     return digest.hexdigest()[:24]
 
 

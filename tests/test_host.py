@@ -1,6 +1,7 @@
 """ppt.host's best-launch cache: runs that evaluate on the same episodes share one search."""
 
 import dataclasses
+import types
 
 import numpy as np
 import pytest
@@ -58,3 +59,11 @@ def test_training_choices_share_a_key_and_what_the_search_reads_does_not(setup):
     assert host.best_launch_key(override(config, ["eval_episodes=6"]), fleet, rng, SEARCH) != key
     other_planes = host.build_fleets(override(config, ["eval_seed=9"]))[1]
     assert host.best_launch_key(config, other_planes, rng, SEARCH) != key
+
+
+def test_another_kind_of_device_does_not_read_this_ones_search(setup, monkeypatch):
+    config, fleet = setup
+    rng = host.run_keys(config).evaluation
+    key = host.best_launch_key(config, fleet, rng, SEARCH)
+    monkeypatch.setattr(host.jax, "devices", lambda: [types.SimpleNamespace(device_kind="NVIDIA H200")])
+    assert host.best_launch_key(config, fleet, rng, SEARCH) != key
