@@ -143,9 +143,7 @@ def best_launch_misses(
         if path.exists():
             return np.load(path)
         misses = best_launch_misses(config, fleet, rng, search)
-        partial = path.with_suffix(".partial.npy")
-        np.save(partial, misses)
-        partial.replace(path)  # a search cut off mid-write leaves no entry
+        report.replace_atomically(path, lambda f: np.save(f, misses))  # a search cut off leaves no entry
         return misses
 
 

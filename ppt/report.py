@@ -5,7 +5,9 @@ from __future__ import annotations
 import csv
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 import matplotlib
 
@@ -21,15 +23,21 @@ PAPER_MULTISTEP = {
 }  # fmt: skip
 
 
-def write_json(path: Path | str, data) -> Path:
-    """Write ``data`` to ``path`` as indented JSON, making its folder first; returns the path.
-    Written beside it and renamed over it, so a run stopped mid-write keeps the previous file."""
+def replace_atomically(path: Path | str, write: Callable[[BinaryIO], object]) -> Path:
+    """``write`` into a file beside ``path`` that is then renamed over it (its folder made first),
+    so a run stopped mid-write keeps the previous file, or none; returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f".{path.name}.partial")
-    partial.write_text(json.dumps(data, indent=2))
+    with open(partial, "wb") as f:
+        write(f)
     os.replace(partial, path)
     return path
+
+
+def write_json(path: Path | str, data) -> Path:
+    """Write ``data`` to ``path`` as indented JSON (``replace_atomically``); returns the path."""
+    return replace_atomically(path, lambda f: f.write(json.dumps(data, indent=2).encode()))
 
 
 def summarize(rewards: np.ndarray) -> dict:

@@ -43,7 +43,8 @@ def test_the_cache_returns_the_search_it_stored_and_searches_once(setup, counted
     np.testing.assert_array_equal(first, fresh)
     np.testing.assert_array_equal(again, fresh)
     assert again.shape == (config.eval_episodes, config.history + 1)
-    assert [p.suffix for p in tmp_path.glob("*.npy")] == [".npy"]  # no partial write left behind
+    (entry,) = tmp_path.glob("*.npy")  # one entry, and no partial write left behind
+    assert {p.name for p in tmp_path.iterdir()} == {entry.name, entry.with_suffix(".lock").name}
 
 
 def test_training_choices_share_a_key_and_what_the_search_reads_does_not(setup):
