@@ -13,7 +13,8 @@ overrides, and ``REFERENCES`` names the variant the others are compared with):
 - ``history``: how many previous throws the agent sees, n = 0, 1, 2, 3, 5, 8 (``--setting`` picks
   one-step or multistep);
 - ``identity``: where the agent's knowledge of the plane comes from (``identity``): the VAE's
-  latents, a trivial summary of each previous throw, the true design parameters, nothing;
+  latents, a trivial summary of each previous throw, the true design parameters, those parameters as
+  an estimator regresses them from the previous throws, nothing;
 - ``kl``: the VAE's KL weight ``vae.beta`` = 0.1, 0.3, 1, 3;
 - ``designs``: a store of 10, 100 or 1,000 training designs, and (multistep) a fresh design every episode
   (``design_draw=fresh`` with as many designs as the run has episodes).
@@ -62,7 +63,7 @@ def study_variants(study: str, config: TrainConfig) -> dict[str, list[str]]:
     if study == "history":
         return {f"n_{n}": [f"history={n}"] for n in (0, 1, 2, 3, 5, 8)}
     if study == "identity":
-        return {i: [f"identity={i}"] for i in ("vae", "summary", "privileged", "none")}
+        return {i: [f"identity={i}"] for i in ("vae", "summary", "privileged", "estimate", "none")}
     if study == "kl":
         return {f"beta_{b:g}": [f"vae.beta={b}"] for b in (0.1, 0.3, 1.0, 3.0)}
     if study == "designs":

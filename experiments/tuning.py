@@ -50,6 +50,7 @@ VARIANTS: dict[str, list[str]] = {
     "designs_1000_episodes_x2": ["designs=1000", "episodes=61440"],
     "identity_summary": ["identity=summary"],  # each previous throw's launch and touchdown, not its latent
     "identity_privileged": ["identity=privileged"],  # the plane's true parameters, not its history
+    "identity_estimate": ["identity=estimate"],  # those parameters as regressed from the history
     # hindsight: part of every SAC batch aimed at new targets, rewards from the stored trajectories
     "designs_1000_relabel_0.5": ["designs=1000", "relabel=0.5"],
     "designs_1000_relabel_0.9": ["designs=1000", "relabel=0.9"],

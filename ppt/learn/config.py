@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from ppt.learn.estimator import EstimatorConfig
 from ppt.learn.sac import SACConfig
 from ppt.learn.task import TaskConfig
 from ppt.learn.vae import VAEConfig
@@ -23,7 +24,7 @@ from ppt.sim.throw import FlightConfig
 
 SETTINGS = ("onestep", "multistep")
 DESIGN_DRAWS = ("store", "fresh")
-IDENTITIES = ("vae", "summary", "privileged", "none")
+IDENTITIES = ("vae", "summary", "privileged", "estimate", "none")
 REWARD_SHAPES = ("linear", "log")
 
 
@@ -43,7 +44,10 @@ class TrainConfig:
       paper: the VAE latents of the n previous throws), ``summary`` (per previous throw its launch
       velocity, its last valid point's x and y and its flight time, from the stored trajectory), ``privileged`` (the
       plane's true design parameters, ``ppt.learn.task.design_parameters``; the history goes
-      unused) or ``none`` (the task features alone). The history still sets a multistep episode's
+      unused), ``estimate`` (those parameters as estimated from the n previous throws by a network
+      that learns, beside the agent, to regress the training planes' parameters from their
+      histories, and the fraction of the n throws held; ``ppt.learn.estimator``, set by
+      ``estimator``) or ``none`` (the task features alone). The history still sets a multistep episode's
       length, so ``none`` and ``privileged`` throw the same episodes as ``vae``.
     envs: planes thrown in parallel per training step; ``episodes`` in all, rounded up to whole
       rounds of ``envs`` episodes (and the rounds to whole chunks of ``log_every`` steps).
@@ -100,6 +104,7 @@ class TrainConfig:
     keep_checkpoints: int = 3
     sac: SACConfig = SACConfig()
     vae: VAEConfig = VAEConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
     task: TaskConfig = TaskConfig()
     flight: FlightConfig = FlightConfig()
     physics: PhysicsConfig = PhysicsConfig()
@@ -114,6 +119,8 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.identity not in IDENTITIES:
             raise ConfigError(f"identity must be one of {IDENTITIES}, got {self.identity!r}")
+        if self.identity == "estimate" and self.history == 0:
+            raise ConfigError("identity=estimate needs history >= 1: it estimates the plane from its previous throws")
         if self.design_draw not in DESIGN_DRAWS:
             raise ConfigError(f"design_draw must be one of {DESIGN_DRAWS}, got {self.design_draw!r}")
         if self.design_draw == "fresh" and self.setting == "onestep":

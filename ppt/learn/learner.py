@@ -17,21 +17,23 @@ history code as training, so what the agent sees at throw t is built the same wa
 
 What the state tells of the plane follows ``config.identity``: per previous throw its VAE latent
 or a summary (``history_features``), or the design's parameters, which the replay stores beside
-each state's task features (``state_task``), or nothing more.
+each state's task features (``state_task``), or those parameters as an estimator reads them from
+the previous throws (``estimated_state``; it learns by regression on the stored parameters, one
+Adam step per SAC step: ``estimator_update``), or nothing more.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from ppt.learn import replay as rb
-from ppt.learn import sac, task, vae
+from ppt.learn import estimator, sac, task, vae
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
 from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, launch_from_action, throw
@@ -63,6 +65,7 @@ class TrainState:
     rng: jax.Array
     step: jax.Array  # () int32 training steps done
     vae_updates: jax.Array  # () int32
+    estimator: Any = None  # estimator.EstimatorState with identity=estimate, else None
 
 
 @struct.dataclass
@@ -88,13 +91,23 @@ def throw_dim(config: TrainConfig) -> int:
     return {"vae": config.vae.latent, "summary": task.SUMMARY_FEATURES}.get(config.identity, 0)
 
 
+def stores_design(config: TrainConfig) -> bool:
+    """Whether the replay keeps each state's design parameters: as the state (privileged) or as
+    the estimator's regression target (estimate)."""
+    return config.identity in ("privileged", "estimate")
+
+
 def task_dim(config: TrainConfig) -> int:
-    """Numbers per state that the replay stores: the task features and (privileged) the design's parameters."""
-    privileged = config.identity == "privileged"
-    return task.TASK_FEATURES + (int(task.free_coordinates(config.ranges)[0].sum()) if privileged else 0)
+    """Numbers per state that the replay stores: the task features and (``stores_design``) the design's parameters."""
+    design = int(task.free_coordinates(config.ranges)[0].sum()) if stores_design(config) else 0
+    return task.TASK_FEATURES + design
 
 
 def obs_dim(config: TrainConfig) -> int:
+    """Numbers in the agent's state; with ``identity=estimate`` the estimate replaces the stored
+    parameters and one number, the fraction of the history held, follows."""
+    if config.identity == "estimate":
+        return task_dim(config) + 1
     return task_dim(config) + config.history * throw_dim(config)
 
 
@@ -128,11 +141,30 @@ def history_features(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array,
     return throw_features(vae_state, *rb.lookup(replay, ids), config)
 
 
+def estimated_state(
+    estimator_state: estimator.EstimatorState, features, trajectory, mask, available, config: TrainConfig
+) -> jax.Array:
+    """(N, ``obs_dim``) an ``identity=estimate`` state: the task features of ``features`` (N, task_dim),
+    the design estimated from the n throws (N, n, T, F) of its history, held where ``available``
+    (N, n), and the fraction held. The agent does not train the estimator: no gradient flows back."""
+    guess = jax.lax.stop_gradient(estimator.estimate(estimator_state, trajectory, mask, available, config.estimator))
+    held = jnp.mean(available.astype(jnp.float32), axis=-1, keepdims=True)
+    return jnp.concatenate([features[..., : task.TASK_FEATURES], guess, held], axis=-1)
+
+
+def observe(vae_state, estimator_state, features, trajectory, mask, available, config: TrainConfig) -> jax.Array:
+    """(N, ``obs_dim``) the agent's state from what the replay stores of it, ``features`` (N, task_dim),
+    and the n throws (N, n, T, F) of its history (``rb.lookup``), as ``config.identity`` says."""
+    if config.identity == "estimate":
+        return estimated_state(estimator_state, features, trajectory, mask, available, config)
+    return task.observation(features, throw_features(vae_state, trajectory, mask, available, config))
+
+
 def state_task(fleet: Fleet, design: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig):
     """(B, ``task_dim``) what a state holds besides its history: the task features of each launch and
-    target (B, 3), and with ``identity=privileged`` the parameters of designs ``design`` (B,) of ``fleet``."""
+    target (B, 3), and (``stores_design``) the parameters of designs ``design`` (B,) of ``fleet``."""
     features = task.task_features(launch, target)
-    if config.identity != "privileged":
+    if not stores_design(config):
         return features
     return jnp.concatenate([features, task.design_parameters(fleet.vertices[design], config.ranges)], axis=-1)
 
@@ -252,9 +284,11 @@ def sac_batch(
     config: TrainConfig,
     table: jax.Array | None = None,
     rng: jax.Array | None = None,
+    estimator_state: estimator.EstimatorState | None = None,
 ) -> sac.Transitions:
     """Transitions of throws ``ids`` (N,), their histories encoded with the current VAE (or read
-    from that VAE's ``latent_table``: the same numbers), or summarized, as ``config.identity`` says.
+    from that VAE's ``latent_table``: the same numbers), or summarized, or read by the current
+    estimator (``estimated_state``), as ``config.identity`` says.
     A state that refers to no throw (``throw_dim`` 0) is never stale: weight 1. With ``rng`` and
     ``config.relabel`` > 0, part of the batch is aimed at new targets (``relabel``). Rewards are
     what the learner maximizes (``task.learning_reward``)."""
@@ -265,13 +299,22 @@ def sac_batch(
     # One encoder call for both states: multistep's next state shares n - 1 throws with the state.
     wanted = obs_ids if config.setting == "onestep" else jnp.concatenate([obs_ids, next_ids[:, -1:]], axis=1)
     trajectory, mask, available = rb.lookup(replay, wanted)
-    if table is None:
-        z = throw_features(vae_state, trajectory, mask, available, config)
+    if config.identity == "estimate":
+
+        def state(stored, part):  # the throws of columns ``part`` of ``wanted``
+            return estimated_state(estimator_state, stored, trajectory[:, part], mask[:, part], available[:, part], config)
     else:
-        z = jnp.where(available[..., None], table[jnp.where(wanted >= 0, wanted, 0) % replay.capacity], 0.0)
+        if table is None:
+            z = throw_features(vae_state, trajectory, mask, available, config)
+        else:
+            z = jnp.where(available[..., None], table[jnp.where(wanted >= 0, wanted, 0) % replay.capacity], 0.0)
+
+        def state(stored, part):
+            return task.observation(stored, z[:, part])
+
     features, reward = relabel(replay, slots, rng, config)
-    obs = task.observation(features, z[:, :n])
-    next_obs = obs if config.setting == "onestep" else task.observation(replay.next_task[slots], z[:, 1:])
+    obs = state(features, slice(0, n))
+    next_obs = obs if config.setting == "onestep" else state(replay.next_task[slots], slice(1, None))
     return sac.Transitions(
         obs=obs, action=replay.action[slots], next_obs=next_obs,
         reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
@@ -287,32 +330,60 @@ def _nan_metrics(keys) -> dict:
     return {k: jnp.full((), jnp.nan, jnp.float32) for k in keys}
 
 
-def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[sac.SACState, dict]:
-    """G SAC gradient steps on uniform replay samples, once ``learning_starts`` throws are held;
-    their histories' latents come from one ``latent_table`` where that encodes less.
+def estimator_update(
+    estimator_state: estimator.EstimatorState, replay: rb.Replay, ids: jax.Array, config: TrainConfig
+) -> tuple[estimator.EstimatorState, jax.Array]:
+    """One Adam step of the estimator on the histories behind throws ``ids`` (N,), each against its
+    design's stored parameters; a history the replay overwrote in part weighs 0. Returns the loss too."""
+    slots = ids % replay.capacity
+    history = replay.history[slots]
+    trajectory, mask, available = rb.lookup(replay, history)
+    target = replay.task[slots, task.TASK_FEATURES :]
+    weight = fresh_weight(history, available)
+    new, m = estimator.update(estimator_state, trajectory, mask, available, target, weight, config.estimator)
+    return new, m["loss"]
 
-    Metrics are the means over the G steps, NaN when no step ran.
+
+def update_metrics(config: TrainConfig) -> tuple[str, ...]:
+    """What ``sac_updates`` reports: SAC's metrics, and the estimator's loss where there is one."""
+    return SAC_METRICS + (("estimator_loss",) if config.identity == "estimate" else ())
+
+
+def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[TrainState, dict]:
+    """The state after G SAC gradient steps on uniform replay samples, once ``learning_starts``
+    throws are held; their histories' latents come from one ``latent_table`` where that encodes
+    less. With ``identity=estimate`` each step's batch also gives the estimator an Adam step
+    (``estimator_update``), after the agent's states were read with the estimator before it.
+
+    Metrics (``update_metrics``) are the means over the G steps, NaN when no step ran.
     """
 
-    def run(agent):
+    def run(learners):
         table = latent_table(state.vae, state.replay, config) if uses_latent_table(config) else None
 
-        def one(agent, key):
+        def one(learners, key):
+            agent, reader = learners
             s_rng, u_rng = jax.random.split(key)
             ids = rb.sample(state.replay, s_rng, config.sac.batch_size)
             # folded, not split: without relabelling every other draw stays what it was
-            batch = sac_batch(state.vae, state.replay, ids, config, table, jax.random.fold_in(key, 2))
-            return sac.update(agent, batch, u_rng, config.sac)
+            batch = sac_batch(state.vae, state.replay, ids, config, table, jax.random.fold_in(key, 2), reader)
+            agent, m = sac.update(agent, batch, u_rng, config.sac)
+            if reader is not None:
+                reader, m["estimator_loss"] = estimator_update(reader, state.replay, ids, config)
+            return (agent, reader), m
 
-        agent, m = jax.lax.scan(one, agent, jax.random.split(rng, config.gradient_steps))
-        return agent, jax.tree.map(jnp.mean, m)
+        learners, m = jax.lax.scan(one, learners, jax.random.split(rng, config.gradient_steps))
+        return learners, jax.tree.map(jnp.mean, m)
 
-    def skip(agent):
-        return agent, _nan_metrics(SAC_METRICS)
+    def skip(learners):
+        return learners, _nan_metrics(update_metrics(config))
 
-    if config.gradient_steps == 0:
-        return skip(state.sac)
-    return jax.lax.cond(state.replay.count >= config.learning_starts, run, skip, state.sac)
+    learners = (state.sac, state.estimator)
+    if config.gradient_steps:
+        learners, metrics = jax.lax.cond(state.replay.count >= config.learning_starts, run, skip, learners)
+    else:
+        learners, metrics = skip(learners)
+    return state.replace(sac=learners[0], estimator=learners[1]), metrics
 
 
 def vae_update_ids(count: jax.Array, envs: int, every: int) -> tuple[jax.Array, jax.Array]:
@@ -406,7 +477,7 @@ def env_step(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfi
     history = acting_history(state, config)
     features = task.task_features(envs.launch, envs.target)
     state_features = state_task(fleet, envs.design, envs.launch, envs.target, config)
-    obs = task.observation(state_features, history_features(state.vae, state.replay, history, config))
+    obs = observe(state.vae, state.estimator, state_features, *rb.lookup(state.replay, history), config)
     random = jax.random.uniform(random_rng, (B, ACTION_DIM), minval=-1.0, maxval=1.0)
     policy = sac.act(state.sac, obs, act_rng, config.sac)
     action = jnp.where(state.replay.count >= config.learning_starts, policy, random)
@@ -440,9 +511,9 @@ def train_step(state: TrainState, fleet: Fleet, config: TrainConfig) -> tuple[Tr
     """One fused training step: throw and store, then SAC and VAE updates on the new replay."""
     rng, env_rng, sac_rng, vae_rng = jax.random.split(state.rng, 4)
     state, metrics = env_step(state.replace(rng=rng), fleet, env_rng, config)
-    agent, sac_metrics = sac_updates(state, sac_rng, config)
+    state, sac_metrics = sac_updates(state, sac_rng, config)
     vae_state, vae_count, vae_metrics = vae_updates(state, vae_rng, config)
-    state = state.replace(sac=agent, vae=vae_state, vae_updates=vae_count)
+    state = state.replace(vae=vae_state, vae_updates=vae_count)
     return state, {**metrics, **sac_metrics, **vae_metrics}
 
 
@@ -454,15 +525,18 @@ def new_replay(capacity: int, config: TrainConfig) -> rb.Replay:
 
 def init_state(rng: jax.Array, fleet: Fleet, config: TrainConfig, vae_init: vae.VAEState | None = None) -> TrainState:
     """A fresh run. Without ``vae_init`` the VAE starts fresh, its normalization fitted to a first
-    batch of random throws of the training designs."""
+    batch of random throws of the training designs; so is the estimator's (``identity=estimate``)."""
     sac_rng, vae_rng, env_rng, probe_rng, action_rng, state_rng = jax.random.split(rng, 6)
-    if vae_init is None:
+    estimates = config.identity == "estimate"
+    if vae_init is None or estimates:
         probe = new_envs(probe_rng, config)
         action = jax.random.uniform(action_rng, (config.envs, ACTION_DIM), minval=-1.0, maxval=1.0)
         flight = fly(fleet, probe.design, action, probe.launch, probe.target, config)
-        vae_state = vae.init(vae_rng, flight.trajectory, flight.mask, config.vae)
-    else:
-        vae_state = vae_init
+    vae_state = vae.init(vae_rng, flight.trajectory, flight.mask, config.vae) if vae_init is None else vae_init
+    reader = None
+    if estimates:
+        design = task_dim(config) - task.TASK_FEATURES
+        reader = estimator.init(jax.random.fold_in(rng, 1), flight.trajectory, flight.mask, design, config.estimator)
     n = config.history
     return TrainState(
         sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac),
@@ -473,6 +547,7 @@ def init_state(rng: jax.Array, fleet: Fleet, config: TrainConfig, vae_init: vae.
         rng=state_rng,
         step=jnp.zeros((), jnp.int32),
         vae_updates=jnp.zeros((), jnp.int32),
+        estimator=reader,
     )
 
 
@@ -510,7 +585,7 @@ def evaluation_flights(
         launch, target = launch_target
         features = task.task_features(launch, target)
         state_features = state_task(fleet, tasks.design, launch, target, config)
-        obs = task.observation(state_features, history_features(state.vae, replay, history, config))
+        obs = observe(state.vae, state.estimator, state_features, *rb.lookup(replay, history), config)
         action = sac.act(state.sac, obs, None, config.sac)
         flight = fly(fleet, tasks.design, action, launch, target, config)
         reward = task.reward(flight, features)

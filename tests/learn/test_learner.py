@@ -216,7 +216,7 @@ def test_relabelling_reaches_the_sac_updates():
     agents = {}
     for fraction in (0.0, 1.0):
         c = override(config, [f"relabel={fraction}"])
-        agents[fraction], _ = jax.jit(functools.partial(learner.sac_updates, config=c))(state, jax.random.PRNGKey(1))
+        agents[fraction] = jax.jit(functools.partial(learner.sac_updates, config=c))(state, jax.random.PRNGKey(1))[0].sac
     critic = lambda a: jax.tree.leaves(a.critic)[0]  # noqa: E731
     assert not np.array_equal(critic(agents[0.0]), critic(agents[1.0]))
 
@@ -570,15 +570,16 @@ def test_sac_updates_take_g_steps_once_learning_starts(steps):
     state, _ = trained("onestep")
     config = override(config, [f"gradient_steps={steps}"])
     update = jax.jit(functools.partial(learner.sac_updates, config=config))
-    agent, metrics = update(state, jax.random.PRNGKey(1))
+    after, metrics = update(state, jax.random.PRNGKey(1))
+    agent = after.sac
     adam_steps = lambda a: int(optax.tree_utils.tree_get(a.critic_opt, "count"))  # noqa: E731
     assert adam_steps(agent) == adam_steps(state.sac) + steps
     assert all(np.isfinite(float(v)) for v in metrics.values())
     assert not np.array_equal(jax.tree.leaves(agent.actor)[0], jax.tree.leaves(state.sac.actor)[0])
     held = jnp.asarray(config.learning_starts - 1, state.replay.count.dtype)
     early = state.replace(replay=state.replay.replace(count=held))
-    agent, metrics = update(early, jax.random.PRNGKey(1))
-    for a, b in zip(jax.tree.leaves(agent), jax.tree.leaves(state.sac)):
+    after, metrics = update(early, jax.random.PRNGKey(1))
+    for a, b in zip(jax.tree.leaves(after.sac), jax.tree.leaves(state.sac)):
         np.testing.assert_array_equal(a, b)
     assert all(np.isnan(float(v)) for v in metrics.values())
 
