@@ -32,8 +32,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ppt.learn import replay as rb
 from ppt.learn import estimator, sac, task, vae
+from ppt.learn import replay as rb
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
 from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, launch_from_action, throw
@@ -302,7 +302,9 @@ def sac_batch(
     if config.identity == "estimate":
 
         def state(stored, part):  # the throws of columns ``part`` of ``wanted``
-            return estimated_state(estimator_state, stored, trajectory[:, part], mask[:, part], available[:, part], config)
+            return estimated_state(
+                estimator_state, stored, trajectory[:, part], mask[:, part], available[:, part], config
+            )
     else:
         if table is None:
             z = throw_features(vae_state, trajectory, mask, available, config)

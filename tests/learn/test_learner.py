@@ -14,7 +14,7 @@ import pytest
 
 from ppt.config import override, preset
 from ppt.host import build_fleets
-from ppt.learn import learner, sac, task, vae
+from ppt.learn import estimator, learner, sac, task, vae
 from ppt.learn import replay as rb
 from ppt.learn.learner import make_train, push_store
 from ppt.sim.throw import Flight
@@ -216,7 +216,8 @@ def test_relabelling_reaches_the_sac_updates():
     agents = {}
     for fraction in (0.0, 1.0):
         c = override(config, [f"relabel={fraction}"])
-        agents[fraction] = jax.jit(functools.partial(learner.sac_updates, config=c))(state, jax.random.PRNGKey(1))[0].sac
+        after, _ = jax.jit(functools.partial(learner.sac_updates, config=c))(state, jax.random.PRNGKey(1))
+        agents[fraction] = after.sac
     critic = lambda a: jax.tree.leaves(a.critic)[0]  # noqa: E731
     assert not np.array_equal(critic(agents[0.0]), critic(agents[1.0]))
 
@@ -738,6 +739,84 @@ def test_privileged_states_carry_the_design_parameters_in_training_and_evaluatio
     for obs in seen:
         np.testing.assert_allclose(obs[:, task.TASK_FEATURES :], expected, rtol=1e-5, atol=1e-6)
     assert np.abs(expected[0] - expected[1]).max() > 0.1 and np.abs(expected).max() <= 1.5
+
+
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_evaluation(setting, monkeypatch):
+    """The agent sees the task, the estimator's reading of the throws it refers to and the share of
+    them held: when it acts, when it evaluates and when SAC learns; the replay keeps the true design
+    for the estimator to learn from, and none of it reaches the agent."""
+    config, fleets, trainer = tiny(setting, "identity=estimate")
+    state, _ = trained(setting, "identity=estimate")
+    P = learner.task_dim(config) - task.TASK_FEATURES
+    assert P == 16 and learner.obs_dim(config) == task.TASK_FEATURES + P + 1
+
+    def expected(reader, replay, features, history):
+        trajectory, mask, held = rb.lookup(replay, history)
+        guess = estimator.estimate(reader, trajectory, mask, held, config.estimator)
+        share = np.asarray(held).mean(-1, keepdims=True)
+        return np.concatenate([np.asarray(features)[:, : task.TASK_FEATURES], np.asarray(guess), share], -1)
+
+    seen = []
+
+    def act(agent, obs, rng, sac_config):
+        jax.debug.callback(lambda o: seen.append(np.asarray(o)), obs)
+        return jnp.zeros((obs.shape[0], learner.ACTION_DIM))
+
+    monkeypatch.setattr(sac, "act", act)
+    after, _ = jax.jit(lambda s, k: learner.env_step(s, fleets[0], k, config))(state, jax.random.PRNGKey(1))
+    history = learner.acting_history(state, config)
+    features = learner.state_task(fleets[0], state.envs.design, state.envs.launch, state.envs.target, config)
+    (obs,) = seen
+    np.testing.assert_allclose(obs, expected(state.estimator, state.replay, features, history), rtol=1e-5, atol=1e-6)
+    assert 0 < obs[:, -1].mean() and np.abs(obs[:, task.TASK_FEATURES : -1]).max() > 0
+    true = _plain_parameters(fleets[0].vertices[np.asarray(state.envs.design)], config)
+    assert not np.allclose(obs[:, task.TASK_FEATURES : -1], true, atol=0.05)  # an estimate, not the design
+    slots = (np.asarray(state.replay.count) + np.arange(config.envs)) % config.replay_capacity
+    np.testing.assert_allclose(np.asarray(after.replay.task)[slots, task.TASK_FEATURES :], true, rtol=1e-5, atol=1e-6)
+
+    ids = jnp.arange(config.envs, dtype=jnp.int32) + after.replay.count - config.envs
+    batch = jax.jit(lambda s: learner.sac_batch(s.vae, s.replay, ids, config, estimator_state=s.estimator))(after)
+    slots = np.asarray(ids) % config.replay_capacity
+    stored = after.replay.history[slots]
+    np.testing.assert_allclose(
+        batch.obs, expected(after.estimator, after.replay, after.replay.task[slots], stored), rtol=1e-5, atol=1e-6
+    )
+    if setting == "multistep":
+        following = rb.shift_in(stored, ids)
+        np.testing.assert_allclose(
+            batch.next_obs, expected(after.estimator, after.replay, after.replay.next_task[slots], following),
+            rtol=1e-5, atol=1e-6,
+        )  # fmt: skip
+
+    seen.clear()
+    tasks = learner.evaluation_tasks(config, fleets[1].num_designs, jax.random.PRNGKey(2))
+    jax.jit(lambda s: learner.evaluation_flights(s, fleets[1], tasks, config))(state)
+    assert len(seen) == config.history + 1
+    np.testing.assert_array_equal([o[:, -1].mean() for o in seen], np.arange(config.history + 1) / config.history)
+
+
+def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
+    """Each of the G gradient steps gives the estimator one Adam step, on the sampled states'
+    histories against their designs."""
+    config, _, _ = tiny("onestep", "identity=estimate")
+    state, metrics = trained("onestep", "identity=estimate")
+    adam_steps = lambda s: int(optax.tree_utils.tree_get(s.estimator.opt_state, "count"))  # noqa: E731
+    updated = np.sum(np.isfinite(metrics["critic_loss"])) * config.gradient_steps
+    assert adam_steps(state) == updated > 0 and np.all(np.isfinite(metrics["estimator_loss"][-2:]))
+    after, m = jax.jit(functools.partial(learner.sac_updates, config=config))(state, jax.random.PRNGKey(1))
+    assert adam_steps(after) == adam_steps(state) + config.gradient_steps and np.isfinite(float(m["estimator_loss"]))
+
+    ids = jnp.arange(8, dtype=jnp.int32)
+    new, loss = learner.estimator_update(state.estimator, state.replay, ids, config)
+    history = state.replay.history[ids]
+    trajectory, mask, held = rb.lookup(state.replay, history)
+    true = state.replay.task[ids, task.TASK_FEATURES :]  # each state's design (the test above)
+    weight = learner.fresh_weight(history, held)
+    want, m = estimator.update(state.estimator, trajectory, mask, held, true, weight, config.estimator)
+    np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_the_latent_table_and_the_encoded_states_see_only_the_vaes_parts():
