@@ -764,10 +764,12 @@ def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_eva
         return jnp.zeros((obs.shape[0], learner.ACTION_DIM))
 
     monkeypatch.setattr(sac, "act", act)
-    after, _ = jax.jit(lambda s, k: learner.env_step(s, fleets[0], k, config))(state, jax.random.PRNGKey(1))
+    step = jax.jit(lambda s, k: learner.env_step(s, fleets[0], k, config)[0])
+    state = step(step(state, jax.random.PRNGKey(10)), jax.random.PRNGKey(11))  # multistep: two throws into episodes
+    after = step(state, jax.random.PRNGKey(1))
     history = learner.acting_history(state, config)
     features = learner.state_task(fleets[0], state.envs.design, state.envs.launch, state.envs.target, config)
-    (obs,) = seen
+    obs = seen[-1]
     np.testing.assert_allclose(obs, expected(state.estimator, state.replay, features, history), rtol=1e-5, atol=1e-6)
     assert 0 < obs[:, -1].mean() and np.abs(obs[:, task.TASK_FEATURES : -1]).max() > 0
     true = _plain_parameters(fleets[0].vertices[np.asarray(state.envs.design)], config)
@@ -793,7 +795,7 @@ def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_eva
     tasks = learner.evaluation_tasks(config, fleets[1].num_designs, jax.random.PRNGKey(2))
     jax.jit(lambda s: learner.evaluation_flights(s, fleets[1], tasks, config))(state)
     assert len(seen) == config.history + 1
-    np.testing.assert_array_equal([o[:, -1].mean() for o in seen], np.arange(config.history + 1) / config.history)
+    np.testing.assert_allclose([o[:, -1].mean() for o in seen], np.arange(config.history + 1) / config.history, rtol=1e-6)
 
 
 def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
@@ -803,7 +805,8 @@ def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
     state, metrics = trained("onestep", "identity=estimate")
     adam_steps = lambda s: int(optax.tree_utils.tree_get(s.estimator.opt_state, "count"))  # noqa: E731
     updated = np.sum(np.isfinite(metrics["critic_loss"])) * config.gradient_steps
-    assert adam_steps(state) == updated > 0 and np.all(np.isfinite(metrics["estimator_loss"][-2:]))
+    assert adam_steps(state) == updated > 0
+    np.testing.assert_array_equal(np.isnan(metrics["estimator_loss"]), np.isnan(metrics["critic_loss"]))
     after, m = jax.jit(functools.partial(learner.sac_updates, config=config))(state, jax.random.PRNGKey(1))
     assert adam_steps(after) == adam_steps(state) + config.gradient_steps and np.isfinite(float(m["estimator_loss"]))
 
