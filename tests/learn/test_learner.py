@@ -12,6 +12,7 @@ import numpy as np
 import optax
 import pytest
 
+from ppt import checkpoint
 from ppt.config import override, preset
 from ppt.host import build_fleets
 from ppt.learn import estimator, learner, sac, task, vae
@@ -820,6 +821,20 @@ def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
     np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_a_checkpoint_of_an_estimate_run_continues_it_exactly(tmp_path):
+    """The estimator learns inside the train state, so its checkpoint holds it: the run continues
+    from the loaded state as from the one saved."""
+    config, _, trainer = tiny("onestep", "identity=estimate")
+    state, _ = trained("onestep", "identity=estimate")
+    like = jax.jit(trainer.init)(jax.random.PRNGKey(5))
+    loaded = checkpoint.load(checkpoint.save(tmp_path / "state", state), like)
+    chunk = jax.jit(trainer.chunk)
+    (a, ma), (b, mb) = chunk(state), chunk(loaded)
+    for x, y in zip(jax.tree.leaves((a.estimator, ma)), jax.tree.leaves((b.estimator, mb))):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(jax.tree.leaves(a.estimator.params)[0], jax.tree.leaves(like.estimator.params)[0])
 
 
 def test_the_latent_table_and_the_encoded_states_see_only_the_vaes_parts():
