@@ -772,7 +772,7 @@ def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_eva
     features = learner.state_task(fleets[0], state.envs.design, state.envs.launch, state.envs.target, config)
     obs = seen[-1]
     np.testing.assert_allclose(obs, expected(state.estimator, state.replay, features, history), rtol=1e-5, atol=1e-6)
-    assert 0 < obs[:, -1].mean() and np.abs(obs[:, task.TASK_FEATURES : -1]).max() > 0
+    assert obs[:, -1].mean() > 0 and np.abs(obs[:, task.TASK_FEATURES : -1]).max() > 0
     true = _plain_parameters(fleets[0].vertices[np.asarray(state.envs.design)], config)
     assert not np.allclose(obs[:, task.TASK_FEATURES : -1], true, atol=0.05)  # an estimate, not the design
     slots = (np.asarray(state.replay.count) + np.arange(config.envs)) % config.replay_capacity
