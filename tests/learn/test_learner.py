@@ -796,7 +796,9 @@ def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_eva
     tasks = learner.evaluation_tasks(config, fleets[1].num_designs, jax.random.PRNGKey(2))
     jax.jit(lambda s: learner.evaluation_flights(s, fleets[1], tasks, config))(state)
     assert len(seen) == config.history + 1
-    np.testing.assert_allclose([o[:, -1].mean() for o in seen], np.arange(config.history + 1) / config.history, rtol=1e-6)
+    np.testing.assert_allclose(
+        [o[:, -1].mean() for o in seen], np.arange(config.history + 1) / config.history, rtol=1e-6
+    )
 
 
 def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
