@@ -91,6 +91,12 @@ def throw_dim(config: TrainConfig) -> int:
     return {"vae": config.vae.latent, "summary": task.SUMMARY_FEATURES}.get(config.identity, 0)
 
 
+def reads_history(config: TrainConfig) -> bool:
+    """Whether a state's numbers come from the throws it refers to (so a replay that overwrote one
+    of them no longer holds that state)."""
+    return config.history > 0 and (throw_dim(config) > 0 or config.identity == "estimate")
+
+
 def stores_design(config: TrainConfig) -> bool:
     """Whether the replay keeps each state's design parameters: as the state (privileged) or as
     the estimator's regression target (estimate)."""
@@ -289,7 +295,7 @@ def sac_batch(
     """Transitions of throws ``ids`` (N,), their histories encoded with the current VAE (or read
     from that VAE's ``latent_table``: the same numbers), or summarized, or read by the current
     estimator (``estimated_state``), as ``config.identity`` says.
-    A state that refers to no throw (``throw_dim`` 0) is never stale: weight 1. With ``rng`` and
+    A state that does not read its throws (``reads_history``) is never stale: weight 1. With ``rng`` and
     ``config.relabel`` > 0, part of the batch is aimed at new targets (``relabel``). Rewards are
     what the learner maximizes (``task.learning_reward``)."""
     n = config.history
@@ -321,7 +327,7 @@ def sac_batch(
         obs=obs, action=replay.action[slots], next_obs=next_obs,
         reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
         done=replay.done[slots],
-        weight=fresh_weight(history, available[:, :n]) if throw_dim(config) else jnp.ones(ids.shape, jnp.float32),
+        weight=fresh_weight(history, available[:, :n]) if reads_history(config) else jnp.ones(ids.shape, jnp.float32),
     )  # fmt: skip
 
 

@@ -251,6 +251,18 @@ def test_transitions_whose_history_was_overwritten_get_weight_zero(use_table):
     assert expected == [0.0, 1.0, 1.0, 1.0]
 
 
+def test_estimated_states_whose_history_was_overwritten_get_weight_zero():
+    histories = [[-1, -1], [-1, 0], [0, 1], [-1, 2], [2, 3], [3, 4]]  # as above: 0 and 1 overwritten
+    config = _config("multistep", identity="estimate")
+    r = _replay(4, histories)
+    trajs, masks = zip(*(_trajectory(i) for i in range(16)))
+    reader = estimator.init(jax.random.PRNGKey(0), jnp.asarray(np.stack(trajs)), jnp.asarray(np.stack(masks)), 16,
+                            config.estimator)  # fmt: skip
+    batch = learner.sac_batch(None, r, jnp.array([2, 3, 4, 5], jnp.int32), config, estimator_state=reader)
+    np.testing.assert_array_equal(batch.weight, [0.0, 1.0, 1.0, 1.0])
+    assert learner.reads_history(config) and not learner.reads_history(_config("multistep", identity="privileged"))
+
+
 @pytest.mark.parametrize("filled", [1, 5, 7, 9, 13])  # one throw, partly, one past a chunk, full, wrapped
 def test_latent_table_encodes_every_held_slot_once_and_nothing_beyond(filled, monkeypatch):
     monkeypatch.setattr(learner, "LATENT_CHUNK", 3)  # several chunks, the last overlapping
