@@ -46,6 +46,13 @@ from ppt.versions import versions
 SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "thorough": oracle.THOROUGH, "none": None}
 
 
+def estimate_error(config: TrainConfig, states, fleet, rng) -> list[float]:
+    """Per throw, the design estimate's squared error per parameter in the agents' evaluation states
+    on ``fleet`` (``ppt.learn.learner.estimate_errors``), pooled over seeds and episodes."""
+    errors = jax.jit(jax.vmap(functools.partial(learner.estimate_errors, config=config), in_axes=(0, None, None)))
+    return np.asarray(errors(states, fleet, rng)).mean(axis=(0, 1)).tolist()
+
+
 def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | None, cache: Path | None = None) -> dict:
     """The agents' and the best launch's misses (metres) on the unseen planes of ``config.eval_seed``
     (without ``search``, the agents' alone: for quick comparisons of training settings), the search
@@ -60,6 +67,8 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
         "agent_seed_means": miss.mean(axis=1).tolist(),  # (seeds, T)
         "agent_std": miss.reshape(-1, miss.shape[-1]).std(axis=0).tolist(),
     }
+    if config.identity == "estimate":
+        agent["estimate_error"] = estimate_error(config, states, unseen, rng)
     if search is None:
         return agent
     best = best_launch_misses(config, unseen, rng, search, cache)  # (E, T), like the agent's

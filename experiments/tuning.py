@@ -22,11 +22,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from results import evaluation_set
+from results import estimate_error, evaluation_set
 from scipy import stats
 from sweep import run_sweep
 
 from ppt.config import PRESETS, configure, split_overrides, to_dict
+from ppt.host import build_fleets, run_keys
 from ppt.learn.config import SETTINGS, ConfigError
 from ppt.report import write_json
 from ppt.versions import versions
@@ -75,6 +76,13 @@ def variant_result(
     states, evals, train_seconds, _ = run_sweep(config, seeds, out / name)
     sets = [evaluation_set(dataclasses.replace(config, eval_seed=e), states, None) for e in eval_seeds]
     train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
+    estimates = {}
+    if config.identity == "estimate":  # how well the history tells unseen planes, and the training planes
+        train_fleet = build_fleets(config)[0]
+        estimates = {
+            "estimate_error_unseen": [s["estimate_error"] for s in sets],
+            "estimate_error_train": estimate_error(config, states, train_fleet, run_keys(config).evaluation),
+        }
     return {
         "overrides": VARIANTS[name] if overrides is None else overrides,
         "unseen_mean_miss": [s["agent_mean_miss"][-1] for s in sets],
@@ -82,6 +90,7 @@ def variant_result(
         "train_mean_miss": float(train_miss.mean()),
         "train_seed_means": train_miss.mean(axis=1).tolist(),
         "per_throw_unseen": [s["agent_mean_miss"] for s in sets],
+        **estimates,
         "train_seconds": train_seconds,
         "seconds": time.perf_counter() - started,
         "config": to_dict(config),

@@ -365,7 +365,7 @@ def policy_shots(
     tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
     chosen = clip_episodes(fleet.num_designs, tasks.design.shape[0], planes, targets)
     tasks = take_episodes(tasks, chosen)
-    _, flights = jax.jit(functools.partial(learner.evaluation_flights, config=config))(state, fleet, tasks)
+    _, flights, _ = jax.jit(functools.partial(learner.evaluation_flights, config=config))(state, fleet, tasks)
     last = jax.tree.map(lambda x: np.asarray(x[-1]), flights)
     return [
         flight_shot(last, e, d, tasks.target[-1, e], config.flight, config.physics.timestep,

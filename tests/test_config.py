@@ -37,7 +37,7 @@ def test_overrides_are_typed_and_nested():
     [
         ("envz=3", "unknown config key 'envz'; did you mean envs?"),
         ("sac.lr=3", "unknown config key 'sac.lr'"),
-        ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate?"),
+        ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate or estimator.learning_rate?"),
         ("flight.engine=mjx", "flight.engine=mjx with physics.integrator=rk4: engine 'mjx' injects"),
         ("checkpoint_seconds=-1", "checkpoint_seconds must be >= 0"),
         ("envs=abc", "envs must be an integer"),
@@ -48,7 +48,7 @@ def test_overrides_are_typed_and_nested():
         ("sac=3", "sac is a group of settings"),
         ("envs", "must look like key=value"),
         ("learning_starts=10000000", "nothing is learned"),
-        ("identity=latent", "identity must be one of ('vae', 'summary', 'privileged', 'none')"),
+        ("identity=latent", "identity must be one of ('vae', 'summary', 'privileged', 'estimate', 'none')"),
         ("vae.parts=wings", "parts must be one of ('all', 'position', 'velocity', 'orientation')"),
         ("relabel=1.5", "relabel must be a fraction in [0, 1], got 1.5"),
         ("relabel=-0.1", "relabel must be a fraction in [0, 1]"),
@@ -56,12 +56,19 @@ def test_overrides_are_typed_and_nested():
         ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
         ("reward_scale=0", "reward_scale must be > 0 metres"),
         ("reward_scale=-0.1", "reward_scale must be > 0 metres"),
+        ("estimator.points=1", "points must be >= 2"),
     ],
 )
 def test_bad_overrides_give_one_clear_error(assignment, message):
     with pytest.raises(ConfigError) as err:
         override(TrainConfig(), [assignment])
     assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_an_estimate_needs_throws_to_estimate_from():
+    assert override(TrainConfig(), ["identity=estimate", "history=1"]).identity == "estimate"
+    with pytest.raises(ConfigError, match="identity=estimate needs history >= 1"):
+        override(TrainConfig(), ["identity=estimate", "history=0"])
 
 
 def test_cli_reports_bad_config_in_one_line_without_compiling(capsys, tmp_path):

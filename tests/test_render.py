@@ -172,7 +172,7 @@ def test_the_policys_filmed_throws_are_the_evaluations(tmp_path):
     tasks = learner.evaluation_tasks(config, fleets[1].num_designs, rng)
     chosen = render.clip_episodes(fleets[1].num_designs, tasks.design.shape[0], planes=3, targets=2)
     assert chosen.tolist() == [0, 2, 1, 3]  # both unseen planes, two episodes each
-    _, flights = jax.jit(functools.partial(learner.evaluation_flights, config=config))(
+    _, flights, _ = jax.jit(functools.partial(learner.evaluation_flights, config=config))(
         state, fleets[1], render.take_episodes(tasks, chosen)
     )  # the chosen episodes alone fly as they do within the whole evaluation
     rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], rng))

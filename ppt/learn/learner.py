@@ -581,9 +581,10 @@ def evaluation_tasks(config: TrainConfig, num_designs: int, rng: jax.Array) -> E
 
 def evaluation_flights(
     state: TrainState, fleet: Fleet, tasks: EvalTasks, config: TrainConfig
-) -> tuple[jax.Array, Flight]:
-    """The deterministic policy's rewards (T, E) and flights (T, E, ...) on ``tasks``; the history
-    of each episode starts empty and fills throw by throw, through a replay of its own."""
+) -> tuple[jax.Array, Flight, jax.Array]:
+    """The deterministic policy's rewards (T, E), flights (T, E, ...) and the states it acted on
+    (T, E, ``obs_dim``) on ``tasks``; the history of each episode starts empty and fills throw by
+    throw, through a replay of its own."""
     E, throws, n = tasks.design.shape[0], config.history + 1, config.history
     replay = new_replay(E * throws, config)
     history = jnp.full((E, n), rb.MISSING, jnp.int32)
@@ -601,15 +602,29 @@ def evaluation_flights(
         replay, ids = rb.add(
             replay, state_features, state_features, action, reward, done, history, flight.trajectory, flight.mask
         )
-        return (replay, rb.shift_in(history, ids)), (reward, flight)
+        return (replay, rb.shift_in(history, ids)), (reward, flight, obs)
 
     return jax.lax.scan(one_throw, (replay, history), (tasks.launch, tasks.target))[1]
 
 
 def evaluate(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig) -> jax.Array:
     """Deterministic-policy rewards (E, n + 1) on the episodes of ``evaluation_tasks``."""
-    rewards, _ = evaluation_flights(state, fleet, evaluation_tasks(config, fleet.num_designs, rng), config)
+    rewards, _, _ = evaluation_flights(state, fleet, evaluation_tasks(config, fleet.num_designs, rng), config)
     return rewards.T
+
+
+def estimate_errors(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig) -> jax.Array:
+    """(E, n + 1) with ``identity=estimate``: the squared error, averaged over the P parameters, of
+    the design estimate in the state of each throw of ``evaluate``'s episodes, against the design's
+    parameters. On unseen planes against training planes, it says whether the estimator learned
+    to tell planes or to recognize its own."""
+    if config.identity != "estimate":
+        raise ValueError(f"identity={config.identity} holds no estimate of the design")
+    tasks = evaluation_tasks(config, fleet.num_designs, rng)
+    _, _, obs = evaluation_flights(state, fleet, tasks, config)
+    true = task.design_parameters(fleet.vertices[tasks.design], config.ranges)  # (E, P)
+    guess = obs[..., task.TASK_FEATURES : task.TASK_FEATURES + true.shape[-1]]  # (T, E, P)
+    return jnp.mean((guess - true) ** 2, axis=-1).T
 
 
 # --- assembly ------------------------------------------------------------------------------------

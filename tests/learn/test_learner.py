@@ -837,6 +837,23 @@ def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
+def test_estimate_errors_score_each_evaluation_states_estimate_against_its_design(monkeypatch):
+    config, fleets, _ = tiny("onestep", "identity=estimate")
+    state, _ = trained("onestep", "identity=estimate")
+    rng = jax.random.PRNGKey(2)
+    errors = np.asarray(learner.estimate_errors(state, fleets[1], rng, config))
+    assert errors.shape == (config.eval_episodes, config.history + 1) and np.all(errors > 0)
+    tasks = learner.evaluation_tasks(config, fleets[1].num_designs, rng)
+    true = _plain_parameters(fleets[1].vertices[np.asarray(tasks.design)], config)  # (E, P)
+    monkeypatch.setattr(estimator, "estimate", lambda s, t, m, held, c: jnp.zeros((*held.shape[:-1], 16)))
+    zero = np.asarray(
+        learner.estimate_errors(state, fleets[1], rng, config)
+    )  # an estimate of 0: the error is the design's
+    np.testing.assert_allclose(zero, np.repeat((true**2).mean(-1, keepdims=True), config.history + 1, 1), rtol=1e-5)
+    with pytest.raises(ValueError, match="no estimate"):
+        learner.estimate_errors(state, fleets[1], rng, override(config, ["identity=privileged"]))
+
+
 def test_a_checkpoint_of_an_estimate_run_continues_it_exactly(tmp_path):
     """The estimator learns inside the train state, so its checkpoint holds it: the run continues
     from the loaded state as from the one saved."""
