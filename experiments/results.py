@@ -46,11 +46,10 @@ from ppt.versions import versions
 SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "thorough": oracle.THOROUGH, "none": None}
 
 
-def estimate_error(config: TrainConfig, states, fleet, rng) -> list[float]:
-    """Per throw, the design estimate's squared error per parameter in the agents' evaluation states
-    on ``fleet`` (``ppt.learn.learner.estimate_errors``), pooled over seeds and episodes."""
-    errors = jax.jit(jax.vmap(functools.partial(learner.estimate_errors, config=config), in_axes=(0, None, None)))
-    return np.asarray(errors(states, fleet, rng)).mean(axis=(0, 1)).tolist()
+def estimates_program(config: TrainConfig):
+    """The jitted ``ppt.learn.learner.evaluate_estimates`` of stacked seeds' states: per seed, the
+    rewards (E, T) and the design estimate's squared errors (E, T) of one set of flights."""
+    return jax.jit(jax.vmap(functools.partial(learner.evaluate_estimates, config=config), in_axes=(0, None, None)))
 
 
 def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | None, cache: Path | None = None) -> dict:
@@ -59,8 +58,13 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
     shared through ``cache`` with other runs on the same episodes (``ppt.host.best_launch_misses``)."""
     unseen = build_fleets(config)[1]
     rng = run_keys(config).evaluation
-    evaluate = jax.jit(jax.vmap(functools.partial(learner.evaluate, config=config), in_axes=(0, None, None)))
-    miss = -np.asarray(evaluate(states, unseen, rng))  # (seeds, E, T)
+    if config.identity == "estimate":  # the misses and the estimate's errors from the same flights
+        rewards, errors = estimates_program(config)(states, unseen, rng)
+    else:
+        rewards = jax.jit(jax.vmap(functools.partial(learner.evaluate, config=config), in_axes=(0, None, None)))(
+            states, unseen, rng
+        )
+    miss = -np.asarray(rewards)  # (seeds, E, T)
     agent = {
         "eval_seed": config.eval_seed,
         "agent_mean_miss": miss.mean(axis=(0, 1)).tolist(),  # per throw, pooled over seeds and episodes
@@ -68,7 +72,7 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
         "agent_std": miss.reshape(-1, miss.shape[-1]).std(axis=0).tolist(),
     }
     if config.identity == "estimate":
-        agent["estimate_error"] = estimate_error(config, states, unseen, rng)
+        agent["estimate_error"] = np.asarray(errors).mean(axis=(0, 1)).tolist()  # per throw, pooled
     if search is None:
         return agent
     best = best_launch_misses(config, unseen, rng, search, cache)  # (E, T), like the agent's

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from results import estimate_error, evaluation_set
+from results import estimates_program, evaluation_set
 from scipy import stats
 from sweep import run_sweep
 
@@ -78,10 +78,10 @@ def variant_result(
     train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
     estimates = {}
     if config.identity == "estimate":  # how well the history tells unseen planes, and the training planes
-        train_fleet = build_fleets(config)[0]
+        _, train_errors = estimates_program(config)(states, build_fleets(config)[0], run_keys(config).evaluation)
         estimates = {
             "estimate_error_unseen": [s["estimate_error"] for s in sets],
-            "estimate_error_train": estimate_error(config, states, train_fleet, run_keys(config).evaluation),
+            "estimate_error_train": np.asarray(train_errors).mean(axis=(0, 1)).tolist(),
         }
     return {
         "overrides": VARIANTS[name] if overrides is None else overrides,

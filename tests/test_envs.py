@@ -112,7 +112,7 @@ def test_onestep_sees_what_the_learner_sees(vae_path):
     config, vae_state = env.setup.config, env.setup.vae
     replay = rb.init(16, N, 3, 8, 10)
     store = jnp.full((config.designs, N), rb.MISSING, jnp.int32)
-    latents = jax.jit(lambda replay, ids: learner.history_features(vae_state, replay, ids, config))
+    latents = jax.jit(lambda replay, ids: learner.throw_features(vae_state, *rb.lookup(replay, ids), config))
     features = jax.jit(task.task_features)
     rng = np.random.default_rng(0)
     first, info = env.reset(seed=0)

@@ -327,3 +327,15 @@ def test_paired_reads_a_sweeps_own_evaluations(tiny_sweep, tmp_path):
     swept = [-_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
     np.testing.assert_allclose(got["a_miss"], swept, rtol=1e-5)
     assert got["difference"] == [0.0] * 4
+
+
+def test_tuning_records_how_well_an_estimate_tells_unseen_and_training_planes(tmp_path):
+    tuning = script("tuning")
+    out = tmp_path / "estimate.json"
+    args = ["--preset", "tiny", "--setting", "onestep", "--variants", "identity_estimate", "--seeds", "0",
+            "--eval-seeds", "1", "2", "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
+    assert tuning.main(args) == 0
+    variant = _json(out)["variants"]["identity_estimate"]
+    unseen, train = np.asarray(variant["estimate_error_unseen"]), np.asarray(variant["estimate_error_train"])
+    assert unseen.shape == (2, 6) and train.shape == (6,) and np.all(unseen > 0) and np.all(train > 0)
+    assert not np.allclose(unseen[0], unseen[1])  # each set's own planes

@@ -16,7 +16,7 @@ Evaluation throws each plane n + 1 times from an empty history through the same 
 history code as training, so what the agent sees at throw t is built the same way in both.
 
 What the state tells of the plane follows ``config.identity``: per previous throw its VAE latent
-or a summary (``history_features``), or the design's parameters, which the replay stores beside
+or a summary (``throw_features``), or the design's parameters, which the replay stores beside
 each state's task features (``state_task``), or those parameters as an estimator reads them from
 the previous throws (``estimated_state``; it learns by regression on the stored parameters, one
 Adam step per SAC step: ``estimator_update``), or nothing more.
@@ -140,11 +140,6 @@ def throw_features(vae_state: vae.VAEState, trajectory, mask, available, config:
         interval = config.flight.record_every(config.physics.timestep) * config.physics.timestep
         return jnp.where(available[..., None], task.throw_summary(trajectory, mask, interval), 0.0)
     return jnp.zeros((*available.shape, 0), jnp.float32)
-
-
-def history_features(vae_state: vae.VAEState, replay: rb.Replay, ids: jax.Array, config: TrainConfig) -> jax.Array:
-    """``throw_features`` (..., throw_dim) of throws ``ids`` (...); zero where a throw is missing or overwritten."""
-    return throw_features(vae_state, *rb.lookup(replay, ids), config)
 
 
 def estimated_state(
@@ -613,18 +608,20 @@ def evaluate(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfi
     return rewards.T
 
 
-def estimate_errors(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig) -> jax.Array:
-    """(E, n + 1) with ``identity=estimate``: the squared error, averaged over the P parameters, of
-    the design estimate in the state of each throw of ``evaluate``'s episodes, against the design's
-    parameters. On unseen planes against training planes, it says whether the estimator learned
-    to tell planes or to recognize its own."""
+def evaluate_estimates(
+    state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig
+) -> tuple[jax.Array, jax.Array]:
+    """``evaluate``'s rewards (E, n + 1) and, from the same flights, the squared error per parameter
+    of the design estimate in each throw's state against the design (E, n + 1), with
+    ``identity=estimate``. On unseen planes against training planes, it says whether the
+    estimator learned to tell planes or to recognize its own."""
     if config.identity != "estimate":
         raise ValueError(f"identity={config.identity} holds no estimate of the design")
     tasks = evaluation_tasks(config, fleet.num_designs, rng)
-    _, _, obs = evaluation_flights(state, fleet, tasks, config)
+    rewards, _, obs = evaluation_flights(state, fleet, tasks, config)
     true = task.design_parameters(fleet.vertices[tasks.design], config.ranges)  # (E, P)
     guess = obs[..., task.TASK_FEATURES : task.TASK_FEATURES + true.shape[-1]]  # (T, E, P)
-    return jnp.mean((guess - true) ** 2, axis=-1).T
+    return rewards.T, jnp.mean((guess - true) ** 2, axis=-1).T
 
 
 # --- assembly ------------------------------------------------------------------------------------

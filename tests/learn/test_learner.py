@@ -646,7 +646,7 @@ def test_fresh_design_mode_trains():
 def test_missing_and_overwritten_throws_have_zero_latents():
     config = _config("multistep")
     r, v = _replay(4, [[-1, -1]] * 6), _vae(config)  # capacity 4: ids 0, 1 overwritten
-    z = np.asarray(learner.history_features(v, r, jnp.array([[-1, 0], [1, 5], [3, 4]]), config))
+    z = np.asarray(learner.throw_features(v, *rb.lookup(r, jnp.array([[-1, 0], [1, 5], [3, 4]])), config))
     assert np.all(z[0] == 0) and np.all(z[1, 0] == 0)
     assert np.all(np.abs(z[1, 1]) > 0) and np.all(np.abs(z[2]) > 0)
     np.testing.assert_allclose(z[2], _encode_ids(v, r, [3, 4], config), rtol=1e-4, atol=1e-5)
@@ -696,7 +696,7 @@ def test_summary_states_are_plain_summaries_of_the_referenced_throws(setting):
         got_next = np.asarray(batch.next_obs[row, task.TASK_FEATURES :]).reshape(2, -1)
         np.testing.assert_allclose(got_next, _plain_summary(next_history, r, config), rtol=1e-6)
     np.testing.assert_array_equal(batch.weight, [0.0, 1.0, 1.0, 1.0])  # throw 2 refers to the lost 0 and 1
-    acting = np.asarray(learner.history_features(v, r, jnp.array([[-1, 0], [4, 5]]), config))
+    acting = np.asarray(learner.throw_features(v, *rb.lookup(r, jnp.array([[-1, 0], [4, 5]])), config))
     np.testing.assert_allclose(
         acting.reshape(-1, task.SUMMARY_FEATURES), _plain_summary([-1, 0, 4, 5], r, config), rtol=1e-6
     )
@@ -837,21 +837,20 @@ def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
-def test_estimate_errors_score_each_evaluation_states_estimate_against_its_design(monkeypatch):
+def test_evaluate_estimates_scores_each_evaluation_states_estimate_against_its_design(monkeypatch):
     config, fleets, _ = tiny("onestep", "identity=estimate")
     state, _ = trained("onestep", "identity=estimate")
     rng = jax.random.PRNGKey(2)
-    errors = np.asarray(learner.estimate_errors(state, fleets[1], rng, config))
+    rewards, errors = (np.asarray(x) for x in learner.evaluate_estimates(state, fleets[1], rng, config))
     assert errors.shape == (config.eval_episodes, config.history + 1) and np.all(errors > 0)
+    np.testing.assert_array_equal(rewards, learner.evaluate(state, fleets[1], rng, config))  # the same flights
     tasks = learner.evaluation_tasks(config, fleets[1].num_designs, rng)
     true = _plain_parameters(fleets[1].vertices[np.asarray(tasks.design)], config)  # (E, P)
     monkeypatch.setattr(estimator, "estimate", lambda s, t, m, held, c: jnp.zeros((*held.shape[:-1], 16)))
-    zero = np.asarray(
-        learner.estimate_errors(state, fleets[1], rng, config)
-    )  # an estimate of 0: the error is the design's
+    zero = np.asarray(learner.evaluate_estimates(state, fleets[1], rng, config)[1])  # estimate 0: the design's error
     np.testing.assert_allclose(zero, np.repeat((true**2).mean(-1, keepdims=True), config.history + 1, 1), rtol=1e-5)
     with pytest.raises(ValueError, match="no estimate"):
-        learner.estimate_errors(state, fleets[1], rng, override(config, ["identity=privileged"]))
+        learner.evaluate_estimates(state, fleets[1], rng, override(config, ["identity=privileged"]))
 
 
 def test_a_checkpoint_of_an_estimate_run_continues_it_exactly(tmp_path):
