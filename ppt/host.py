@@ -38,6 +38,7 @@ class RunKeys(NamedTuple):
     train_designs: jax.Array
     unseen_designs: jax.Array
     evaluation: jax.Array  # the evaluation's launches and targets (``ppt.learn.learner.evaluation_tasks``)
+    practice_designs: jax.Array  # the planes only the estimator throws (``practice_fleet``)
 
 
 def run_keys(config: TrainConfig) -> RunKeys:
@@ -45,6 +46,7 @@ def run_keys(config: TrainConfig) -> RunKeys:
         jax.random.fold_in(jax.random.PRNGKey(config.design_seed), 1),
         jax.random.fold_in(jax.random.PRNGKey(config.eval_seed), 2),
         jax.random.fold_in(jax.random.PRNGKey(config.eval_seed), 3),
+        jax.random.fold_in(jax.random.PRNGKey(config.design_seed), 4),
     )
 
 
@@ -106,6 +108,17 @@ def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fl
     train, unseen, _ = sample_plane_sets(config, progress)
     with stage(f"building the MuJoCo models of {config.designs} + {config.eval_designs} planes", progress):
         return build_fleet(train, config.physics), build_fleet(unseen, config.physics)
+
+
+def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
+    """The ``estimator.designs`` planes the estimator alone practises on, drawn from the ranges
+    (no reachability filter: it learns to read planes, not to throw them), or None where there are
+    none (``ppt.learn.learner.make_train``'s ``practice``)."""
+    count = config.estimator.designs if config.identity == "estimate" else 0
+    if not count:
+        return None
+    with stage(f"building the MuJoCo models of {count} planes for the estimator to practise on", progress):
+        return build_fleet(sample_designs(run_keys(config).practice_designs, count, config.ranges), config.physics)
 
 
 def default_search() -> oracle.SearchConfig:

@@ -33,17 +33,43 @@ from flax import struct
 from ppt.learn.networks import MLP
 from ppt.learn.vae import Normalizer
 
+SOURCES = ("replay", "simulated")
+
 
 @dataclasses.dataclass(frozen=True)
 class EstimatorConfig:
     """points: trajectory points per throw in its digest; hidden: the widths of the per-throw
-    network and of the network after the pooling; learning_rate: Adam's, one step per SAC step."""
+    network and of the network after the pooling; learning_rate: Adam's.
+
+    source: what it learns from. ``replay``: one Adam step per SAC step on that batch's stored
+      histories; the replay keeps about a dozen throws per plane, which the estimator learns to
+      recognize rather than to read. ``simulated``: ``updates`` Adam steps per training step, each
+      on ``histories`` histories of the training planes thrown afresh with the agent's stored
+      actions, so no history is seen twice; ``pretrain`` such steps with random actions come before
+      the first training step.
+    designs: the planes it practises on: 0, the training planes; more, that many drawn from the
+      ranges for it alone (``ppt.host.practice_fleet``), never thrown by the agent. Telling unseen
+      planes takes thousands: a thousand are learned as a lookup.
+    """
 
     points: int = 16
     hidden: tuple[int, ...] = (128, 128)
     learning_rate: float = 1e-3
+    source: str = "replay"
+    histories: int = 128
+    updates: int = 1
+    pretrain: int = 0
+    designs: int = 0
 
     def __post_init__(self):
+        if self.source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
+        if self.histories < 1 or self.updates < 1 or self.pretrain < 0:
+            raise ValueError(
+                f"histories and updates must be >= 1 and pretrain >= 0, got {self.histories}, {self.updates}, {self.pretrain}"
+            )
+        if self.designs < 0:
+            raise ValueError(f"designs must be >= 0, got {self.designs}")
         if self.points < 2:
             raise ValueError(f"points must be >= 2, got {self.points}")
         if not self.hidden or min(self.hidden) < 1:

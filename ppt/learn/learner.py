@@ -19,7 +19,8 @@ What the state tells of the plane follows ``config.identity``: per previous thro
 or a summary (``throw_features``), or the design's parameters, which the replay stores beside
 each state's task features (``state_task``), or those parameters as an estimator reads them from
 the previous throws (``estimated_state``; it learns by regression on the stored parameters, one
-Adam step per SAC step: ``estimator_update``), or nothing more.
+Adam step per SAC step: ``estimator_update``, or on new throws of known planes simulated for it
+each step: ``estimator_practice``), or nothing more.
 """
 
 from __future__ import annotations
@@ -347,9 +348,56 @@ def estimator_update(
     return new, m["loss"]
 
 
+def practices_estimator(config: TrainConfig) -> bool:
+    """Whether the estimator learns from throws simulated for it (``estimator_practice``) rather
+    than from the SAC batches' stored histories (``estimator_update``)."""
+    return config.identity == "estimate" and config.estimator.source == "simulated"
+
+
+def replayed_actions(replay: rb.Replay, rng: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """(*shape, 3) actions drawn from those the replay holds, so simulated throws follow the
+    agent's own launches; uniform random ones while it holds none."""
+    a_rng, u_rng = jax.random.split(rng)
+    held = jnp.minimum(replay.count, replay.capacity)
+    stored = replay.action[jax.random.randint(a_rng, shape, 0, jnp.maximum(held, 1))]
+    uniform = jax.random.uniform(u_rng, (*shape, ACTION_DIM), minval=-1.0, maxval=1.0)
+    return jnp.where(held > 0, stored, uniform)
+
+
+def estimator_practice(
+    estimator_state: estimator.EstimatorState,
+    fleet: Fleet,
+    replay: rb.Replay,
+    rng: jax.Array,
+    updates: int,
+    config: TrainConfig,
+) -> tuple[estimator.EstimatorState, jax.Array]:
+    """``updates`` Adam steps of the estimator, each on ``estimator.histories`` new histories of
+    random training designs of ``fleet``: n throws each with actions the replay holds
+    (``replayed_actions``), the first k held, k uniform in 0..n (``held_prefix``). No history
+    comes twice, so the estimator can only fit what a plane's throws show of it; each step's loss
+    is its error on histories it never saw. Returns the mean loss too."""
+    H, n = config.estimator.histories, config.history
+
+    def one(reader, key):
+        d_rng, a_rng, h_rng, s_rng = jax.random.split(key, 4)
+        design = jax.random.randint(d_rng, (H,), 0, fleet.num_designs)
+        trajectory, mask = simulated_histories(fleet, design, replayed_actions(replay, a_rng, (H, n)), s_rng, config)
+        target = task.design_parameters(fleet.vertices[design], config.ranges)
+        reader, m = estimator.update(
+            reader, trajectory, mask, held_prefix(h_rng, H, n), target, jnp.ones(H, jnp.float32), config.estimator
+        )
+        return reader, m["loss"]
+
+    reader, losses = jax.lax.scan(one, estimator_state, jax.random.split(rng, updates))
+    return reader, jnp.mean(losses)
+
+
 def update_metrics(config: TrainConfig) -> tuple[str, ...]:
-    """What ``sac_updates`` reports: SAC's metrics, and the estimator's loss where there is one."""
-    return SAC_METRICS + (("estimator_loss",) if config.identity == "estimate" else ())
+    """What ``sac_updates`` reports: SAC's metrics, and the estimator's loss where it learns there."""
+    return SAC_METRICS + (
+        ("estimator_loss",) if config.identity == "estimate" and not practices_estimator(config) else ()
+    )
 
 
 def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[TrainState, dict]:
@@ -371,7 +419,7 @@ def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple
             # folded, not split: without relabelling every other draw stays what it was
             batch = sac_batch(state.vae, state.replay, ids, config, table, jax.random.fold_in(key, 2), reader)
             agent, m = sac.update(agent, batch, u_rng, config.sac)
-            if reader is not None:
+            if reader is not None and not practices_estimator(config):
                 reader, m["estimator_loss"] = estimator_update(reader, state.replay, ids, config)
             return (agent, reader), m
 
@@ -472,6 +520,27 @@ def fly(fleet: Fleet, design, action, launch, target, config: TrainConfig) -> Fl
     return throw(fleet.take(design), launch_from_action(physical, launch, bounds), target, config.flight)
 
 
+def simulated_histories(
+    fleet: Fleet, design: jax.Array, action: jax.Array, rng: jax.Array, config: TrainConfig
+) -> tuple[jax.Array, jax.Array]:
+    """Trajectories (N, n, T, F) and masks (N, n, T) of n throws of each design ``design`` (N,) of
+    ``fleet`` with actions (N, n, 3), from launch heights of the task's distribution: histories of
+    known planes, as many as wanted, for the estimator (the targets drawn do not change a flight)."""
+    N, n = action.shape[:2]
+    l_rng, t_rng = jax.random.split(rng)
+    launch = task.sample_launches(l_rng, N * n, config.task)
+    target = task.sample_targets(t_rng, N * n, config.task)
+    flight = fly(fleet, jnp.repeat(design, n), action.reshape(N * n, ACTION_DIM), launch, target, config)
+    return flight.trajectory.reshape(N, n, *flight.trajectory.shape[1:]), flight.mask.reshape(N, n, -1)
+
+
+def held_prefix(rng: jax.Array, histories: int, n: int) -> jax.Array:
+    """(histories, n) masks of the first k throws held, k uniform in 0..n: the states of every
+    throw of an episode, from no history to a full one."""
+    k = jax.random.randint(rng, (histories, 1), 0, n + 1)
+    return jnp.arange(n)[None] < k
+
+
 def env_step(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfig) -> tuple[TrainState, dict]:
     """Act in every environment, throw, store the throws; the agent and the VAE are not updated."""
     act_rng, random_rng, env_rng = jax.random.split(rng, 3)
@@ -510,10 +579,24 @@ def env_step(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfi
     return state, metrics
 
 
-def train_step(state: TrainState, fleet: Fleet, config: TrainConfig) -> tuple[TrainState, dict]:
-    """One fused training step: throw and store, then SAC and VAE updates on the new replay."""
+def train_step(
+    state: TrainState, fleet: Fleet, config: TrainConfig, practice: Fleet | None = None
+) -> tuple[TrainState, dict]:
+    """One fused training step: throw and store, then SAC and VAE updates on the new replay; with
+    ``estimator.source=simulated`` the estimator practises on ``practice`` (default ``fleet``) first."""
     rng, env_rng, sac_rng, vae_rng = jax.random.split(state.rng, 4)
     state, metrics = env_step(state.replace(rng=rng), fleet, env_rng, config)
+    if practices_estimator(config):  # before SAC, which reads its states with the estimator
+        key = jax.random.fold_in(sac_rng, 1)
+        reader, metrics["estimator_loss"] = estimator_practice(
+            state.estimator,
+            fleet if practice is None else practice,
+            state.replay,
+            key,
+            config.estimator.updates,
+            config,
+        )
+        state = state.replace(estimator=reader)
     state, sac_metrics = sac_updates(state, sac_rng, config)
     vae_state, vae_count, vae_metrics = vae_updates(state, vae_rng, config)
     state = state.replace(vae=vae_state, vae_updates=vae_count)
@@ -526,9 +609,16 @@ def new_replay(capacity: int, config: TrainConfig) -> rb.Replay:
     return rb.init(capacity, config.history, ACTION_DIM, points, TRAJECTORY_FEATURES, task_dim(config))
 
 
-def init_state(rng: jax.Array, fleet: Fleet, config: TrainConfig, vae_init: vae.VAEState | None = None) -> TrainState:
+def init_state(
+    rng: jax.Array,
+    fleet: Fleet,
+    config: TrainConfig,
+    vae_init: vae.VAEState | None = None,
+    practice: Fleet | None = None,
+) -> TrainState:
     """A fresh run. Without ``vae_init`` the VAE starts fresh, its normalization fitted to a first
-    batch of random throws of the training designs; so is the estimator's (``identity=estimate``)."""
+    batch of random throws of the training designs; so is the estimator's (``identity=estimate``),
+    which then takes ``estimator.pretrain`` practice steps on ``practice`` (default ``fleet``)."""
     sac_rng, vae_rng, env_rng, probe_rng, action_rng, state_rng = jax.random.split(rng, 6)
     estimates = config.identity == "estimate"
     if vae_init is None or estimates:
@@ -541,10 +631,16 @@ def init_state(rng: jax.Array, fleet: Fleet, config: TrainConfig, vae_init: vae.
         design = task_dim(config) - task.TASK_FEATURES
         reader = estimator.init(jax.random.fold_in(rng, 1), flight.trajectory, flight.mask, design, config.estimator)
     n = config.history
+    replay = new_replay(config.replay_capacity, config)
+    if estimates and config.estimator.pretrain:  # the empty replay: random actions
+        key = jax.random.fold_in(rng, 2)
+        reader, _ = estimator_practice(
+            reader, fleet if practice is None else practice, replay, key, config.estimator.pretrain, config
+        )
     return TrainState(
         sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac),
         vae=vae_state,
-        replay=new_replay(config.replay_capacity, config),
+        replay=replay,
         plane_store=jnp.full((config.designs, n), rb.MISSING, jnp.int32),
         envs=new_envs(env_rng, config),
         rng=state_rng,
@@ -627,20 +723,30 @@ def evaluate_estimates(
 # --- assembly ------------------------------------------------------------------------------------
 
 
-def run_chunk(state: TrainState, fleet: Fleet, config: TrainConfig) -> tuple[TrainState, dict]:
+def run_chunk(
+    state: TrainState, fleet: Fleet, config: TrainConfig, practice: Fleet | None = None
+) -> tuple[TrainState, dict]:
     """``log_every`` training steps; metrics (log_every,) each."""
-    return jax.lax.scan(lambda s, _: train_step(s, fleet, config), state, None, length=config.log_every)
+    return jax.lax.scan(lambda s, _: train_step(s, fleet, config, practice), state, None, length=config.log_every)
 
 
-def make_train(config: TrainConfig, fleet: Fleet, vae_init: vae.VAEState | None = None) -> Trainer:
+def make_train(
+    config: TrainConfig, fleet: Fleet, vae_init: vae.VAEState | None = None, practice: Fleet | None = None
+) -> Trainer:
     """The pure training functions of ``config`` on the training designs ``fleet``.
 
     vae_init: a pretrained VAE; without one the VAE starts fresh (see ``init_state``).
+    practice: the ``estimator.designs`` planes the estimator practises on (``ppt.host.practice_fleet``),
+      needed exactly when that is > 0.
     """
     if fleet.num_designs != config.designs:
         raise ValueError(f"the fleet has {fleet.num_designs} designs, the config {config.designs}")
-    init = functools.partial(init_state, fleet=fleet, config=config, vae_init=vae_init)
-    chunk = functools.partial(run_chunk, fleet=fleet, config=config)
+    wanted = config.estimator.designs if config.identity == "estimate" else 0
+    if (practice.num_designs if practice is not None else 0) != wanted:
+        have = "none" if practice is None else f"{practice.num_designs} designs"
+        raise ValueError(f"the practice fleet has {have}, estimator.designs asks for {wanted}")
+    init = functools.partial(init_state, fleet=fleet, config=config, vae_init=vae_init, practice=practice)
+    chunk = functools.partial(run_chunk, fleet=fleet, config=config, practice=practice)
 
     def train(rng) -> tuple[TrainState, dict]:
         state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(rng), None, length=config.chunks)

@@ -908,3 +908,111 @@ def test_the_vae_identity_on_all_parts_is_the_code_before_the_ablations(setting)
     _, metrics = trained(setting)
     got = {k: float(np.nansum(metrics[k])) for k in REGRESSION_RUNS[setting]}
     np.testing.assert_allclose(list(got.values()), list(REGRESSION_RUNS[setting].values()), rtol=1e-5)
+
+
+# --- the estimator's simulated practice ----------------------------------------------------------
+
+SIMULATED = ("identity=estimate", "estimator.source=simulated", "estimator.histories=8", "estimator.updates=2")
+
+
+def test_simulated_histories_are_the_throws_fly_makes():
+    config, fleets, _ = tiny("onestep", "identity=estimate")
+    design = jnp.array([0, 1, 1], jnp.int32)
+    action = jax.random.uniform(jax.random.PRNGKey(0), (3, config.history, 3), minval=-1, maxval=1)
+    rng = jax.random.PRNGKey(1)
+    trajectory, mask = learner.simulated_histories(fleets[0], design, action, rng, config)
+    assert trajectory.shape[:2] == mask.shape[:2] == (3, config.history)
+    l_rng, t_rng = jax.random.split(rng)
+    launch = task.sample_launches(l_rng, 3 * config.history, config.task)
+    target = task.sample_targets(t_rng, 3 * config.history, config.task)
+    flight = learner.fly(fleets[0], jnp.repeat(design, config.history), action.reshape(-1, 3), launch, target, config)
+    np.testing.assert_array_equal(trajectory.reshape(flight.trajectory.shape), flight.trajectory)
+    np.testing.assert_array_equal(mask.reshape(flight.mask.shape), flight.mask)
+    assert not np.allclose(trajectory[1, 0], trajectory[1, 1])  # another launch, another flight
+
+
+def test_held_prefix_holds_the_first_k_throws_for_every_k():
+    held = np.asarray(learner.held_prefix(jax.random.PRNGKey(0), 4000, 5))
+    k = held.sum(axis=1)
+    np.testing.assert_array_equal(held, np.arange(5)[None] < k[:, None])  # a prefix
+    np.testing.assert_array_equal(np.unique(k), np.arange(6))  # from no history to a full one
+    assert np.all(np.abs(np.bincount(k) / 4000 - 1 / 6) < 0.03)
+
+
+def test_replayed_actions_are_the_agents_once_it_has_thrown():
+    config = _config("onestep")
+    empty = learner.new_replay(16, config)
+    uniform = np.asarray(learner.replayed_actions(empty, jax.random.PRNGKey(0), (500, 2)))
+    assert uniform.shape == (500, 2, 3) and np.all(np.abs(uniform) <= 1) and uniform.std() > 0.5
+    stored = jnp.array([[0.1, 0.2, 0.3], [-0.4, 0.5, -0.6], [0.7, -0.8, 0.9]], jnp.float32)
+    held = empty.replace(action=empty.action.at[:3].set(stored), count=jnp.asarray(3, empty.count.dtype))
+    drawn = np.asarray(learner.replayed_actions(held, jax.random.PRNGKey(0), (500, 2))).reshape(-1, 3)
+    picked = np.argmin(np.abs(drawn[:, None] - np.asarray(stored)[None]).sum(-1), axis=1)
+    np.testing.assert_allclose(drawn, np.asarray(stored)[picked])  # only held actions
+    assert set(picked) == {0, 1, 2}
+
+
+def test_estimator_practice_regresses_the_designs_of_new_throws():
+    """Each practice step simulates new histories of random training designs and takes one Adam
+    step against those designs' parameters; with ``source=simulated`` a training step practises
+    ``updates`` times and the SAC steps leave the estimator alone."""
+    config, fleets, _ = tiny("onestep", *SIMULATED)
+    state, metrics = trained("onestep", *SIMULATED)
+    adam_steps = lambda s: int(optax.tree_utils.tree_get(s.estimator.opt_state, "count"))  # noqa: E731
+    assert adam_steps(state) == config.steps * config.estimator.updates  # from the first step, SAC or not
+    assert np.all(np.isfinite(metrics["estimator_loss"]))
+    after, m = jax.jit(functools.partial(learner.sac_updates, config=config))(state, jax.random.PRNGKey(1))
+    assert adam_steps(after) == adam_steps(state) and "estimator_loss" not in m
+
+    rng, H, n = jax.random.PRNGKey(3), config.estimator.histories, config.history
+    new, loss = learner.estimator_practice(state.estimator, fleets[0], state.replay, rng, 1, config)
+    d_rng, a_rng, h_rng, s_rng = jax.random.split(jax.random.split(rng, 1)[0], 4)
+    design = jax.random.randint(d_rng, (H,), 0, fleets[0].num_designs)
+    action = learner.replayed_actions(state.replay, a_rng, (H, n))
+    trajectory, mask = learner.simulated_histories(fleets[0], design, action, s_rng, config)
+    true = jnp.asarray(_plain_parameters(fleets[0].vertices[np.asarray(design)], config), jnp.float32)
+    held = learner.held_prefix(h_rng, H, n)
+    want, m = estimator.update(state.estimator, trajectory, mask, held, true, jnp.ones(H), config.estimator)
+    np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-4)
+    for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    assert not np.array_equal(jax.tree.leaves(new.params)[0], jax.tree.leaves(state.estimator.params)[0])
+
+
+def test_pretraining_practises_the_estimator_before_the_first_throw():
+    config, _, trainer = tiny("onestep", *SIMULATED, "estimator.pretrain=3")
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    assert int(optax.tree_utils.tree_get(state.estimator.opt_state, "count")) == 3
+    fresh = jax.jit(tiny("onestep", *SIMULATED)[2].init)(jax.random.PRNGKey(0))
+    assert int(optax.tree_utils.tree_get(fresh.estimator.opt_state, "count")) == 0
+    again = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    for a, b in zip(jax.tree.leaves(state.estimator), jax.tree.leaves(again.estimator)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_estimator_practises_on_planes_of_its_own_when_asked():
+    """With ``estimator.designs`` > 0 the practice throws come from a fleet drawn for it alone
+    (``ppt.host.practice_fleet``), which ``make_train`` insists on."""
+    from ppt.host import practice_fleet
+
+    config = override(preset("tiny", "onestep"), [*SIMULATED, "estimator.pretrain=1", "estimator.designs=3"])
+    fleets = tiny("onestep", *SIMULATED)[1]
+    practice = practice_fleet(config)
+    assert practice.num_designs == 3
+    assert practice_fleet(override(config, ["identity=vae"])) is None
+    with pytest.raises(ValueError, match="practice fleet has none"):
+        make_train(config, fleets[0])
+    with pytest.raises(ValueError, match="asks for 0"):
+        make_train(override(config, ["estimator.designs=0"]), fleets[0], practice=practice)
+    trainer = make_train(config, fleets[0], practice=practice)
+    pretrained = jax.jit(trainer.init)(jax.random.PRNGKey(0)).estimator
+    unpractised = override(config, ["estimator.pretrain=0"])
+    start = jax.jit(make_train(unpractised, fleets[0], practice=practice).init)(jax.random.PRNGKey(0))
+    key = jax.random.fold_in(jax.random.PRNGKey(0), 2)
+    for planes, same in ((practice, True), (fleets[0], False)):
+        want, _ = learner.estimator_practice(start.estimator, planes, start.replay, key, 1, config)
+        close = [
+            np.allclose(a, b, rtol=1e-4, atol=1e-6)
+            for a, b in zip(jax.tree.leaves(pretrained.params), jax.tree.leaves(want.params))
+        ]
+        assert all(close) == same
