@@ -45,9 +45,9 @@ class TrainConfig:
       velocity, its last valid point's x and y and its flight time, from the stored trajectory), ``privileged`` (the
       plane's true design parameters, ``ppt.learn.task.design_parameters``; the history goes
       unused), ``estimate`` (those parameters as estimated from the n previous throws by a network
-      that learns, beside the agent, to regress the training planes' parameters from their
-      histories, and the fraction of the n throws held; ``ppt.learn.estimator``, set by
-      ``estimator``) or ``none`` (the task features alone). The history still sets a multistep episode's
+      that learns, beside the agent, to regress known planes' parameters from their histories,
+      stored or simulated for it, and the fraction of the n throws held; ``ppt.learn.estimator``,
+      set by ``estimator``) or ``none`` (the task features alone). The history still sets a multistep episode's
       length, so ``none`` and ``privileged`` throw the same episodes as ``vae``.
     envs: planes thrown in parallel per training step; ``episodes`` in all, rounded up to whole
       rounds of ``envs`` episodes (and the rounds to whole chunks of ``log_every`` steps).

@@ -958,41 +958,36 @@ def test_estimator_practice_regresses_the_designs_of_new_throws():
     ``updates`` times and the SAC steps leave the estimator alone."""
     config, fleets, _ = tiny("onestep", *SIMULATED)
     state, metrics = trained("onestep", *SIMULATED)
-    adam_steps = lambda s: int(optax.tree_utils.tree_get(s.estimator.opt_state, "count"))  # noqa: E731
-    assert adam_steps(state) == config.steps * config.estimator.updates  # from the first step, SAC or not
-    assert np.all(np.isfinite(metrics["estimator_loss"]))
-    after, m = jax.jit(functools.partial(learner.sac_updates, config=config))(state, jax.random.PRNGKey(1))
-    assert adam_steps(after) == adam_steps(state) and "estimator_loss" not in m
+    adam_steps = int(optax.tree_utils.tree_get(state.estimator.opt_state, "count"))
+    assert np.sum(np.isfinite(metrics["critic_loss"])) > 0  # SAC stepped, and gave the estimator no step:
+    assert adam_steps == config.steps * config.estimator.updates  # from the first step, SAC or not
+    assert np.all(np.isfinite(metrics["estimator_loss"])) and "estimator_loss" not in learner.update_metrics(config)
 
     rng, H, n = jax.random.PRNGKey(3), config.estimator.histories, config.history
-    new, loss = learner.estimator_practice(state.estimator, fleets[0], state.replay, rng, 1, config)
-    d_rng, a_rng, h_rng, s_rng = jax.random.split(jax.random.split(rng, 1)[0], 4)
-    design = jax.random.randint(d_rng, (H,), 0, fleets[0].num_designs)
-    action = learner.replayed_actions(state.replay, a_rng, (H, n))
-    trajectory, mask = learner.simulated_histories(fleets[0], design, action, s_rng, config)
-    true = jnp.asarray(_plain_parameters(fleets[0].vertices[np.asarray(design)], config), jnp.float32)
-    held = learner.held_prefix(h_rng, H, n)
-    want, m = estimator.update(state.estimator, trajectory, mask, held, true, jnp.ones(H), config.estimator)
+
+    def rebuilt(reader, replay):
+        d_rng, a_rng, h_rng, s_rng = jax.random.split(jax.random.split(rng, 1)[0], 4)
+        design = jax.random.randint(d_rng, (H,), 0, fleets[0].num_designs)
+        action = learner.replayed_actions(replay, a_rng, (H, n))
+        trajectory, mask = learner.simulated_histories(fleets[0], design, action, s_rng, config)
+        held = learner.held_prefix(h_rng, H, n)
+        true = task.design_parameters(fleets[0].vertices[design], config.ranges)
+        return design, true, estimator.update(reader, trajectory, mask, held, true, jnp.ones(H), config.estimator)
+
+    practise = functools.partial(learner.estimator_practice, fleet=fleets[0], updates=1, config=config)
+    new, loss = jax.jit(lambda r, b: practise(r, replay=b, rng=rng))(state.estimator, state.replay)
+    design, true, (want, m) = jax.jit(rebuilt)(state.estimator, state.replay)
+    np.testing.assert_allclose(true, _plain_parameters(fleets[0].vertices[np.asarray(design)], config), rtol=1e-5)
     np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-4)
     for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
     assert not np.array_equal(jax.tree.leaves(new.params)[0], jax.tree.leaves(state.estimator.params)[0])
 
 
-def test_pretraining_practises_the_estimator_before_the_first_throw():
-    config, _, trainer = tiny("onestep", *SIMULATED, "estimator.pretrain=3")
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    assert int(optax.tree_utils.tree_get(state.estimator.opt_state, "count")) == 3
-    fresh = jax.jit(tiny("onestep", *SIMULATED)[2].init)(jax.random.PRNGKey(0))
-    assert int(optax.tree_utils.tree_get(fresh.estimator.opt_state, "count")) == 0
-    again = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    for a, b in zip(jax.tree.leaves(state.estimator), jax.tree.leaves(again.estimator)):
-        np.testing.assert_array_equal(a, b)
-
-
-def test_the_estimator_practises_on_planes_of_its_own_when_asked():
-    """With ``estimator.designs`` > 0 the practice throws come from a fleet drawn for it alone
-    (``ppt.host.practice_fleet``), which ``make_train`` insists on."""
+def test_the_estimator_practises_on_planes_of_its_own_before_the_first_throw():
+    """``estimator.pretrain`` practice steps in ``init``, deterministic in its key; with
+    ``estimator.designs`` > 0 on a fleet drawn for the estimator alone (``ppt.host.practice_fleet``),
+    which ``make_train`` insists on."""
     from ppt.host import practice_fleet
 
     config = override(preset("tiny", "onestep"), [*SIMULATED, "estimator.pretrain=1", "estimator.designs=3"])
@@ -1004,13 +999,18 @@ def test_the_estimator_practises_on_planes_of_its_own_when_asked():
         make_train(config, fleets[0])
     with pytest.raises(ValueError, match="asks for 0"):
         make_train(override(config, ["estimator.designs=0"]), fleets[0], practice=practice)
-    trainer = make_train(config, fleets[0], practice=practice)
-    pretrained = jax.jit(trainer.init)(jax.random.PRNGKey(0)).estimator
+    count = lambda reader: int(optax.tree_utils.tree_get(reader.opt_state, "count"))  # noqa: E731
+    init = jax.jit(make_train(config, fleets[0], practice=practice).init)
+    pretrained, again = init(jax.random.PRNGKey(0)).estimator, init(jax.random.PRNGKey(0)).estimator
+    for a, b in zip(jax.tree.leaves(pretrained), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(a, b)
     unpractised = override(config, ["estimator.pretrain=0"])
     start = jax.jit(make_train(unpractised, fleets[0], practice=practice).init)(jax.random.PRNGKey(0))
+    assert count(pretrained) == 1 and count(start.estimator) == 0
     key = jax.random.fold_in(jax.random.PRNGKey(0), 2)
+    practise = jax.jit(functools.partial(learner.estimator_practice, updates=1, config=config))
     for planes, same in ((practice, True), (fleets[0], False)):
-        want, _ = learner.estimator_practice(start.estimator, planes, start.replay, key, 1, config)
+        want, _ = practise(start.estimator, planes, start.replay, key)
         close = [
             np.allclose(a, b, rtol=1e-4, atol=1e-6)
             for a, b in zip(jax.tree.leaves(pretrained.params), jax.tree.leaves(want.params))
