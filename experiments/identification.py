@@ -3,11 +3,13 @@
     python experiments/identification.py --setting onestep --pools 1000 8000 --eval-seeds 1 2 3 \
         --json runs/identification.json [key=value ...]
 
-For each pool size P, P designs are drawn from the config's ranges (a key of their own, apart
-from the training and unseen planes), each thrown ``--throws`` times with uniform random actions,
-and the estimator of ``identity=estimate`` (``ppt.learn.estimator``, the config's ``estimator``
-sizes) is fitted to those throws: every Adam step takes ``--batch`` designs, n = ``history`` of
-their throws in a random order and the first k held, k uniform in 0..n. It is then read on
+For each pool size P, P designs are drawn from the config's ranges (``ppt.host.practice_fleet``:
+a key of their own, apart from the training and unseen planes), each thrown ``--throws`` times
+with uniform random actions (``ppt.host.bank_of_throws``), and the estimator of
+``identity=estimate`` (``ppt.learn.estimator``, the config's ``estimator`` sizes) practises on
+that bank as ``estimator.source=bank`` would (``ppt.learn.learner.estimator_practice``): every
+Adam step takes ``--batch`` designs, n = ``history`` of their throws in a random order and the
+first k held, k uniform in 0..n. It is then read on
 histories it never saw: fresh throws of the unseen planes of each ``eval_seed`` and of the first
 designs of its own pool. The JSON gives, per pool and per k, the squared error per parameter (in
 half-widths) pooled over histories and parameters; k = 0 is the estimator's prior, about 1/3 for
@@ -27,53 +29,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppt.config import configure, split_overrides, to_dict
-from ppt.host import build_fleets
-from ppt.learn import estimator, learner, task
+from ppt.config import configure, override, split_overrides, to_dict
+from ppt.host import bank_of_throws, build_fleets, practice_fleet
+from ppt.learn import estimator, learner
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
 from ppt.report import write_json
-from ppt.sim.model import Fleet, build_fleet
-from ppt.sim.plane import sample_designs
+from ppt.sim.model import Fleet
 from ppt.versions import versions
 
-POOL_TAG = 4  # the pool's designs: fold_in(PRNGKey(design_seed), POOL_TAG), apart from ppt.host.run_keys'
-CHUNK = 2048  # throws per simulation call
 
-
-def random_throws(fleet: Fleet, throws: int, rng: jax.Array, config: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Trajectories (D, throws, T, F) and masks (D, throws, T) of every design of ``fleet`` thrown
-    ``throws`` times with uniform random actions, simulated ``CHUNK`` throws at a time."""
-    D = fleet.num_designs
-    per = max(1, CHUNK // throws)
-    fly = jax.jit(functools.partial(learner.simulated_histories, config=config))
-    trajectories, masks = [], []
-    for i, start in enumerate(range(0, D, per)):
-        design = jnp.arange(start, min(D, start + per), dtype=jnp.int32)
-        key = jax.random.fold_in(rng, i)
-        action = jax.random.uniform(jax.random.fold_in(key, 1), (design.shape[0], throws, 3), minval=-1, maxval=1)
-        trajectory, mask = fly(fleet, design, action, key)
-        trajectories.append(np.asarray(trajectory))
-        masks.append(np.asarray(mask))
-    return np.concatenate(trajectories), np.concatenate(masks)
-
-
-def fit(reader, trajectory, mask, target, rng, steps: int, batch: int, config: TrainConfig):
-    """The estimator after ``steps`` Adam steps on random histories of n of each design's throws
-    (D, K, T, F), against its parameters (D, P); and the losses (steps,)."""
-    n = config.history
-    D, K = trajectory.shape[:2]
-
-    def one(reader, key):
-        d_rng, o_rng, h_rng = jax.random.split(key, 3)
-        design = jax.random.randint(d_rng, (batch,), 0, D)
-        order = jnp.argsort(jax.random.uniform(o_rng, (batch, K)), axis=1)[:, :n]
-        pick = lambda x: jnp.take_along_axis(x[design], order.reshape(batch, n, *(1,) * (x.ndim - 2)), 1)  # noqa: E731
-        held = learner.held_prefix(h_rng, batch, n)
-        ones = jnp.ones(batch, jnp.float32)
-        reader, m = estimator.update(reader, pick(trajectory), pick(mask), held, target[design], ones, config.estimator)
-        return reader, m["loss"]
-
-    return jax.lax.scan(one, reader, jax.random.split(rng, steps))
+def fit(reader, bank, rng, steps: int, config: TrainConfig):
+    """The estimator after ``steps`` practice steps on ``bank`` (``ppt.learn.learner.estimator_practice``,
+    ``estimator.histories`` histories each), in 20 jitted runs of steps; and their mean losses (20,)."""
+    practise = jax.jit(
+        functools.partial(learner.estimator_practice, replay=None, updates=max(1, steps // 20), config=config)
+    )
+    losses = []
+    for i in range(20):
+        reader, loss = practise(reader, bank, rng=jax.random.fold_in(rng, i))
+        losses.append(float(loss))
+    return reader, np.asarray(losses)
 
 
 def errors_by_held(reader, trajectory, mask, target, config: TrainConfig) -> np.ndarray:
@@ -91,14 +66,12 @@ def errors_by_held(reader, trajectory, mask, target, config: TrainConfig) -> np.
 def fresh_histories(fleet: Fleet, repeats: int, rng: jax.Array, config: TrainConfig):
     """``repeats`` histories of n new throws of every design of ``fleet``: (H, n, T, F), (H, n, T)
     and the designs' parameters (H, P)."""
-    trajectory, mask = random_throws(fleet, repeats * config.history, rng, config)
-    D = fleet.num_designs
-    shape = (D * repeats, config.history)
-    params = task.design_parameters(fleet.vertices, config.ranges)
+    bank = bank_of_throws(fleet, repeats * config.history, rng, config)
+    shape = (fleet.num_designs * repeats, config.history)
     return (
-        jnp.asarray(trajectory.reshape(*shape, *trajectory.shape[2:])),
-        jnp.asarray(mask.reshape(*shape, -1)),
-        jnp.repeat(params, repeats, axis=0),
+        bank.trajectory.reshape(*shape, *bank.trajectory.shape[2:]),
+        bank.mask.reshape(*shape, -1),
+        jnp.repeat(bank.target, repeats, axis=0),
     )
 
 
@@ -117,7 +90,9 @@ def main(argv=None) -> int:
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = parser.parse_args(options)
     try:
-        config = configure(args.preset, args.setting, [*overrides, "identity=estimate"])
+        config = configure(
+            args.preset, args.setting, [*overrides, "identity=estimate", f"estimator.histories={args.batch}"]
+        )
         if args.throws < config.history:
             raise ConfigError(f"--throws ({args.throws}) must be at least history ({config.history})")
     except ConfigError as err:
@@ -129,21 +104,16 @@ def main(argv=None) -> int:
     tests = {s: fresh_histories(f, args.repeats, jax.random.fold_in(rng, 100 + s), config) for s, f in unseen.items()}
     rows = []
     for pool_size in args.pools:
-        key = jax.random.fold_in(jax.random.PRNGKey(config.design_seed), POOL_TAG)
         t0 = time.perf_counter()
-        pool = build_fleet(sample_designs(key, pool_size, config.ranges), config.physics)
-        trajectory, mask = random_throws(pool, args.throws, jax.random.fold_in(rng, pool_size), config)
+        pool = practice_fleet(override(config, [f"estimator.designs={pool_size}"]))
+        bank = bank_of_throws(pool, args.throws, jax.random.fold_in(rng, pool_size), config)
         simulate_s = time.perf_counter() - t0
-        target = task.design_parameters(pool.vertices, config.ranges)
-        flat_t, flat_m = (
-            jnp.asarray(trajectory.reshape(-1, *trajectory.shape[2:])),
-            jnp.asarray(mask.reshape(-1, mask.shape[-1])),
+        flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+        reader = estimator.init(
+            jax.random.fold_in(rng, 1), flat(bank.trajectory), flat(bank.mask), bank.target.shape[-1], config.estimator
         )
-        reader = estimator.init(jax.random.fold_in(rng, 1), flat_t, flat_m, target.shape[-1], config.estimator)
         t0 = time.perf_counter()
-        fitter = jax.jit(functools.partial(fit, steps=args.steps, batch=args.batch, config=config))
-        reader, losses = fitter(reader, jnp.asarray(trajectory), jnp.asarray(mask), target, jax.random.fold_in(rng, 2))
-        losses = np.asarray(losses)
+        reader, losses = fit(reader, bank, jax.random.fold_in(rng, 2), args.steps, config)
         fit_s = time.perf_counter() - t0
         own = pool.take(jnp.arange(min(pool_size, config.eval_designs)))
         own_tests = fresh_histories(own, args.repeats, jax.random.fold_in(rng, 7), config)
@@ -151,7 +121,7 @@ def main(argv=None) -> int:
         pooled = np.mean(list(unseen_errors.values()), axis=0)
         row = {
             "pool": pool_size,
-            "final_loss": float(losses[-max(1, args.steps // 20) :].mean()),
+            "final_loss": float(losses[-1]),
             "error_pool_fresh": errors_by_held(reader, *own_tests, config).mean(-1).tolist(),
             "error_unseen": {str(s): e.mean(-1).tolist() for s, e in unseen_errors.items()},
             "error_unseen_mean": pooled.mean(-1).tolist(),

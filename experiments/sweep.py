@@ -31,7 +31,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ppt import checkpoint, report
 from ppt.config import PRESETS, configure, keys_help, split_overrides, to_dict
-from ppt.host import SPLITS, RunLog, build_fleets, load_vae, practice_fleet, run_chunks, run_keys, stage, to_host
+from ppt.host import SPLITS, RunLog, build_fleets, load_vae, practice_source, run_chunks, run_keys, stage, to_host
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
 from ppt.learn.learner import make_train
 from ppt.versions import versions
@@ -66,7 +66,7 @@ def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: 
     (stacked on a leading seed axis), the last evaluation's rewards, the wall time and the mesh."""
     process_zero = jax.process_index() == 0
     fleets = build_fleets(config, progress=process_zero)
-    trainer = make_train(config, fleets[0], load_vae(config), practice_fleet(config, progress=process_zero))
+    trainer = make_train(config, fleets[0], load_vae(config), practice_source(config, fleets[0], progress=process_zero))
     mesh = seed_mesh(len(seeds), devices)
     sharded = NamedSharding(mesh, PartitionSpec("seeds"))
     fleets = jax.device_put(fleets, NamedSharding(mesh, PartitionSpec()))  # every device holds the planes

@@ -10,6 +10,7 @@ import contextlib
 import csv
 import dataclasses
 import fcntl
+import functools
 import hashlib
 import re
 import time
@@ -19,10 +20,11 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ppt import checkpoint, oracle, report
-from ppt.learn import learner
+from ppt.learn import learner, task
 from ppt.learn import vae as vae_lib
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.sim.model import Fleet, build_fleet
@@ -119,6 +121,42 @@ def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
         return None
     with stage(f"building the MuJoCo models of {count} planes for the estimator to practise on", progress):
         return build_fleet(sample_designs(run_keys(config).practice_designs, count, config.ranges), config.physics)
+
+
+def bank_of_throws(
+    fleet: Fleet, throws: int, rng: jax.Array, config: TrainConfig, chunk: int = 2048
+) -> learner.PracticeBank:
+    """``throws`` throws of every design of ``fleet`` with uniform random actions, simulated about
+    ``chunk`` throws at a time (``learner.simulated_histories``), as a ``learner.PracticeBank``."""
+    per = max(1, chunk // throws)
+    fly = jax.jit(functools.partial(learner.simulated_histories, config=config))
+    trajectories, masks = [], []
+    for i, start in enumerate(range(0, fleet.num_designs, per)):
+        design = jnp.arange(start, min(fleet.num_designs, start + per), dtype=jnp.int32)
+        key = jax.random.fold_in(rng, i)
+        action = jax.random.uniform(jax.random.fold_in(key, 1), (design.shape[0], throws, 3), minval=-1, maxval=1)
+        trajectory, mask = fly(fleet, design, action, key)
+        trajectories.append(np.asarray(trajectory))
+        masks.append(np.asarray(mask))
+    return learner.PracticeBank(
+        trajectory=jnp.asarray(np.concatenate(trajectories)),
+        mask=jnp.asarray(np.concatenate(masks)),
+        target=task.design_parameters(fleet.vertices, config.ranges),
+    )
+
+
+def practice_source(config: TrainConfig, train_fleet: Fleet, progress: bool = False):
+    """What the estimator practises on (``learner.make_train``'s ``practice``): its own planes
+    (``practice_fleet``) or none, or with ``estimator.source=bank`` a bank of ``estimator.throws``
+    throws of each of them (of the training planes where it has none of its own)."""
+    fleet = practice_fleet(config, progress)
+    if config.identity != "estimate" or config.estimator.source != "bank":
+        return fleet
+    planes = train_fleet if fleet is None else fleet
+    message = f"simulating {config.estimator.throws} throws of each of {planes.num_designs} planes for the estimator"
+    with stage(message, progress):
+        key = jax.random.fold_in(run_keys(config).practice_designs, 1)
+        return bank_of_throws(planes, config.estimator.throws, key, config)
 
 
 def default_search() -> oracle.SearchConfig:

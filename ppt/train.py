@@ -39,7 +39,7 @@ from ppt.host import (
     build_fleets,
     default_search,
     load_vae,
-    practice_fleet,
+    practice_source,
     run_chunks,
     run_keys,
     sample_plane_sets,
@@ -236,7 +236,7 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     print(f"run folder: {run_dir}  ({config.setting}, {config.throws} throws, {jax.default_backend()})", flush=True)
     started = time.perf_counter()
     fleets = build_fleets(config, progress=True)
-    practice = practice_fleet(config, progress=True)
+    practice = practice_source(config, fleets[0], progress=True)
     planes_seconds = time.perf_counter() - started
     runner = Runner(config, run_dir, make_train(config, fleets[0], vae_state, practice), fleets)
     state, step = runner.restore(args.from_step) if args.resume else (None, 0)

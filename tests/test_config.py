@@ -69,6 +69,13 @@ def test_an_estimate_needs_throws_to_estimate_from():
     assert override(TrainConfig(), ["identity=estimate", "history=1"]).identity == "estimate"
     with pytest.raises(ConfigError, match="identity=estimate needs history >= 1"):
         override(TrainConfig(), ["identity=estimate", "history=0"])
+    banked = ["identity=estimate", "estimator.source=bank", "history=5"]
+    assert override(TrainConfig(), [*banked, "estimator.throws=5"]).estimator.throws == 5
+    with pytest.raises(ConfigError, match=r"estimator.throws \(4\) must be at least history \(5\)"):
+        override(TrainConfig(), [*banked, "estimator.throws=4"])
+    for bad in ("estimator.source=memory", "estimator.histories=0", "estimator.throws=0", "estimator.designs=-1"):
+        with pytest.raises(ConfigError):
+            override(TrainConfig(), ["identity=estimate", bad])
 
 
 def test_cli_reports_bad_config_in_one_line_without_compiling(capsys, tmp_path):

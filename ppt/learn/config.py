@@ -121,6 +121,11 @@ class TrainConfig:
             raise ConfigError(f"identity must be one of {IDENTITIES}, got {self.identity!r}")
         if self.identity == "estimate" and self.history == 0:
             raise ConfigError("identity=estimate needs history >= 1: it estimates the plane from its previous throws")
+        if self.identity == "estimate" and self.estimator.source == "bank" and self.estimator.throws < self.history:
+            raise ConfigError(
+                f"estimator.throws ({self.estimator.throws}) must be at least history ({self.history}):"
+                " a banked history is n throws of one plane"
+            )
         if self.design_draw not in DESIGN_DRAWS:
             raise ConfigError(f"design_draw must be one of {DESIGN_DRAWS}, got {self.design_draw!r}")
         if self.design_draw == "fresh" and self.setting == "onestep":

@@ -33,7 +33,7 @@ from flax import struct
 from ppt.learn.networks import MLP
 from ppt.learn.vae import Normalizer
 
-SOURCES = ("replay", "simulated")
+SOURCES = ("replay", "simulated", "bank")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +46,10 @@ class EstimatorConfig:
       recognize rather than to read. ``simulated``: ``updates`` Adam steps per training step, each
       on ``histories`` histories of the training planes thrown afresh with the agent's stored
       actions, so no history is seen twice; ``pretrain`` such steps with random actions come before
-      the first training step.
+      the first training step. ``bank``: the same steps on histories drawn from ``throws`` throws
+      of each plane with random actions, simulated once before training (``ppt.host.practice_source``):
+      n of a plane's throws in a random order, so many histories per plane for few flights (cheap
+      on a CPU), though not the agent's launches.
     designs: the planes it practises on: 0, the training planes; more, that many drawn from the
       ranges for it alone (``ppt.host.practice_fleet``), never thrown by the agent. Telling unseen
       planes takes thousands: a thousand are learned as a lookup.
@@ -60,6 +63,7 @@ class EstimatorConfig:
     updates: int = 1
     pretrain: int = 0
     designs: int = 0
+    throws: int = 10
 
     def __post_init__(self):
         if self.source not in SOURCES:
@@ -68,8 +72,8 @@ class EstimatorConfig:
             raise ValueError(
                 f"histories and updates must be >= 1 and pretrain >= 0, got {self.histories}, {self.updates}, {self.pretrain}"
             )
-        if self.designs < 0:
-            raise ValueError(f"designs must be >= 0, got {self.designs}")
+        if self.designs < 0 or self.throws < 1:
+            raise ValueError(f"designs must be >= 0 and throws >= 1, got {self.designs}, {self.throws}")
         if self.points < 2:
             raise ValueError(f"points must be >= 2, got {self.points}")
         if not self.hidden or min(self.hidden) < 1:

@@ -351,7 +351,33 @@ def estimator_update(
 def practices_estimator(config: TrainConfig) -> bool:
     """Whether the estimator learns from throws simulated for it (``estimator_practice``) rather
     than from the SAC batches' stored histories (``estimator_update``)."""
-    return config.identity == "estimate" and config.estimator.source == "simulated"
+    return config.identity == "estimate" and config.estimator.source != "replay"
+
+
+@struct.dataclass
+class PracticeBank:
+    """Throws of known planes simulated once for the estimator (``estimator.source=bank``)."""
+
+    trajectory: jax.Array  # (P, K, T, F) K throws of each of P planes
+    mask: jax.Array  # (P, K, T)
+    target: jax.Array  # (P, Q) the planes' ``task.design_parameters``
+
+    @property
+    def num_designs(self) -> int:
+        return int(self.target.shape[0])
+
+
+def bank_histories(bank: PracticeBank, rng: jax.Array, histories: int, n: int):
+    """Trajectories (H, n, T, F), masks (H, n, T) and targets (H, Q) of H random planes of
+    ``bank``, each history n of the plane's K throws without repeats, in a random order."""
+    d_rng, o_rng = jax.random.split(rng)
+    design = jax.random.randint(d_rng, (histories,), 0, bank.num_designs)
+    order = jnp.argsort(jax.random.uniform(o_rng, (histories, bank.trajectory.shape[1])), axis=1)[:, :n]
+
+    def pick(x):
+        return jnp.take_along_axis(x[design], order.reshape(histories, n, *(1,) * (x.ndim - 2)), axis=1)
+
+    return pick(bank.trajectory), pick(bank.mask), bank.target[design]
 
 
 def replayed_actions(replay: rb.Replay, rng: jax.Array, shape: tuple[int, ...]) -> jax.Array:
@@ -366,24 +392,29 @@ def replayed_actions(replay: rb.Replay, rng: jax.Array, shape: tuple[int, ...]) 
 
 def estimator_practice(
     estimator_state: estimator.EstimatorState,
-    fleet: Fleet,
-    replay: rb.Replay,
+    practice: Fleet | PracticeBank,
+    replay: rb.Replay | None,
     rng: jax.Array,
     updates: int,
     config: TrainConfig,
 ) -> tuple[estimator.EstimatorState, jax.Array]:
-    """``updates`` Adam steps of the estimator, each on ``estimator.histories`` new histories of
-    random training designs of ``fleet``: n throws each with actions the replay holds
-    (``replayed_actions``), the first k held, k uniform in 0..n (``held_prefix``). No history
-    comes twice, so the estimator can only fit what a plane's throws show of it; each step's loss
-    is its error on histories it never saw. Returns the mean loss too."""
+    """``updates`` Adam steps of the estimator, each on ``estimator.histories`` histories of known
+    planes, the first k of their n throws held, k uniform in 0..n (``held_prefix``): of random
+    designs of the fleet ``practice`` thrown afresh with actions the replay holds
+    (``replayed_actions``), so that no history comes twice and each step's loss is its error on
+    histories it never saw; or drawn from the bank ``practice`` (``bank_histories``; ``replay``
+    unused). Returns the mean loss too."""
     H, n = config.estimator.histories, config.history
 
     def one(reader, key):
         d_rng, a_rng, h_rng, s_rng = jax.random.split(key, 4)
-        design = jax.random.randint(d_rng, (H,), 0, fleet.num_designs)
-        trajectory, mask = simulated_histories(fleet, design, replayed_actions(replay, a_rng, (H, n)), s_rng, config)
-        target = task.design_parameters(fleet.vertices[design], config.ranges)
+        if isinstance(practice, PracticeBank):
+            trajectory, mask, target = bank_histories(practice, d_rng, H, n)
+        else:
+            design = jax.random.randint(d_rng, (H,), 0, practice.num_designs)
+            action = replayed_actions(replay, a_rng, (H, n))
+            trajectory, mask = simulated_histories(practice, design, action, s_rng, config)
+            target = task.design_parameters(practice.vertices[design], config.ranges)
         reader, m = estimator.update(
             reader, trajectory, mask, held_prefix(h_rng, H, n), target, jnp.ones(H, jnp.float32), config.estimator
         )
@@ -736,15 +767,20 @@ def make_train(
     """The pure training functions of ``config`` on the training designs ``fleet``.
 
     vae_init: a pretrained VAE; without one the VAE starts fresh (see ``init_state``).
-    practice: the ``estimator.designs`` planes the estimator practises on (``ppt.host.practice_fleet``),
-      needed exactly when that is > 0.
+    practice: what the estimator practises on (``ppt.host.practice_source``): the ``estimator.designs``
+      planes of its own, or (``estimator.source=bank``) a bank of throws of them or of the training
+      planes; None where it practises on ``fleet`` or not at all.
     """
     if fleet.num_designs != config.designs:
         raise ValueError(f"the fleet has {fleet.num_designs} designs, the config {config.designs}")
-    wanted = config.estimator.designs if config.identity == "estimate" else 0
-    if (practice.num_designs if practice is not None else 0) != wanted:
-        have = "none" if practice is None else f"{practice.num_designs} designs"
-        raise ValueError(f"the practice fleet has {have}, estimator.designs asks for {wanted}")
+    estimates, banked = config.identity == "estimate", config.estimator.source == "bank"
+    wanted = (config.estimator.designs or (config.designs if banked else 0)) if estimates else 0
+    have = practice.num_designs if practice is not None else 0
+    if have != wanted or (wanted and isinstance(practice, PracticeBank) != banked):
+        kind = "bank" if isinstance(practice, PracticeBank) else "fleet"
+        got = "none" if practice is None else f"a {kind} of {have} planes"
+        want = f"a {'bank' if banked else 'fleet'} of {wanted}" if wanted else "none"
+        raise ValueError(f"practice: got {got}, estimator.source and estimator.designs ask for {want}")
     init = functools.partial(init_state, fleet=fleet, config=config, vae_init=vae_init, practice=practice)
     chunk = functools.partial(run_chunk, fleet=fleet, config=config, practice=practice)
 

@@ -974,7 +974,7 @@ def test_estimator_practice_regresses_the_designs_of_new_throws():
         true = task.design_parameters(fleets[0].vertices[design], config.ranges)
         return design, true, estimator.update(reader, trajectory, mask, held, true, jnp.ones(H), config.estimator)
 
-    practise = functools.partial(learner.estimator_practice, fleet=fleets[0], updates=1, config=config)
+    practise = functools.partial(learner.estimator_practice, practice=fleets[0], updates=1, config=config)
     new, loss = jax.jit(lambda r, b: practise(r, replay=b, rng=rng))(state.estimator, state.replay)
     design, true, (want, m) = jax.jit(rebuilt)(state.estimator, state.replay)
     np.testing.assert_allclose(true, _plain_parameters(fleets[0].vertices[np.asarray(design)], config), rtol=1e-5)
@@ -995,9 +995,9 @@ def test_the_estimator_practises_on_planes_of_its_own_before_the_first_throw():
     practice = practice_fleet(config)
     assert practice.num_designs == 3
     assert practice_fleet(override(config, ["identity=vae"])) is None
-    with pytest.raises(ValueError, match="practice fleet has none"):
+    with pytest.raises(ValueError, match="got none"):
         make_train(config, fleets[0])
-    with pytest.raises(ValueError, match="asks for 0"):
+    with pytest.raises(ValueError, match="ask for none"):
         make_train(override(config, ["estimator.designs=0"]), fleets[0], practice=practice)
     count = lambda reader: int(optax.tree_utils.tree_get(reader.opt_state, "count"))  # noqa: E731
     init = jax.jit(make_train(config, fleets[0], practice=practice).init)
@@ -1016,3 +1016,59 @@ def test_the_estimator_practises_on_planes_of_its_own_before_the_first_throw():
             for a, b in zip(jax.tree.leaves(pretrained.params), jax.tree.leaves(want.params))
         ]
         assert all(close) == same
+
+
+BANKED = ("identity=estimate", "estimator.source=bank", "estimator.histories=8", "estimator.throws=6")
+
+
+def test_bank_histories_are_throws_of_one_plane_without_repeats():
+    P, K, T, n = 5, 4, 3, 3
+    ids = np.arange(P * K, dtype=np.float32).reshape(P, K)  # throw (p, k) is the number p * K + k throughout
+    bank = learner.PracticeBank(
+        trajectory=jnp.broadcast_to(jnp.asarray(ids)[:, :, None, None], (P, K, T, 2)),
+        mask=jnp.ones((P, K, T), bool).at[:, :, -1].set(jnp.asarray(ids % 2 == 0)),
+        target=jnp.arange(P, dtype=jnp.float32)[:, None] * jnp.ones((1, 2)),
+    )
+    trajectory, mask, target = (np.asarray(x) for x in learner.bank_histories(bank, jax.random.PRNGKey(0), 400, n))
+    throws = trajectory[:, :, 0, 0].astype(int)  # (H, n)
+    plane = throws // K
+    assert np.all(plane == plane[:, :1]) and np.all(target == plane[:, :1])  # one plane, its target
+    assert all(len(set(h)) == n for h in throws)  # no throw twice
+    np.testing.assert_array_equal(mask[:, :, -1], throws % 2 == 0)  # each throw's own mask
+    assert len(set(plane[:, 0])) == P and len({tuple(h) for h in throws}) > 100  # many planes, many orders
+
+
+def test_the_estimator_practises_on_a_bank_of_throws():
+    """``estimator.source=bank``: ``practice_source`` simulates ``estimator.throws`` random throws of
+    each training plane once, and every practice step draws its histories from that bank."""
+    from ppt.host import bank_of_throws, practice_source
+
+    config = override(preset("tiny", "onestep"), list(BANKED))
+    fleets = tiny("onestep", *SIMULATED)[1]
+    bank = practice_source(config, fleets[0])
+    assert isinstance(bank, learner.PracticeBank) and bank.trajectory.shape[:2] == (config.designs, 6)
+    np.testing.assert_allclose(bank.target, _plain_parameters(fleets[0].vertices, config), rtol=1e-5)
+    assert not np.allclose(bank.trajectory[0, 0], bank.trajectory[0, 1])  # six throws, not one six times
+    small = bank_of_throws(fleets[0], 6, jax.random.PRNGKey(0), config, chunk=6)  # one plane per flight call
+    whole = bank_of_throws(fleets[0], 6, jax.random.PRNGKey(0), config)
+    assert small.trajectory.shape == whole.trajectory.shape
+    with pytest.raises(ValueError, match="ask for a bank of"):
+        make_train(config, fleets[0])
+    with pytest.raises(ValueError, match="got a fleet"):
+        make_train(config, fleets[0], practice=fleets[0])
+    trainer = make_train(config, fleets[0], practice=bank)
+    state, metrics = run(trainer, config)
+    assert int(optax.tree_utils.tree_get(state.estimator.opt_state, "count")) == config.steps
+    assert np.all(np.isfinite(metrics["estimator_loss"]))
+    rng = jax.random.PRNGKey(4)
+    new, loss = jax.jit(functools.partial(learner.estimator_practice, updates=1, config=config))(
+        state.estimator, bank, state.replay, rng
+    )
+    d_rng, _, h_rng, _ = jax.random.split(jax.random.split(rng, 1)[0], 4)
+    trajectory, mask, target = learner.bank_histories(bank, d_rng, config.estimator.histories, config.history)
+    held = learner.held_prefix(h_rng, config.estimator.histories, config.history)
+    weight = jnp.ones(config.estimator.histories)
+    want, m = estimator.update(state.estimator, trajectory, mask, held, target, weight, config.estimator)
+    np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-4)
+    for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
