@@ -91,7 +91,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(options)
     try:
         config = configure(
-            args.preset, args.setting, [*overrides, "identity=estimate", f"estimator.histories={args.batch}"]
+            args.preset,
+            args.setting,
+            [*overrides, "identity=estimate", "estimator.source=bank", f"estimator.histories={args.batch}"],
         )
         if args.throws < config.history:
             raise ConfigError(f"--throws ({args.throws}) must be at least history ({config.history})")

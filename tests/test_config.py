@@ -73,6 +73,8 @@ def test_an_estimate_needs_throws_to_estimate_from():
     assert override(TrainConfig(), [*banked, "estimator.throws=5"]).estimator.throws == 5
     with pytest.raises(ConfigError, match=r"estimator.throws \(4\) must be at least history \(5\)"):
         override(TrainConfig(), [*banked, "estimator.throws=4"])
+    with pytest.raises(ConfigError, match="estimator.designs needs estimator.source=simulated or bank"):
+        override(TrainConfig(), ["identity=estimate", "estimator.designs=100"])
     for bad in ("estimator.source=memory", "estimator.histories=0", "estimator.throws=0", "estimator.designs=-1"):
         with pytest.raises(ConfigError):
             override(TrainConfig(), ["identity=estimate", bad])

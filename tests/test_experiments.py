@@ -339,3 +339,15 @@ def test_tuning_records_how_well_an_estimate_tells_unseen_and_training_planes(tm
     unseen, train = np.asarray(variant["estimate_error_unseen"]), np.asarray(variant["estimate_error_train"])
     assert unseen.shape == (2, 6) and train.shape == (6,) and np.all(unseen > 0) and np.all(train > 0)
     assert not np.allclose(unseen[0], unseen[1])  # each set's own planes
+
+
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
+def test_identification(tmp_path):
+    out = tmp_path / "identification.json"
+    args = ["--preset", "tiny", "--pools", "4", "--throws", "6", "--steps", "20", "--batch", "8", "--repeats", "1"]
+    assert script("identification").main([*args, "--eval-seeds", "1", "2", "--json", str(out)]) == 0
+    (row,) = _json(out)["rows"]
+    assert row["pool"] == 4 and sorted(row["error_unseen"]) == ["1", "2"]
+    assert len(row["error_unseen_mean"]) == len(row["error_pool_fresh"]) == 6  # 0..5 throws held (tiny: n = 5)
+    assert len(row["unseen_explained_per_parameter"]) == 16
+    assert _finite(row["final_loss"], row["error_unseen_mean"], row["error_pool_fresh"])

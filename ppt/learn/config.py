@@ -121,6 +121,10 @@ class TrainConfig:
             raise ConfigError(f"identity must be one of {IDENTITIES}, got {self.identity!r}")
         if self.identity == "estimate" and self.history == 0:
             raise ConfigError("identity=estimate needs history >= 1: it estimates the plane from its previous throws")
+        if self.identity == "estimate" and self.estimator.source == "replay" and self.estimator.designs:
+            raise ConfigError(
+                "estimator.designs needs estimator.source=simulated or bank: the replay holds only the training planes"
+            )
         if self.identity == "estimate" and self.estimator.source == "bank" and self.estimator.throws < self.history:
             raise ConfigError(
                 f"estimator.throws ({self.estimator.throws}) must be at least history ({self.history}):"

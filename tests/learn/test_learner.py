@@ -1040,8 +1040,9 @@ def test_bank_histories_are_throws_of_one_plane_without_repeats():
 
 def test_the_estimator_practises_on_a_bank_of_throws():
     """``estimator.source=bank``: ``practice_source`` simulates ``estimator.throws`` random throws of
-    each training plane once, and every practice step draws its histories from that bank."""
-    from ppt.host import bank_of_throws, practice_source
+    each training plane once, and every practice step, from ``init``'s on, draws its histories from
+    that bank."""
+    from ppt.host import practice_source
 
     config = override(preset("tiny", "onestep"), list(BANKED))
     fleets = tiny("onestep", *SIMULATED)[1]
@@ -1049,17 +1050,15 @@ def test_the_estimator_practises_on_a_bank_of_throws():
     assert isinstance(bank, learner.PracticeBank) and bank.trajectory.shape[:2] == (config.designs, 6)
     np.testing.assert_allclose(bank.target, _plain_parameters(fleets[0].vertices, config), rtol=1e-5)
     assert not np.allclose(bank.trajectory[0, 0], bank.trajectory[0, 1])  # six throws, not one six times
-    small = bank_of_throws(fleets[0], 6, jax.random.PRNGKey(0), config, chunk=6)  # one plane per flight call
-    whole = bank_of_throws(fleets[0], 6, jax.random.PRNGKey(0), config)
-    assert small.trajectory.shape == whole.trajectory.shape
     with pytest.raises(ValueError, match="ask for a bank of"):
         make_train(config, fleets[0])
     with pytest.raises(ValueError, match="got a fleet"):
         make_train(config, fleets[0], practice=fleets[0])
-    trainer = make_train(config, fleets[0], practice=bank)
-    state, metrics = run(trainer, config)
-    assert int(optax.tree_utils.tree_get(state.estimator.opt_state, "count")) == config.steps
-    assert np.all(np.isfinite(metrics["estimator_loss"]))
+    # the training step practises as with source=simulated (test above); here the bank in init
+    state = jax.jit(make_train(override(config, ["estimator.pretrain=2"]), fleets[0], practice=bank).init)(
+        jax.random.PRNGKey(0)
+    )
+    assert int(optax.tree_utils.tree_get(state.estimator.opt_state, "count")) == 2
     rng = jax.random.PRNGKey(4)
     new, loss = jax.jit(functools.partial(learner.estimator_practice, updates=1, config=config))(
         state.estimator, bank, state.replay, rng
