@@ -1,11 +1,11 @@
 """How well previous throws tell a plane: the design estimator trained on simulated throws.
 
     python experiments/identification.py --setting onestep --pools 1000 8000 --eval-seeds 1 2 3 \
-        --json runs/identification.json [key=value ...]
+        estimator.throws=10 --json runs/identification.json [key=value ...]
 
 For each pool size P, P designs are drawn from the config's ranges (``ppt.host.practice_fleet``:
-a key of their own, apart from the training and unseen planes), each thrown ``--throws`` times
-with uniform random actions (``ppt.host.bank_of_throws``), and the estimator of
+a key of their own, apart from the training and unseen planes), each thrown ``estimator.throws``
+times with uniform random actions (``ppt.host.bank_of_throws``), and the estimator of
 ``identity=estimate`` (``ppt.learn.estimator``, the config's ``estimator`` sizes) practises on
 that bank as ``estimator.source=bank`` would (``ppt.learn.learner.estimator_practice``): every
 Adam step takes ``--batch`` designs, n = ``history`` of their throws in a random order and the
@@ -80,7 +80,6 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="auto")
     parser.add_argument("--setting", choices=SETTINGS, default="onestep")
     parser.add_argument("--pools", type=int, nargs="+", default=[1000, 8000], help="designs the estimator learns from")
-    parser.add_argument("--throws", type=int, default=10, help="simulated throws per pool design")
     parser.add_argument("--steps", type=int, default=4000, help="Adam steps per pool")
     parser.add_argument("--batch", type=int, default=256, help="histories per Adam step")
     parser.add_argument("--repeats", type=int, default=10, help="held-out histories per evaluated design")
@@ -95,8 +94,6 @@ def main(argv=None) -> int:
             args.setting,
             [*overrides, "identity=estimate", "estimator.source=bank", f"estimator.histories={args.batch}"],
         )
-        if args.throws < config.history:
-            raise ConfigError(f"--throws ({args.throws}) must be at least history ({config.history})")
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -108,7 +105,7 @@ def main(argv=None) -> int:
     for pool_size in args.pools:
         t0 = time.perf_counter()
         pool = practice_fleet(override(config, [f"estimator.designs={pool_size}"]))
-        bank = bank_of_throws(pool, args.throws, jax.random.fold_in(rng, pool_size), config)
+        bank = bank_of_throws(pool, config.estimator.throws, jax.random.fold_in(rng, pool_size), config)
         simulate_s = time.perf_counter() - t0
         flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
         reader = estimator.init(

@@ -129,7 +129,7 @@ def bank_of_throws(
     """``throws`` throws of every design of ``fleet`` with uniform random actions, simulated about
     ``chunk`` throws at a time (``learner.simulated_histories``), as a ``learner.PracticeBank``."""
     per = max(1, chunk // throws)
-    fly = jax.jit(functools.partial(learner.simulated_histories, config=config))
+    fly = jax.jit(functools.partial(learner.simulated_histories, config=config))  # a config is not hashable
     trajectories, masks = [], []
     for i, start in enumerate(range(0, fleet.num_designs, per)):
         design = jnp.arange(start, min(fleet.num_designs, start + per), dtype=jnp.int32)

@@ -344,7 +344,7 @@ def test_tuning_records_how_well_an_estimate_tells_unseen_and_training_planes(tm
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_identification(tmp_path):
     out = tmp_path / "identification.json"
-    args = ["--preset", "tiny", "--pools", "4", "--throws", "6", "--steps", "20", "--batch", "8", "--repeats", "1"]
+    args = ["--preset", "tiny", "--pools", "4", "estimator.throws=6", "--steps", "20", "--batch", "8", "--repeats", "1"]
     assert script("identification").main([*args, "--eval-seeds", "1", "2", "--json", str(out)]) == 0
     (row,) = _json(out)["rows"]
     assert row["pool"] == 4 and sorted(row["error_unseen"]) == ["1", "2"]

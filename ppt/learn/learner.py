@@ -611,21 +611,16 @@ def env_step(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfi
 
 
 def train_step(
-    state: TrainState, fleet: Fleet, config: TrainConfig, practice: Fleet | None = None
+    state: TrainState, fleet: Fleet, config: TrainConfig, practice: Fleet | PracticeBank
 ) -> tuple[TrainState, dict]:
-    """One fused training step: throw and store, then SAC and VAE updates on the new replay; with
-    ``estimator.source=simulated`` the estimator practises on ``practice`` (default ``fleet``) first."""
+    """One fused training step: throw and store, then SAC and VAE updates on the new replay; where
+    the estimator practises (``practices_estimator``) it does so on ``practice`` first."""
     rng, env_rng, sac_rng, vae_rng = jax.random.split(state.rng, 4)
     state, metrics = env_step(state.replace(rng=rng), fleet, env_rng, config)
     if practices_estimator(config):  # before SAC, which reads its states with the estimator
         key = jax.random.fold_in(sac_rng, 1)
         reader, metrics["estimator_loss"] = estimator_practice(
-            state.estimator,
-            fleet if practice is None else practice,
-            state.replay,
-            key,
-            config.estimator.updates,
-            config,
+            state.estimator, practice, state.replay, key, config.estimator.updates, config
         )
         state = state.replace(estimator=reader)
     state, sac_metrics = sac_updates(state, sac_rng, config)
@@ -645,11 +640,12 @@ def init_state(
     fleet: Fleet,
     config: TrainConfig,
     vae_init: vae.VAEState | None = None,
-    practice: Fleet | None = None,
+    *,
+    practice: Fleet | PracticeBank,
 ) -> TrainState:
     """A fresh run. Without ``vae_init`` the VAE starts fresh, its normalization fitted to a first
     batch of random throws of the training designs; so is the estimator's (``identity=estimate``),
-    which then takes ``estimator.pretrain`` practice steps on ``practice`` (default ``fleet``)."""
+    which then takes ``estimator.pretrain`` practice steps on ``practice``."""
     sac_rng, vae_rng, env_rng, probe_rng, action_rng, state_rng = jax.random.split(rng, 6)
     estimates = config.identity == "estimate"
     if vae_init is None or estimates:
@@ -665,9 +661,7 @@ def init_state(
     replay = new_replay(config.replay_capacity, config)
     if estimates and config.estimator.pretrain:  # the empty replay: random actions
         key = jax.random.fold_in(rng, 2)
-        reader, _ = estimator_practice(
-            reader, fleet if practice is None else practice, replay, key, config.estimator.pretrain, config
-        )
+        reader, _ = estimator_practice(reader, practice, replay, key, config.estimator.pretrain, config)
     return TrainState(
         sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac),
         vae=vae_state,
@@ -755,14 +749,17 @@ def evaluate_estimates(
 
 
 def run_chunk(
-    state: TrainState, fleet: Fleet, config: TrainConfig, practice: Fleet | None = None
+    state: TrainState, fleet: Fleet, config: TrainConfig, practice: Fleet | PracticeBank
 ) -> tuple[TrainState, dict]:
     """``log_every`` training steps; metrics (log_every,) each."""
     return jax.lax.scan(lambda s, _: train_step(s, fleet, config, practice), state, None, length=config.log_every)
 
 
 def make_train(
-    config: TrainConfig, fleet: Fleet, vae_init: vae.VAEState | None = None, practice: Fleet | None = None
+    config: TrainConfig,
+    fleet: Fleet,
+    vae_init: vae.VAEState | None = None,
+    practice: Fleet | PracticeBank | None = None,
 ) -> Trainer:
     """The pure training functions of ``config`` on the training designs ``fleet``.
 
@@ -781,6 +778,7 @@ def make_train(
         got = "none" if practice is None else f"a {kind} of {have} planes"
         want = f"a {'bank' if banked else 'fleet'} of {wanted}" if wanted else "none"
         raise ValueError(f"practice: got {got}, estimator.source and estimator.designs ask for {want}")
+    practice = fleet if practice is None else practice  # where it practises on the training planes
     init = functools.partial(init_state, fleet=fleet, config=config, vae_init=vae_init, practice=practice)
     chunk = functools.partial(run_chunk, fleet=fleet, config=config, practice=practice)
 
