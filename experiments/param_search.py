@@ -100,9 +100,10 @@ def agent_fleets(fleet: Fleet) -> tuple[Fleet, Fleet]:
 
 def programs(config: TrainConfig, axes: Fleet):
     """init (keys (D, 2), fleets) -> states, chunk (states, fleets) -> (states, metrics (D, log_every)),
-    evaluate (states, fleets, rng) -> rewards (D, E, 1): the learner's functions vmapped over agents."""
-    init = jax.vmap(functools.partial(learner.init_state, config=config), in_axes=(0, axes))
-    chunk = jax.vmap(functools.partial(learner.run_chunk, config=config), in_axes=(0, axes))
+    evaluate (states, fleets, rng) -> rewards (D, E, 1): the learner's functions vmapped over agents,
+    an estimator practising on its agent's own plane."""
+    init = jax.vmap(lambda key, fleet: learner.init_state(key, fleet, config, practice=fleet), in_axes=(0, axes))
+    chunk = jax.vmap(lambda state, fleet: learner.run_chunk(state, fleet, config, fleet), in_axes=(0, axes))
     evaluate = jax.vmap(functools.partial(learner.evaluate, config=config), in_axes=(0, axes, None))
     return jax.jit(init), jax.jit(chunk, donate_argnums=0), jax.jit(evaluate)
 
