@@ -63,6 +63,9 @@ VARIANTS: dict[str, list[str]] = {
     "vae_latent_16": ["vae.latent=16"],
     # what the critic is asked to fit: minus log(1 + miss / scale), precise near the target
     "reward_log": ["reward_shape=log"],
+    # hindsight targets near each throw's own path: the critic learns the near misses
+    "relabel_near_0.5": ["relabel_near=0.5"],
+    "relabel_near_0.5_privileged": ["relabel_near=0.5", "identity=privileged"],
 }
 
 

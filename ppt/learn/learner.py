@@ -252,12 +252,25 @@ def uses_latent_table(config: TrainConfig) -> bool:
     )
 
 
+def relabel_targets(points: jax.Array, mask: jax.Array, rng: jax.Array, config: TrainConfig) -> jax.Array:
+    """(N, 3) new targets for throws of paths (N, T, 3) with masks (N, T): from the task's
+    distribution, a ``config.relabel_near`` share of them near each throw's own path."""
+    N = points.shape[0]
+    if not config.relabel_near:
+        return task.sample_targets(rng, N, config.task)
+    target_rng, near_rng, share_rng = jax.random.split(rng, 3)
+    near, usable = task.near_targets(points, mask, near_rng, config.relabel_spread, config.task)
+    take = usable & (jax.random.uniform(share_rng, (N,)) < config.relabel_near)
+    return jnp.where(take[:, None], near, task.sample_targets(target_rng, N, config.task))
+
+
 def relabel(
     replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: TrainConfig
 ) -> tuple[jax.Array, jax.Array]:
     """State task features (N, task_dim) and rewards (N,) of the transitions in ``slots`` (N,), a
     ``config.relabel`` fraction of them aimed at new targets from the task's distribution (none
-    without ``rng``: the stored ones).
+    without ``rng``: the stored ones), and a ``config.relabel_near`` share of those near the
+    throw's own path (``task.near_targets``).
 
     A throw's flight does not depend on its target, so its stored trajectory says what its launch
     would have scored against any target (``task.path_distance``); the next state does not depend
@@ -270,10 +283,11 @@ def relabel(
         return features, reward
     pick_rng, target_rng = jax.random.split(rng)
     N = slots.shape[0]
-    target = task.sample_targets(target_rng, N, config.task)
+    points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
+    target = relabel_targets(points, mask, target_rng, config)
     height = features[:, 0]
     launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
-    miss = task.path_distance(replay.trajectory[slots, :, :3], replay.mask[slots], target)
+    miss = task.path_distance(points, mask, target)
     new = features.at[:, : task.TASK_FEATURES].set(task.task_features(launch, target))
     swap = jax.random.uniform(pick_rng, (N,)) < config.relabel
     return jnp.where(swap[:, None], new, features), jnp.where(swap, -miss, reward)
