@@ -1071,3 +1071,19 @@ def test_the_estimator_practises_on_a_bank_of_throws():
     np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-4)
     for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_near_relabelling_aims_its_share_at_the_throws_own_paths():
+    r, _ = _relabel_replay(count=512)
+    slots = jnp.arange(512)
+    config = _config("onestep", relabel=1.0, relabel_near=0.5, relabel_spread=0.0)
+    features, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(4), config))
+    launch, target = _launch_and_target(features)
+    on_path = np.abs(reward) < 1e-4  # a target on the throw's own path
+    crosses = np.asarray(task.near_targets(r.trajectory[:, :, :3], r.mask, jax.random.PRNGKey(0), 0.0, config.task)[1])
+    assert 0.2 < crosses.mean() < 0.95  # the test's flights include both kinds
+    assert abs(on_path[crosses].mean() - 0.5) < 0.08 and not on_path[~crosses].any()
+    assert np.mean(task.in_target_region(target[on_path], config.task)) > 0.8
+    np.testing.assert_allclose(launch[:, 2], np.asarray(r.task)[:, 0])
+    far = np.asarray(learner.relabel(r, slots, jax.random.PRNGKey(4), _config("onestep", relabel=1.0))[1])
+    assert np.mean(np.abs(far) < 1e-4) < 0.02  # targets from the distribution rarely fall on a path
