@@ -66,6 +66,10 @@ VARIANTS: dict[str, list[str]] = {
     # hindsight targets near each throw's own path: the critic learns the near misses
     "relabel_near_0.5": ["relabel_near=0.5"],
     "relabel_near_0.5_privileged": ["relabel_near=0.5", "identity=privileged"],
+    # the yaw counted from the target's bearing: one map from distance to launch for every bearing
+    "target_frame": ["action_frame=target"],
+    "target_frame_privileged": ["action_frame=target", "identity=privileged"],
+    "target_frame_near_0.5_privileged": ["action_frame=target", "relabel_near=0.5", "identity=privileged"],
 }
 
 

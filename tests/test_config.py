@@ -56,6 +56,7 @@ def test_overrides_are_typed_and_nested():
         ("relabel_near=0.5", "relabel_near is a share of the relabelled targets: it needs relabel > 0"),
         ("relabel_near=2", "relabel_near must be a fraction in [0, 1], got 2"),
         ("relabel_spread=-1", "relabel_spread must be >= 0 metres"),
+        ("action_frame=plane", "action_frame must be one of ('world', 'target')"),
         ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
         ("reward_scale=0", "reward_scale must be > 0 metres"),
         ("reward_scale=-0.1", "reward_scale must be > 0 metres"),

@@ -26,6 +26,7 @@ SETTINGS = ("onestep", "multistep")
 DESIGN_DRAWS = ("store", "fresh")
 IDENTITIES = ("vae", "summary", "privileged", "estimate", "none")
 REWARD_SHAPES = ("linear", "log")
+ACTION_FRAMES = ("world", "target")
 
 
 class ConfigError(ValueError):
@@ -68,6 +69,11 @@ class TrainConfig:
       Both rank launches alike; ``log`` spreads the near misses and squeezes the far ones, so the
       critic's squared error weighs centimetres near a target as much as metres far from it.
       Metrics and evaluations report the miss either way.
+    action_frame: ``world`` (the paper: the launch yaw and the state's direction as they are) or
+      ``target`` (the yaw counted from the target's bearing, and the direction turned with it,
+      ``ppt.learn.task.task_features``). A throw turned about the vertical through its launch
+      flies the same path turned (no wind, flat ground, launches above the origin), so in the
+      target frame one map from distance and heights to a launch serves every bearing.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
@@ -98,6 +104,7 @@ class TrainConfig:
     relabel_near: float = 0.0
     relabel_spread: float = 0.2
     reward_shape: str = "linear"
+    action_frame: str = "world"
     reward_scale: float = 0.1
     vae_checkpoint: str = ""
     seed: int = 0
@@ -168,6 +175,8 @@ class TrainConfig:
             raise ConfigError("relabel_near is a share of the relabelled targets: it needs relabel > 0")
         if not (np.isfinite(self.relabel_spread) and self.relabel_spread >= 0):
             raise ConfigError(f"relabel_spread must be >= 0 metres, got {self.relabel_spread}")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ConfigError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.reward_shape not in REWARD_SHAPES:
             raise ConfigError(f"reward_shape must be one of {REWARD_SHAPES}, got {self.reward_shape!r}")
         if not (np.isfinite(self.reward_scale) and self.reward_scale > 0):

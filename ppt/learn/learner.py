@@ -25,6 +25,7 @@ each step: ``estimator_practice``), or nothing more.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -37,7 +38,7 @@ from ppt.learn import estimator, sac, task, vae
 from ppt.learn import replay as rb
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
-from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, launch_from_action, throw
+from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, Launch, launch_from_action, throw
 
 ACTION_DIM = 3
 LATENT_CHUNK = 1024  # replay slots per encoder call of latent_table
@@ -164,8 +165,9 @@ def observe(vae_state, estimator_state, features, trajectory, mask, available, c
 
 def state_task(fleet: Fleet, design: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig):
     """(B, ``task_dim``) what a state holds besides its history: the task features of each launch and
-    target (B, 3), and (``stores_design``) the parameters of designs ``design`` (B,) of ``fleet``."""
-    features = task.task_features(launch, target)
+    target (B, 3) in ``config.action_frame``, and (``stores_design``) the parameters of designs
+    ``design`` (B,) of ``fleet``."""
+    features = task.task_features(launch, target, config.action_frame)
     if not stores_design(config):
         return features
     return jnp.concatenate([features, task.design_parameters(fleet.vertices[design], config.ranges)], axis=-1)
@@ -266,8 +268,9 @@ def relabel_targets(points: jax.Array, mask: jax.Array, rng: jax.Array, config: 
 
 def relabel(
     replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: TrainConfig
-) -> tuple[jax.Array, jax.Array]:
-    """State task features (N, task_dim) and rewards (N,) of the transitions in ``slots`` (N,), a
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """State task features (N, task_dim), actions (N, 3) and rewards (N,) of the transitions in
+    ``slots`` (N,), a
     ``config.relabel`` fraction of them aimed at new targets from the task's distribution (none
     without ``rng``: the stored ones), and a ``config.relabel_near`` share of those near the
     throw's own path (``task.near_targets``).
@@ -276,11 +279,13 @@ def relabel(
     would have scored against any target (``task.path_distance``); the next state does not depend
     on it either (a new throw's target, or none). Launches are above the origin (``sample_launches``),
     so the stored launch height is the whole launch. A diverged throw (none in training so far) is
-    scored on the points it recorded before it diverged.
+    scored on the points it recorded before it diverged. In the ``target`` frame a new target
+    turns the yaw that the stored launch is read as (``frame_yaw``); a throw that no yaw within
+    the bounds would read as keeps its stored target.
     """
-    features, reward = replay.task[slots], replay.reward[slots]
+    features, action, reward = replay.task[slots], replay.action[slots], replay.reward[slots]
     if config.relabel == 0.0 or rng is None:
-        return features, reward
+        return features, action, reward
     pick_rng, target_rng = jax.random.split(rng)
     N = slots.shape[0]
     points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
@@ -288,9 +293,13 @@ def relabel(
     height = features[:, 0]
     launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
     miss = task.path_distance(points, mask, target)
-    new = features.at[:, : task.TASK_FEATURES].set(task.task_features(launch, target))
+    new = features.at[:, : task.TASK_FEATURES].set(task.task_features(launch, target, config.action_frame))
     swap = jax.random.uniform(pick_rng, (N,)) < config.relabel
-    return jnp.where(swap[:, None], new, features), jnp.where(swap, -miss, reward)
+    if config.action_frame == "target":
+        yaw = frame_yaw(replay.trajectory[slots], launch, target, config)
+        swap = swap & (jnp.abs(yaw) <= 1.0)
+        action = jnp.where(swap[:, None], action.at[:, 1].set(yaw), action)
+    return jnp.where(swap[:, None], new, features), action, jnp.where(swap, -miss, reward)
 
 
 def sac_batch(
@@ -330,11 +339,11 @@ def sac_batch(
         def state(stored, part):
             return task.observation(stored, z[:, part])
 
-    features, reward = relabel(replay, slots, rng, config)
+    features, action, reward = relabel(replay, slots, rng, config)
     obs = state(features, slice(0, n))
     next_obs = obs if config.setting == "onestep" else state(replay.next_task[slots], slice(1, None))
     return sac.Transitions(
-        obs=obs, action=replay.action[slots], next_obs=next_obs,
+        obs=obs, action=action, next_obs=next_obs,
         reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
         done=replay.done[slots],
         weight=fresh_weight(history, available[:, :n]) if reads_history(config) else jnp.ones(ids.shape, jnp.float32),
@@ -558,11 +567,32 @@ def advance_envs(envs: Envs, ids: jax.Array, done: jax.Array, fresh: Envs) -> En
     )
 
 
-def fly(fleet: Fleet, design, action, launch, target, config: TrainConfig) -> Flight:
-    """Throw designs ``design`` (B,) of ``fleet`` with policy actions in [-1, 1] (B, 3)."""
+def launch_of(action: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig) -> Launch:
+    """Launch states of policy actions in [-1, 1] (B, 3) from launch points at targets (B, 3): in
+    the ``target`` frame the yaw is counted from the target's bearing (``config.action_frame``)."""
     bounds = config.task.bounds
     physical = task.scale_action(action, bounds)
-    return throw(fleet.take(design), launch_from_action(physical, launch, bounds), target, config.flight)
+    if config.action_frame == "world":
+        return launch_from_action(physical, launch, bounds)
+    turned = physical.at[..., 1].add(task.bearing(launch, target))
+    return launch_from_action(turned, launch, dataclasses.replace(bounds, yaw=(-180.0, 180.0)))
+
+
+def frame_yaw(trajectory: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig) -> jax.Array:
+    """(N,) the yaw action in [-1, 1], in ``config.action_frame``, that launched throws of
+    trajectories (N, T, F) (its first point is the launch: the velocity's heading is the yaw) had
+    they been aimed at ``target`` (N, 3) from ``launch``; beyond [-1, 1] where no action could."""
+    velocity = trajectory[:, 0, 3:6]
+    yaw = jnp.rad2deg(jnp.arctan2(-velocity[:, 0], velocity[:, 1]))
+    if config.action_frame == "target":
+        yaw = yaw - task.bearing(launch, target)
+    low, high = config.task.bounds.yaw
+    return 2.0 * (yaw - low) / (high - low) - 1.0
+
+
+def fly(fleet: Fleet, design, action, launch, target, config: TrainConfig) -> Flight:
+    """Throw designs ``design`` (B,) of ``fleet`` with policy actions in [-1, 1] (B, 3)."""
+    return throw(fleet.take(design), launch_of(action, launch, target, config), target, config.flight)
 
 
 def simulated_histories(

@@ -102,9 +102,21 @@ def sample_launches(rng: jax.Array, count: int, config: TaskConfig) -> jax.Array
     return jnp.stack([jnp.zeros_like(h), jnp.zeros_like(h), h], axis=-1)
 
 
-def task_features(launch: jax.Array, target: jax.Array) -> jax.Array:
-    """(..., 6): launch height, target height, distance, L1-normalized direction."""
+def bearing(launch: jax.Array, target: jax.Array) -> jax.Array:
+    """(...,) the target's heading from the launch (degrees, in the launch yaw's sense: 0 along +y,
+    positive towards -x)."""
     delta = target - launch
+    return jnp.rad2deg(jnp.arctan2(-delta[..., 0], delta[..., 1]))
+
+
+def task_features(launch: jax.Array, target: jax.Array, frame: str = "world") -> jax.Array:
+    """(..., 6): launch height, target height, distance, L1-normalized direction; in the ``target``
+    frame the direction of the same target turned about the vertical onto the +y axis, so that
+    every bearing reads alike (``TrainConfig.action_frame``)."""
+    delta = target - launch
+    if frame == "target":
+        horizontal = jnp.linalg.norm(delta[..., :2], axis=-1)
+        delta = jnp.stack([jnp.zeros_like(horizontal), horizontal, delta[..., 2]], axis=-1)
     distance = jnp.linalg.norm(delta, axis=-1, keepdims=True)
     direction = delta / jnp.maximum(jnp.sum(jnp.abs(delta), axis=-1, keepdims=True), 1e-9)
     return jnp.concatenate([launch[..., 2:3], target[..., 2:3], distance, direction], axis=-1)

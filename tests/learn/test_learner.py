@@ -4,6 +4,7 @@ The unit tests build replays by hand (no simulator), so they say exactly which t
 refers to; the end-to-end tests fly tiny planes for a few steps.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -18,7 +19,7 @@ from ppt.host import build_fleets
 from ppt.learn import estimator, learner, sac, task, vae
 from ppt.learn import replay as rb
 from ppt.learn.learner import make_train, push_store
-from ppt.sim.throw import Flight
+from ppt.sim.throw import ActionBounds, Flight, launch_from_action
 
 POINTS, LATENT = 8, 4
 
@@ -135,6 +136,7 @@ def _relabel_replay(count=64, extra=2):
     t = np.linspace(0, 1, POINTS)[None, :, None]
     trajectory = np.zeros((count, POINTS, 10), np.float32)
     trajectory[..., :3] = launch[:, None] + t * (ends - launch)[:, None]
+    trajectory[..., 3:6] = (ends - launch)[:, None]  # the straight flight's velocity, in a second
     target = np.asarray(task.sample_targets(jax.random.PRNGKey(5), count, task.TaskConfig()))
     features = np.concatenate([task.task_features(launch, target), rng.normal(size=(count, extra))], axis=-1)
     r = rb.init(count, 2, 3, POINTS, 10, 6 + extra)
@@ -150,7 +152,7 @@ def test_relabelled_transitions_score_their_flights_against_new_targets():
     r, ends = _relabel_replay()
     slots = jnp.arange(64)
     config = _config("onestep", relabel=1.0)
-    features, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(0), config))
+    features, _, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(0), config))
     stored = np.asarray(r.task)
     np.testing.assert_array_equal(features[:, 6:], stored[:, 6:])  # what else a state holds is kept
     np.testing.assert_array_equal(features[:, 0], stored[:, 0])  # the launch height is the throw's own
@@ -173,7 +175,7 @@ def test_a_relabel_fraction_replaces_that_share_and_leaves_the_rest_as_stored():
     stored_features, stored_reward = np.asarray(r.task), np.asarray(r.reward)
     for fraction in (0.0, 0.3):
         config = _config("onestep", relabel=fraction)
-        features, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(2), config))
+        features, _, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(2), config))
         kept = np.all(features == stored_features, axis=-1)
         np.testing.assert_array_equal(reward[kept], stored_reward[kept])
         assert np.all(reward[~kept] != stored_reward[~kept])
@@ -1077,7 +1079,7 @@ def test_near_relabelling_aims_its_share_at_the_throws_own_paths():
     r, _ = _relabel_replay(count=512)
     slots = jnp.arange(512)
     config = _config("onestep", relabel=1.0, relabel_near=0.5, relabel_spread=0.0)
-    features, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(4), config))
+    features, _, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(4), config))
     launch, target = _launch_and_target(features)
     on_path = np.abs(reward) < 1e-4  # a target on the throw's own path
     crosses = np.asarray(task.near_targets(r.trajectory[:, :, :3], r.mask, jax.random.PRNGKey(0), 0.0, config.task)[1])
@@ -1085,5 +1087,50 @@ def test_near_relabelling_aims_its_share_at_the_throws_own_paths():
     assert abs(on_path[crosses].mean() - 0.5) < 0.08 and not on_path[~crosses].any()
     assert np.mean(task.in_target_region(target[on_path], config.task)) > 0.8
     np.testing.assert_allclose(launch[:, 2], np.asarray(r.task)[:, 0])
-    far = np.asarray(learner.relabel(r, slots, jax.random.PRNGKey(4), _config("onestep", relabel=1.0))[1])
+    far = np.asarray(learner.relabel(r, slots, jax.random.PRNGKey(4), _config("onestep", relabel=1.0))[2])
     assert np.mean(np.abs(far) < 1e-4) < 0.02  # targets from the distribution rarely fall on a path
+
+
+def test_in_the_target_frame_a_throw_flies_the_world_throw_turned_by_the_bearing():
+    config, fleets, _ = tiny("onestep", "action_frame=target")
+    world = dataclasses.replace(config, action_frame="world")
+    count = 6
+    design = jnp.arange(count) % fleets[0].num_designs
+    action = jax.random.uniform(jax.random.PRNGKey(0), (count, 3), minval=-0.8, maxval=0.8)
+    launch = task.sample_launches(jax.random.PRNGKey(1), count, config.task)
+    target = task.sample_targets(jax.random.PRNGKey(2), count, config.task)
+    framed = learner.launch_of(action, launch, target, config)
+    turned = task.scale_action(action, config.task.bounds).at[:, 1].add(task.bearing(launch, target))
+    as_world = launch_from_action(turned, launch, ActionBounds(yaw=(-180.0, 180.0)))  # past the bounds' 45
+    np.testing.assert_allclose(framed.velocity, as_world.velocity, atol=1e-5)
+    np.testing.assert_allclose(framed.quat, as_world.quat, atol=1e-6)
+    # the same throw at the same target turned about the vertical: the same miss, the path turned
+    turn = np.radians(40.0)
+    rotate = np.array([[np.cos(turn), -np.sin(turn), 0], [np.sin(turn), np.cos(turn), 0], [0, 0, 1]], np.float32)
+    one = learner.fly(fleets[0], design, action, launch, target, config)
+    other = learner.fly(fleets[0], design, action, launch, target @ rotate.T, config)
+    np.testing.assert_allclose(other.min_distance, one.min_distance, atol=2e-3)
+    np.testing.assert_allclose(other.landing_position, one.landing_position @ rotate.T, atol=1e-2)
+    yaw = learner.frame_yaw(one.trajectory, launch, target, config)  # the launch reads back as its action
+    np.testing.assert_allclose(yaw, action[:, 1], atol=1e-4)
+    assert np.abs(np.asarray(learner.frame_yaw(one.trajectory, launch, target, world)) - action[:, 1]).max() > 0.05
+
+
+def test_target_frame_relabelling_turns_the_yaw_with_the_new_target():
+    r, ends = _relabel_replay(count=512)
+    config = _config("onestep", relabel=1.0, action_frame="target")
+    rng = jax.random.PRNGKey(3)
+    features, action, reward = map(np.asarray, learner.relabel(r, jnp.arange(512), rng, config))
+    launch, _ = _launch_and_target(features)
+    target = np.asarray(learner.relabel_targets(r.trajectory[:, :, :3], r.mask, jax.random.split(rng)[1], config))
+    kept = np.all(features == np.asarray(r.task), axis=-1)
+    assert 0.02 < kept.mean() < 0.5  # some new targets lie too far round for any yaw in the bounds
+    np.testing.assert_array_equal(action[kept], np.asarray(r.action)[kept])
+    np.testing.assert_array_equal(action[:, [0, 2]], np.asarray(r.action)[:, [0, 2]])  # pitch and speed
+    heading = np.degrees(np.arctan2(-(ends - launch)[:, 0], (ends - launch)[:, 1]))
+    low, high = config.task.bounds.yaw
+    flown = task.bearing(launch, target) + low + (action[:, 1] + 1) / 2 * (high - low)
+    np.testing.assert_allclose(flown[~kept], heading[~kept], atol=1e-3)  # each launch as it flew
+    assert np.all(np.abs(action[~kept, 1]) <= 1)
+    np.testing.assert_allclose(features[~kept, :6], task.task_features(launch, target, "target")[~kept], rtol=1e-5)
+    np.testing.assert_allclose(reward[~kept], -task.path_distance(r.trajectory[:, :, :3], r.mask, target)[~kept])

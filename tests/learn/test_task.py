@@ -231,3 +231,23 @@ def test_near_targets_lie_on_the_path_inside_the_region_or_within_their_spread()
     short = path.copy()
     short[:, :, 1] *= 0.2  # every flight ends short of the region
     assert not np.asarray(task.near_targets(short, mask, jax.random.PRNGKey(1), 0.0, config)[1]).any()
+
+
+def test_the_bearing_is_the_targets_draw_angle_and_the_target_frame_ignores_it():
+    config = task.TaskConfig()
+    targets = np.asarray(task.sample_targets(jax.random.PRNGKey(6), 256, config))
+    launch = np.zeros_like(targets)
+    launch[:, 2] = 3.0
+    angle = np.degrees(np.arctan2(-targets[:, 0], targets[:, 1]))
+    np.testing.assert_allclose(task.bearing(launch, targets), angle, atol=1e-4)
+    world = np.asarray(task.task_features(launch, targets))
+    framed = np.asarray(task.task_features(launch, targets, "target"))
+    np.testing.assert_allclose(framed[:, :3], world[:, :3], rtol=1e-6)  # heights and distance are the same
+    turn = np.radians(np.random.default_rng(0).uniform(-180, 180, len(targets)))
+    turned = targets.copy()
+    turned[:, 0] = np.cos(turn) * targets[:, 0] - np.sin(turn) * targets[:, 1]
+    turned[:, 1] = np.sin(turn) * targets[:, 0] + np.cos(turn) * targets[:, 1]
+    np.testing.assert_allclose(task.task_features(launch, turned, "target"), framed, atol=1e-5)
+    ahead = np.stack([np.zeros(256), np.hypot(targets[:, 0], targets[:, 1]), targets[:, 2]], axis=-1)
+    np.testing.assert_allclose(task.task_features(launch, ahead), framed, atol=1e-5)  # as if dead ahead
+    assert np.abs(np.asarray(task.task_features(launch, turned))[:, 3:] - framed[:, 3:]).max() > 0.5
