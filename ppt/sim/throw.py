@@ -233,3 +233,26 @@ def upright(flight: Flight, max_bank_deg: float = 60.0) -> jax.Array:
     every valid recorded point: a flight that did not roll over. A diverged flight is not upright."""
     bank = jnp.abs(jnp.rad2deg(bank_angle(flight.trajectory[..., 6:10])))
     return jnp.all((bank < max_bank_deg) | ~flight.mask, axis=-1) & ~flight.diverged
+
+
+def launch_heading(trajectory: jax.Array) -> jax.Array:
+    """(...,) the heading (radians, in the launch yaw's sense) of trajectories' (..., T, 10) first
+    point's velocity: the launch's; 0 for a throw that never moved."""
+    velocity = trajectory[..., 0, 3:6]
+    return jnp.arctan2(-velocity[..., 0], velocity[..., 1])
+
+
+def turned(trajectory: jax.Array, angle: jax.Array) -> jax.Array:
+    """Trajectories (..., T, 10) turned about the vertical through the origin by ``angle`` (...,)
+    radians, in the yaw's sense: positions, velocities and attitudes alike. Flights are the same
+    turned (no wind, flat ground), so a throw turned by minus its ``launch_heading`` reads the
+    same whatever way it was thrown."""
+    c, s = jnp.cos(angle)[..., None], jnp.sin(angle)[..., None]
+
+    def turn(xy):  # (..., T, 2)
+        return jnp.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+
+    z_axis = jnp.array([0.0, 0.0, 1.0], trajectory.dtype)
+    quat = quat_mul(axis_angle(z_axis, angle)[..., None, :], trajectory[..., 6:10])
+    parts = [turn(trajectory[..., 0:2]), trajectory[..., 2:3], turn(trajectory[..., 3:5]), trajectory[..., 5:6], quat]
+    return jnp.concatenate(parts, axis=-1)

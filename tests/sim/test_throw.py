@@ -167,3 +167,19 @@ def test_bad_flight_configs_are_rejected():
         ActionBounds(pitch=(10.0, -10.0))
     with pytest.raises(ValueError, match="designs for"):
         throw(build_fleet(base_design()), launch_from_action(jnp.zeros((2, 3)), LAUNCH), TARGET)
+
+
+def test_a_launch_turned_about_the_vertical_flies_the_turned_trajectory():
+    from ppt.sim.throw import launch_heading, turned
+
+    actions = jnp.array([[8.0, -20.0, 7.0], [15.0, 10.0, 9.0]])
+    turn = jnp.array([0.7, -0.6])  # both turned launches within the yaw bounds
+    one = _throw_base(actions, config=FlightConfig(max_time=1.0))
+    other = _throw_base(actions.at[:, 1].add(jnp.rad2deg(turn)), config=FlightConfig(max_time=1.0))
+    np.testing.assert_allclose(launch_heading(one.trajectory), jnp.deg2rad(actions[:, 1]), atol=1e-6)
+    mine = turned(one.trajectory, turn)
+    np.testing.assert_allclose(mine[..., :6], other.trajectory[..., :6], atol=2e-4)
+    same_attitude = np.abs(np.sum(np.asarray(mine[..., 6:]) * np.asarray(other.trajectory[..., 6:]), -1))
+    np.testing.assert_allclose(same_attitude, 1.0, atol=1e-5)  # q and -q are one attitude
+    np.testing.assert_allclose(turned(mine, -turn), one.trajectory, atol=1e-5)
+    np.testing.assert_allclose(launch_heading(mine), launch_heading(other.trajectory), atol=1e-6)
