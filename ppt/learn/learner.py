@@ -38,7 +38,7 @@ from ppt.learn import estimator, sac, task, vae
 from ppt.learn import replay as rb
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
-from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, Launch, launch_from_action, throw
+from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, Launch, launch_from_action, launch_heading, throw
 
 ACTION_DIM = 3
 LATENT_CHUNK = 1024  # replay slots per encoder call of latent_table
@@ -270,10 +270,9 @@ def relabel(
     replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: TrainConfig
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """State task features (N, task_dim), actions (N, 3) and rewards (N,) of the transitions in
-    ``slots`` (N,), a
-    ``config.relabel`` fraction of them aimed at new targets from the task's distribution (none
-    without ``rng``: the stored ones), and a ``config.relabel_near`` share of those near the
-    throw's own path (``task.near_targets``).
+    ``slots`` (N,), a ``config.relabel`` fraction of them aimed at new targets from the task's
+    distribution (none without ``rng``: the stored ones), and a ``config.relabel_near`` share of
+    those near the throw's own path (``task.near_targets``).
 
     A throw's flight does not depend on its target, so its stored trajectory says what its launch
     would have scored against any target (``task.path_distance``); the next state does not depend
@@ -582,8 +581,7 @@ def frame_yaw(trajectory: jax.Array, launch: jax.Array, target: jax.Array, confi
     """(N,) the yaw action in [-1, 1], in ``config.action_frame``, that launched throws of
     trajectories (N, T, F) (its first point is the launch: the velocity's heading is the yaw) had
     they been aimed at ``target`` (N, 3) from ``launch``; beyond [-1, 1] where no action could."""
-    velocity = trajectory[:, 0, 3:6]
-    yaw = jnp.rad2deg(jnp.arctan2(-velocity[:, 0], velocity[:, 1]))
+    yaw = jnp.rad2deg(launch_heading(trajectory))
     if config.action_frame == "target":
         yaw = yaw - task.bearing(launch, target)
     low, high = config.task.bounds.yaw
