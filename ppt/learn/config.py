@@ -104,8 +104,8 @@ class TrainConfig:
     relabel_near: float = 0.0
     relabel_spread: float = 0.2
     reward_shape: str = "linear"
-    action_frame: str = "world"
     reward_scale: float = 0.1
+    action_frame: str = "world"
     vae_checkpoint: str = ""
     seed: int = 0
     log_every: int = 12

@@ -295,7 +295,7 @@ def relabel(
     new = features.at[:, : task.TASK_FEATURES].set(task.task_features(launch, target, config.action_frame))
     swap = jax.random.uniform(pick_rng, (N,)) < config.relabel
     if config.action_frame == "target":
-        yaw = frame_yaw(replay.trajectory[slots], launch, target, config)
+        yaw = frame_yaw(replay.trajectory[slots, :1], launch, target, config)  # the launch point reads it
         swap = swap & (jnp.abs(yaw) <= 1.0)
         action = jnp.where(swap[:, None], action.at[:, 1].set(yaw), action)
     return jnp.where(swap[:, None], new, features), action, jnp.where(swap, -miss, reward)
@@ -579,7 +579,7 @@ def launch_of(action: jax.Array, launch: jax.Array, target: jax.Array, config: T
 
 def frame_yaw(trajectory: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig) -> jax.Array:
     """(N,) the yaw action in [-1, 1], in ``config.action_frame``, that launched throws of
-    trajectories (N, T, F) (its first point is the launch: the velocity's heading is the yaw) had
+    trajectories (N, T >= 1, F) (its first point is the launch: the velocity's heading is the yaw) had
     they been aimed at ``target`` (N, 3) from ``launch``; beyond [-1, 1] where no action could."""
     yaw = jnp.rad2deg(launch_heading(trajectory))
     if config.action_frame == "target":

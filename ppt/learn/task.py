@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ppt.sim.plane import DesignRanges
+from ppt.sim.rotation import heading
 from ppt.sim.throw import ActionBounds, Flight
 
 TASK_FEATURES = 6  # z_initial, z_target, d, v (3)
@@ -71,7 +72,7 @@ def sample_targets(rng: jax.Array, count: int, config: TaskConfig) -> jax.Array:
 def in_target_region(target: jax.Array, config: TaskConfig) -> jax.Array:
     """(...,) whether targets (..., 3) lie where ``sample_targets`` draws them."""
     radius = jnp.linalg.norm(target[..., :2], axis=-1)
-    angle = jnp.rad2deg(jnp.arctan2(-target[..., 0], target[..., 1]))
+    angle = jnp.rad2deg(heading(target))
     checks = ((radius, config.radius), (angle, config.angle), (target[..., 2], config.height))
     return functools.reduce(jnp.logical_and, [(x >= lo) & (x <= hi) for x, (lo, hi) in checks])
 
@@ -105,8 +106,7 @@ def sample_launches(rng: jax.Array, count: int, config: TaskConfig) -> jax.Array
 def bearing(launch: jax.Array, target: jax.Array) -> jax.Array:
     """(...,) the target's heading from the launch (degrees, in the launch yaw's sense: 0 along +y,
     positive towards -x)."""
-    delta = target - launch
-    return jnp.rad2deg(jnp.arctan2(-delta[..., 0], delta[..., 1]))
+    return jnp.rad2deg(heading(target - launch))
 
 
 def task_features(launch: jax.Array, target: jax.Array, frame: str = "world") -> jax.Array:

@@ -42,6 +42,12 @@ def axis_angle(axis: jax.Array, angle: jax.Array) -> jax.Array:
     return jnp.concatenate([jnp.cos(half)[..., None], axis * jnp.sin(half)[..., None]], axis=-1)
 
 
+def heading(vector: jax.Array) -> jax.Array:
+    """(...,) the horizontal heading of vectors (..., 3), radians, in the launch yaw's sense: 0
+    along +y, positive towards -x; 0 for a vertical or zero vector."""
+    return jnp.arctan2(-vector[..., 0], vector[..., 1])
+
+
 def quat_integrate(q: jax.Array, omega: jax.Array, dt: jax.Array) -> jax.Array:
     """Rotate q by a body-frame angular velocity omega (3,) for dt (mju_quatIntegrate).
 

@@ -27,7 +27,7 @@ from flax import struct
 
 from ppt.sim.dynamics import step_fn
 from ppt.sim.model import Fleet
-from ppt.sim.rotation import axis_angle, bank_angle, quat_mul, quat_to_mat
+from ppt.sim.rotation import axis_angle, bank_angle, heading, quat_mul, quat_to_mat
 
 TRAJECTORY_FEATURES = 10  # position (3), velocity (3), orientation quaternion (4)
 
@@ -238,8 +238,7 @@ def upright(flight: Flight, max_bank_deg: float = 60.0) -> jax.Array:
 def launch_heading(trajectory: jax.Array) -> jax.Array:
     """(...,) the heading (radians, in the launch yaw's sense) of trajectories' (..., T, 10) first
     point's velocity: the launch's; 0 for a throw that never moved."""
-    velocity = trajectory[..., 0, 3:6]
-    return jnp.arctan2(-velocity[..., 0], velocity[..., 1])
+    return heading(trajectory[..., 0, 3:6])
 
 
 def turned(trajectory: jax.Array, angle: jax.Array) -> jax.Array:
