@@ -18,13 +18,16 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # --dist loadgroup: tests that share a session fixture (an xdist_group mark) run on one worker.
+# The tests compile hundreds of small programs, many of them again in another worker or a child
+# process: caching every compile, not only those over a second, saves a tenth of a cold run.
+TEST_CACHE := JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
 test: venv
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not smoke" --durations=15 tests
+	$(TEST_CACHE) $(BIN)/python -m pytest -n 2 --dist loadgroup -m "not smoke" --durations=15 tests
 
-# Every experiments/ script on a tiny setting (tests/test_experiments.py) and the slower clips: their compiles take
-# minutes, so make test runs only the ones that reuse its shared sweep.
+# Every experiments/ script on a tiny setting (tests/test_experiments.py), the slower clips and the slowest
+# integration tests (a smoke mark each): their compiles take minutes, so make test leaves them out.
 smoke: venv
-	$(BIN)/python -m pytest -n 2 -m smoke --durations=0 tests
+	$(TEST_CACHE) $(BIN)/python -m pytest -n 2 -m smoke --durations=0 tests
 
 lint: venv
 	$(BIN)/ruff check ppt experiments tests tools

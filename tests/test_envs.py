@@ -241,6 +241,7 @@ def test_brax_env_under_jit_vmap_and_brax_autoreset(setting):
         np.testing.assert_array_equal(state.obs["mask"].any(axis=-1), np.broadcast_to(want, (count, N)))
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_brax_sac_trains_on_the_brax_env():
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as sac

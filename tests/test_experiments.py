@@ -213,6 +213,7 @@ def test_tuning_compare_gives_t_intervals_and_paired_differences():
     assert got["ref"]["difference_to_reference"] == 0 and got["other"]["mean_over_sets"] == 3.0
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 @pytest.mark.xdist_group("tiny_sweep")
 def test_ablations_reproduce_the_sweep_they_run(tiny_sweep, tmp_path, capsys):
     # One variant, conftest's sweep itself (identity=vae is the default): its programs come from the
@@ -329,6 +330,7 @@ def test_paired_reads_a_sweeps_own_evaluations(tiny_sweep, tmp_path):
     assert got["difference"] == [0.0] * 4
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_tuning_records_how_well_an_estimate_tells_unseen_and_training_planes(tmp_path):
     tuning = script("tuning")
     out = tmp_path / "estimate.json"

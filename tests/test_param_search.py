@@ -26,6 +26,7 @@ def _fleet(config, count=2):
     return build_fleet(sample_designs(run_keys(config).train_designs, count, config.ranges), config.physics)
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 @pytest.mark.xdist_group("param_search")  # the tiny program compiles once, for both tests
 def test_script_writes_a_row_per_design_beside_its_best_launch(tmp_path):
     out = tmp_path / "ps.json"
@@ -52,6 +53,7 @@ def test_script_writes_a_row_per_design_beside_its_best_launch(tmp_path):
     assert (tmp_path / "param_search.png").stat().st_size > 0
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 @pytest.mark.xdist_group("param_search")
 def test_swapping_the_designs_swaps_the_agents():
     config = param_search.agent_config("tiny", 16, [])

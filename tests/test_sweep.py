@@ -33,6 +33,7 @@ def _sweep(out: Path, devices: int) -> None:
     assert done.returncode == 0, done.stderr[-3000:]
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 @pytest.mark.xdist_group("tiny_sweep")
 def test_sharded_sweep_matches_one_device(tiny_sweep, tmp_path):
     # The one-device reference is conftest's in-process sweep of the same seeds and config.

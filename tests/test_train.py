@@ -82,6 +82,7 @@ def _scalar_steps(folder: Path) -> list[tuple[str, int]]:
     return shown
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 @STRAIGHT
 def test_resume_from_an_earlier_checkpoint_reproduces_the_run(straight, tmp_path):
     run = tmp_path / "run"

@@ -325,7 +325,10 @@ def _state_for_vae(config, count):
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("envs, every, count, due", [(4, 8, 8, True), (4, 8, 12, False), (4, 2, 8, True)])
+@pytest.mark.parametrize(
+    "envs, every, count, due",
+    [(4, 8, 8, True), (4, 8, 12, False), pytest.param(4, 2, 8, True, marks=pytest.mark.smoke)],  # smoke: CI time
+)
 def test_vae_update_applies_adam_steps_on_the_due_throws(envs, every, count, due):
     config = _config("multistep", envs=envs, vae_update_every=every)
     state = _state_for_vae(config, count)
@@ -430,6 +433,7 @@ def test_train_is_init_then_every_chunk_in_one_program():
 K_ABOVE_ENVS = ("vae_update_every=8", "gradient_steps=0")  # one run for two paths
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_vae_learns_when_k_exceeds_the_parallel_throws():
     """The paper preset's path: one plane per step, a VAE step every k > envs throws."""
     config, _, trainer = tiny("multistep", *K_ABOVE_ENVS)
@@ -600,6 +604,7 @@ def test_sac_updates_take_g_steps_once_learning_starts(steps):
     assert all(np.isnan(float(v)) for v in metrics.values())
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_zero_gradient_steps_leave_the_agent_untouched():
     config, _, trainer = tiny("multistep", *K_ABOVE_ENVS)
     state, metrics = trained("multistep", *K_ABOVE_ENVS)
@@ -654,6 +659,7 @@ def test_missing_and_overwritten_throws_have_zero_latents():
     np.testing.assert_allclose(z[2], _encode_ids(v, r, [3, 4], config), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_training_planes_pass_the_design_filter():
     """design_filter > 0: the planes are the ones the filter kept, not the unfiltered draw."""
     from ppt.host import sample_plane_sets
@@ -756,7 +762,7 @@ def test_privileged_states_carry_the_design_parameters_in_training_and_evaluatio
     assert np.abs(expected[0] - expected[1]).max() > 0.1 and np.abs(expected).max() <= 1.5
 
 
-@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+@pytest.mark.parametrize("setting", ["onestep", pytest.param("multistep", marks=pytest.mark.smoke)])  # smoke: CI time
 def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_evaluation(setting, monkeypatch):
     """The agent sees the task, the estimator's reading of the throws it refers to and the share of
     them held: when it acts, when it evaluates and when SAC learns; the replay keeps the true design
@@ -954,6 +960,7 @@ def test_replayed_actions_are_the_agents_once_it_has_thrown():
     assert set(picked) == {0, 1, 2}
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_estimator_practice_regresses_the_designs_of_new_throws():
     """Each practice step simulates new histories of random training designs and takes one Adam
     step against those designs' parameters; with ``source=simulated`` a training step practises
@@ -986,6 +993,7 @@ def test_estimator_practice_regresses_the_designs_of_new_throws():
     assert not np.array_equal(jax.tree.leaves(new.params)[0], jax.tree.leaves(state.estimator.params)[0])
 
 
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_the_estimator_practises_on_planes_of_its_own_before_the_first_throw():
     """``estimator.pretrain`` practice steps in ``init``, deterministic in its key; with
     ``estimator.designs`` > 0 on a fleet drawn for the estimator alone (``ppt.host.practice_fleet``),

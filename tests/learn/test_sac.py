@@ -8,6 +8,9 @@ import pytest
 from ppt.learn import sac
 from ppt.learn.networks import Actor, Critics, sample_tanh_gaussian
 
+# Jitted once per shape and config: eager, each update's hundreds of small ops compile one by one.
+update = jax.jit(sac.update, static_argnums=3)
+init = jax.jit(sac.init, static_argnums=(1, 2, 3))
 CONFIG = sac.SACConfig(hidden=(64, 64), batch_size=128, learning_rate=1e-3)
 
 
@@ -33,11 +36,11 @@ def _bandit_batch(rng, n=128):
 
 
 def test_sac_learns_a_contextual_bandit():
-    state = sac.init(jax.random.PRNGKey(0), 3, 3, CONFIG)
+    state = init(jax.random.PRNGKey(0), 3, 3, CONFIG)
 
     def one(state, key):
         b_rng, u_rng = jax.random.split(key)
-        return sac.update(state, _bandit_batch(b_rng), u_rng, CONFIG)
+        return update(state, _bandit_batch(b_rng), u_rng, CONFIG)
 
     state, metrics = jax.jit(lambda s, k: jax.lax.scan(one, s, k))(state, jax.random.split(jax.random.PRNGKey(1), 1500))
     obs = jax.random.uniform(jax.random.PRNGKey(2), (256, 3), minval=-0.8, maxval=0.8)
@@ -51,12 +54,12 @@ def test_sac_learns_a_contextual_bandit():
 
 
 def test_targets_track_critics_by_tau_and_zero_weight_changes_nothing_in_the_critic():
-    state = sac.init(jax.random.PRNGKey(0), 3, 3, CONFIG)
+    state = init(jax.random.PRNGKey(0), 3, 3, CONFIG)
     batch = _bandit_batch(jax.random.PRNGKey(1))
-    new, _ = sac.update(state, batch, jax.random.PRNGKey(2), CONFIG)
+    new, _ = update(state, batch, jax.random.PRNGKey(2), CONFIG)
     for c, t_old, t_new in zip(*(jax.tree.leaves(x) for x in (new.critic, state.target_critic, new.target_critic))):
         np.testing.assert_allclose(t_new, CONFIG.tau * c + (1 - CONFIG.tau) * t_old, rtol=1e-5, atol=1e-7)
-    idle, _ = sac.update(state, batch.replace(weight=jnp.zeros(128)), jax.random.PRNGKey(2), CONFIG)
+    idle, _ = update(state, batch.replace(weight=jnp.zeros(128)), jax.random.PRNGKey(2), CONFIG)
     for a, b in zip(jax.tree.leaves(idle.critic), jax.tree.leaves(state.critic)):
         np.testing.assert_array_equal(a, b)
 
@@ -65,13 +68,13 @@ def test_terminal_transitions_regress_on_the_reward_alone():
     """With done, the critic's target is the reward: the loss is computable by hand. An inverted
     done mask would bootstrap the terminal transitions and move the loss away from it."""
     config = sac.SACConfig(hidden=(8,), learning_rate=1e-9)
-    state = sac.init(jax.random.PRNGKey(0), 3, 3, config)
+    state = init(jax.random.PRNGKey(0), 3, 3, config)
     batch = _bandit_batch(jax.random.PRNGKey(1), 16)
     q = Critics(config.hidden).apply({"params": state.critic}, batch.obs, batch.action)  # (2, 16)
     by_hand = 0.5 * float(jnp.sum(jnp.mean((q - batch.reward) ** 2, axis=1)))
-    _, done_metrics = sac.update(state, batch, jax.random.PRNGKey(2), config)
+    _, done_metrics = update(state, batch, jax.random.PRNGKey(2), config)
     np.testing.assert_allclose(float(done_metrics["critic_loss"]), by_hand, rtol=1e-5)
-    _, open_metrics = sac.update(state, batch.replace(done=jnp.zeros(16, bool)), jax.random.PRNGKey(2), config)
+    _, open_metrics = update(state, batch.replace(done=jnp.zeros(16, bool)), jax.random.PRNGKey(2), config)
     assert abs(float(open_metrics["critic_loss"]) - by_hand) > 1e-3 * by_hand
 
 
@@ -84,14 +87,14 @@ def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(target
     -log alpha (log pi(a | s) + target entropy), the target -|A| by default. Means are over the
     transitions of weight 1: all of them, or a single one."""
     config = sac.SACConfig(hidden=(8,), initial_temperature=0.7, target_entropy=target_entropy)
-    state = sac.init(jax.random.PRNGKey(0), 3, 3, config)
+    state = init(jax.random.PRNGKey(0), 3, 3, config)
     # Targets that differ from the critics (a Polyak step would leave them equal at init).
     state = state.replace(target_critic=jax.tree.map(lambda x: 1.3 * x + 0.05, state.target_critic))
     batch = _bandit_batch(jax.random.PRNGKey(1), 16)
     w = jnp.ones(16) if weights == "all" else (jnp.arange(16) == 5).astype(jnp.float32)
     batch = batch.replace(done=jnp.arange(16) % 4 == 0, next_obs=batch.obs[::-1], weight=w)
     rng = jax.random.PRNGKey(2)
-    new, metrics = sac.update(state, batch, rng, config)
+    new, metrics = update(state, batch, rng, config)
 
     actor, critics = Actor(config.hidden, 3), Critics(config.hidden)
     pi_rng, next_rng = jax.random.split(rng)
@@ -121,7 +124,7 @@ def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(target
 
 
 def test_sampled_actions_are_the_squashed_gaussians_and_the_mode_without_a_key():
-    state = sac.init(jax.random.PRNGKey(0), 3, 3, CONFIG)
+    state = init(jax.random.PRNGKey(0), 3, 3, CONFIG)
     obs = jax.random.uniform(jax.random.PRNGKey(1), (64, 3))
     mean, log_std = Actor(CONFIG.hidden, 3).apply({"params": state.actor}, obs)
     sampled = sac.act(state, obs, jax.random.PRNGKey(2), CONFIG)
