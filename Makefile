@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 
 # --dist loadgroup: tests that share a session fixture (an xdist_group mark) run on one worker.
 # The tests compile hundreds of small programs, many of them again in another worker or a child
-# process: caching every compile, not only those over a second, saves about half a minute of a cold run.
+# process: caching every compile, not only those over a second, saves roughly half a minute cold (docs/testing.md).
 TEST_CACHE := JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
 test: venv
 	$(TEST_CACHE) $(BIN)/python -m pytest -n 2 --dist loadgroup -m "not smoke" --durations=15 tests
