@@ -70,6 +70,9 @@ VARIANTS: dict[str, list[str]] = {
     "target_frame": ["action_frame=target"],
     "target_frame_privileged": ["action_frame=target", "identity=privileged"],
     "target_frame_near_0.5_privileged": ["action_frame=target", "relabel_near=0.5", "identity=privileged"],
+    # the critics regress the miss vector, smooth where the miss's cone has its kink
+    "miss_critic_frame": ["critic=miss", "action_frame=target"],
+    "miss_critic_frame_privileged": ["critic=miss", "action_frame=target", "identity=privileged"],
 }
 
 

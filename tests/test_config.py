@@ -57,6 +57,8 @@ def test_overrides_are_typed_and_nested():
         ("relabel_near=2", "relabel_near must be a fraction in [0, 1], got 2"),
         ("relabel_spread=-1", "relabel_spread must be >= 0 metres"),
         ("action_frame=plane", "action_frame must be one of ('world', 'target')"),
+        ("critic=q", "critic must be one of ('reward', 'miss')"),
+        ("critic=miss", "critic=miss needs setting=onestep"),  # TrainConfig's setting is multistep
         ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
         ("reward_scale=0", "reward_scale must be > 0 metres"),
         ("reward_scale=-0.1", "reward_scale must be > 0 metres"),

@@ -27,6 +27,7 @@ DESIGN_DRAWS = ("store", "fresh")
 IDENTITIES = ("vae", "summary", "privileged", "estimate", "none")
 REWARD_SHAPES = ("linear", "log")
 ACTION_FRAMES = ("world", "target")
+CRITICS = ("reward", "miss")
 
 
 class ConfigError(ValueError):
@@ -74,6 +75,11 @@ class TrainConfig:
       ``ppt.learn.task.task_features``). A throw turned about the vertical through its launch
       flies the same path turned (no wind, flat ground, launches above the origin), so in the
       target frame one map from distance and heights to a launch serves every bearing.
+    critic: what SAC's critics regress: ``reward`` (the paper: Q) or ``miss`` (one-step: the vector
+      from the target to the nearest point of the throw's path, in ``action_frame``, with Q the
+      learning reward of its length; ``ppt.learn.learner.miss_vectors``, ``ppt.learn.sac``'s
+      outcome critic). The miss is a cone in the launch, its kink where the best launch is; the
+      vector is smooth there, so a critic can place that launch more precisely.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
@@ -106,6 +112,7 @@ class TrainConfig:
     reward_shape: str = "linear"
     reward_scale: float = 0.1
     action_frame: str = "world"
+    critic: str = "reward"
     vae_checkpoint: str = ""
     seed: int = 0
     log_every: int = 12
@@ -177,6 +184,10 @@ class TrainConfig:
             raise ConfigError(f"relabel_spread must be >= 0 metres, got {self.relabel_spread}")
         if self.action_frame not in ACTION_FRAMES:
             raise ConfigError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
+        if self.critic not in CRITICS:
+            raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
+        if self.critic == "miss" and self.setting != "onestep":
+            raise ConfigError("critic=miss needs setting=onestep: a multistep Q holds the throws to come, not one miss")
         if self.reward_shape not in REWARD_SHAPES:
             raise ConfigError(f"reward_shape must be one of {REWARD_SHAPES}, got {self.reward_shape!r}")
         if not (np.isfinite(self.reward_scale) and self.reward_scale > 0):

@@ -38,10 +38,12 @@ from ppt.learn import estimator, sac, task, vae
 from ppt.learn import replay as rb
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
+from ppt.sim.rotation import heading, yaw_turn
 from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, Launch, launch_from_action, launch_heading, throw
 
 ACTION_DIM = 3
 LATENT_CHUNK = 1024  # replay slots per encoder call of latent_table
+MISS_DIM = 3  # a miss vector's numbers (``miss_vectors``)
 SAC_METRICS = ("critic_loss", "actor_loss", "temperature", "entropy", "q", "temperature_loss")
 
 
@@ -266,13 +268,42 @@ def relabel_targets(points: jax.Array, mask: jax.Array, rng: jax.Array, config: 
     return jnp.where(take[:, None], near, task.sample_targets(target_rng, N, config.task))
 
 
-def relabel(
-    replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: TrainConfig
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """State task features (N, task_dim), actions (N, 3) and rewards (N,) of the transitions in
-    ``slots`` (N,), a ``config.relabel`` fraction of them aimed at new targets from the task's
-    distribution (none without ``rng``: the stored ones), and a ``config.relabel_near`` share of
-    those near the throw's own path (``task.near_targets``).
+class Relabelled(NamedTuple):
+    """Transitions (N,) of ``relabel``: state task features, actions, rewards and the targets aimed at."""
+
+    features: jax.Array  # (N, task_dim)
+    action: jax.Array  # (N, 3)
+    reward: jax.Array  # (N,)
+    target: jax.Array  # (N, 3)
+
+
+def stored_targets(features: jax.Array, action: jax.Array, trajectory: jax.Array, config: TrainConfig) -> jax.Array:
+    """(N, 3) the targets that stored states were aimed at, read from their task features (N, S),
+    actions (N, 3) and trajectories (N, T >= 1, F): the distance and direction give the vector from
+    the launch to the target, and in the ``target`` frame the launch's heading less its yaw action
+    gives the bearing it was turned by."""
+    height = features[:, 0]
+    launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
+    direction = features[:, 3 : task.TASK_FEATURES]
+    delta = direction * (features[:, 2] / jnp.maximum(jnp.linalg.norm(direction, axis=-1), 1e-12))[:, None]
+    if config.action_frame == "target":
+        yaw = jnp.deg2rad(task.scale_action(action, config.task.bounds)[:, 1])
+        delta = yaw_turn(delta, launch_heading(trajectory) - yaw)
+    return launch + delta
+
+
+def miss_vectors(points: jax.Array, mask: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig):
+    """(N, 3) from targets (N, 3) to the nearest point of paths (N, T, 3) with masks (N, T), in
+    ``config.action_frame``: in the ``target`` frame turned as the target is onto the +y axis, so
+    that a miss to the left reads alike at every bearing. What ``critic=miss`` regresses."""
+    offset = task.path_offset(points, mask, target)
+    return offset if config.action_frame == "world" else yaw_turn(offset, -heading(target - launch))
+
+
+def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: TrainConfig) -> Relabelled:
+    """The transitions in ``slots`` (N,), a ``config.relabel`` fraction of them aimed at new
+    targets from the task's distribution (none without ``rng``: the stored ones), and a
+    ``config.relabel_near`` share of those near the throw's own path (``task.near_targets``).
 
     A throw's flight does not depend on its target, so its stored trajectory says what its launch
     would have scored against any target (``task.path_distance``); the next state does not depend
@@ -283,8 +314,9 @@ def relabel(
     the bounds would read as keeps its stored target.
     """
     features, action, reward = replay.task[slots], replay.action[slots], replay.reward[slots]
+    stored = stored_targets(features, action, replay.trajectory[slots, :1], config)
     if config.relabel == 0.0 or rng is None:
-        return features, action, reward
+        return Relabelled(features, action, reward, stored)
     pick_rng, target_rng = jax.random.split(rng)
     N = slots.shape[0]
     points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
@@ -298,7 +330,12 @@ def relabel(
         yaw = frame_yaw(replay.trajectory[slots, :1], launch, target, config)  # the launch point reads it
         swap = swap & (jnp.abs(yaw) <= 1.0)
         action = jnp.where(swap[:, None], action.at[:, 1].set(yaw), action)
-    return jnp.where(swap[:, None], new, features), action, jnp.where(swap, -miss, reward)
+    return Relabelled(
+        jnp.where(swap[:, None], new, features),
+        action,
+        jnp.where(swap, -miss, reward),
+        jnp.where(swap[:, None], target, stored),
+    )
 
 
 def sac_batch(
@@ -338,15 +375,34 @@ def sac_batch(
         def state(stored, part):
             return task.observation(stored, z[:, part])
 
-    features, action, reward = relabel(replay, slots, rng, config)
+    features, action, reward, target = relabel(replay, slots, rng, config)
     obs = state(features, slice(0, n))
     next_obs = obs if config.setting == "onestep" else state(replay.next_task[slots], slice(1, None))
+    outcome = None
+    if config.critic == "miss":
+        height = features[:, 0]
+        launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
+        outcome = miss_vectors(replay.trajectory[slots, :, :3], replay.mask[slots], launch, target, config)
     return sac.Transitions(
         obs=obs, action=action, next_obs=next_obs,
         reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
         done=replay.done[slots],
         weight=fresh_weight(history, available[:, :n]) if reads_history(config) else jnp.ones(ids.shape, jnp.float32),
+        outcome=outcome,
     )  # fmt: skip
+
+
+def critic_value(config: TrainConfig) -> Callable[[jax.Array], jax.Array] | None:
+    """With ``critic=miss``, Q of a predicted miss vector (..., 3): what the learner maximizes for
+    a throw that misses by its length (``task.learning_reward``); None where the critics predict Q."""
+    if config.critic != "miss":
+        return None
+
+    def value(miss: jax.Array) -> jax.Array:
+        length = jnp.sqrt(jnp.maximum(jnp.sum(miss**2, axis=-1), 1e-12))  # finite gradients at a hit
+        return task.learning_reward(-length, config.reward_shape, config.reward_scale)
+
+    return value
 
 
 # --- updates -------------------------------------------------------------------------------------
@@ -471,7 +527,7 @@ def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple
             ids = rb.sample(state.replay, s_rng, config.sac.batch_size)
             # folded, not split: without relabelling every other draw stays what it was
             batch = sac_batch(state.vae, state.replay, ids, config, table, jax.random.fold_in(key, 2), reader)
-            agent, m = sac.update(agent, batch, u_rng, config.sac)
+            agent, m = sac.update(agent, batch, u_rng, config.sac, critic_value(config))
             if reader is not None and not practices_estimator(config):
                 reader, m["estimator_loss"] = estimator_update(reader, state.replay, ids, config)
             return (agent, reader), m
@@ -705,7 +761,7 @@ def init_state(
         key = jax.random.fold_in(rng, 2)
         reader, _ = estimator_practice(reader, practice, replay, key, config.estimator.pretrain, config)
     return TrainState(
-        sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac),
+        sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac, MISS_DIM if config.critic == "miss" else None),
         vae=vae_state,
         replay=replay,
         plane_store=jnp.full((config.designs, n), rb.MISSING, jnp.int32),

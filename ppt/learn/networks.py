@@ -36,10 +36,12 @@ class Actor(nn.Module):
 
 
 class Critics(nn.Module):
-    """(obs (..., O), action (..., A)) -> Q values (count, ...), one independent MLP per critic."""
+    """(obs (..., O), action (..., A)) -> Q values (count, ...), one independent MLP per critic;
+    with ``outputs`` K, K numbers each (count, ..., K)."""
 
     hidden: Sequence[int]
     count: int = 2
+    outputs: int | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -51,7 +53,8 @@ class Critics(nn.Module):
             out_axes=0,
             axis_size=self.count,
         )
-        return ensemble(self.hidden, 1)(jnp.concatenate([obs, action], axis=-1))[..., 0]
+        out = ensemble(self.hidden, self.outputs or 1)(jnp.concatenate([obs, action], axis=-1))
+        return out[..., 0] if self.outputs is None else out
 
 
 def _log_one_minus_tanh_sq(u: jax.Array) -> jax.Array:

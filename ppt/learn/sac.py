@@ -7,11 +7,18 @@ scanned for G gradient steps inside a jitted training step.
 
 Transitions carry a ``weight`` (1 for a usable transition, 0 otherwise): losses are weighted
 means, so a replay sample whose inputs went stale can be dropped without changing shapes.
+
+Beyond stable-baselines3, an *outcome critic* for tasks whose every transition ends and whose
+reward is a known function of a recorded outcome: each critic regresses the outcome (K numbers
+per transition, ``Transitions.outcome``) instead of the reward, and Q is that function of its
+prediction (``update``'s ``value``). A smooth outcome is learned more precisely than a reward
+with a kink at its best action (minus a distance is a cone), and the actor climbs the same Q.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -61,6 +68,7 @@ class Transitions:
     next_obs: jax.Array  # (N, O)
     done: jax.Array  # (N,) bool: no bootstrap
     weight: jax.Array  # (N,) 0 or 1
+    outcome: jax.Array | None = None  # (N, K): what an outcome critic regresses
 
 
 @struct.dataclass
@@ -74,16 +82,17 @@ class SACState:
     temperature_opt: Any
 
 
-def _nets(config: SACConfig, action_dim: int) -> tuple[Actor, Critics]:
-    return Actor(config.hidden, action_dim), Critics(config.hidden)
+def _nets(config: SACConfig, action_dim: int, outcome_dim: int | None = None) -> tuple[Actor, Critics]:
+    return Actor(config.hidden, action_dim), Critics(config.hidden, outputs=outcome_dim)
 
 
 def _optimizer(config: SACConfig) -> optax.GradientTransformation:
     return optax.adam(config.learning_rate)
 
 
-def init(rng: jax.Array, obs_dim: int, action_dim: int, config: SACConfig) -> SACState:
-    actor, critics = _nets(config, action_dim)
+def init(rng: jax.Array, obs_dim: int, action_dim: int, config: SACConfig, outcome_dim: int | None = None) -> SACState:
+    """A fresh agent; with ``outcome_dim`` K its critics predict K outcomes, not Q (see the module)."""
+    actor, critics = _nets(config, action_dim, outcome_dim)
     a_rng, c_rng = jax.random.split(rng)
     actor_params = actor.init(a_rng, jnp.zeros((1, obs_dim)))["params"]
     critic_params = critics.init(c_rng, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))["params"]
@@ -121,10 +130,24 @@ def _target_entropy(config: SACConfig, action_dim: int) -> float:
     return -float(action_dim) if config.target_entropy is None else config.target_entropy
 
 
-def update(state: SACState, batch: Transitions, rng: jax.Array, config: SACConfig) -> tuple[SACState, dict]:
-    """One gradient step on temperature, critics and actor, then the Polyak target update."""
+def _outcome_dim(state: SACState) -> int:
+    return jax.tree.leaves(state.critic)[-1].shape[-1]  # the last layer's kernel (count, H, K)
+
+
+def update(
+    state: SACState,
+    batch: Transitions,
+    rng: jax.Array,
+    config: SACConfig,
+    value: Callable[[jax.Array], jax.Array] | None = None,
+) -> tuple[SACState, dict]:
+    """One gradient step on temperature, critics and actor, then the Polyak target update.
+
+    ``value``: for an outcome critic (``init``'s ``outcome_dim``), Q of predicted outcomes
+    (..., K) -> (...), which must be the reward of the outcome: the critics regress
+    ``batch.outcome`` and no transition bootstraps (every one ends; ``gamma`` is unused)."""
     action_dim = batch.action.shape[-1]
-    actor, critics = _nets(config, action_dim)
+    actor, critics = _nets(config, action_dim, None if value is None else _outcome_dim(state))
     opt = _optimizer(config)
     pi_rng, next_rng = jax.random.split(rng)
     w = batch.weight.astype(batch.reward.dtype)
@@ -145,16 +168,24 @@ def update(state: SACState, batch: Transitions, rng: jax.Array, config: SACConfi
     log_temperature = optax.apply_updates(state.log_temperature, t_update)
     temperature = jnp.exp(state.log_temperature)  # this step uses the temperature before its update
 
-    # Critics, towards the soft Bellman target of the target networks.
-    next_action, next_log_prob = policy(state.actor, batch.next_obs, next_rng)
-    next_q = jnp.min(critics.apply({"params": state.target_critic}, batch.next_obs, next_action), axis=0)
-    soft_next = next_q - temperature * next_log_prob
-    target = batch.reward + config.gamma * (1.0 - batch.done.astype(w.dtype)) * soft_next
+    q_of = (lambda prediction: prediction) if value is None else value  # noqa: E731
+    if value is None:  # critics towards the soft Bellman target of the target networks
+        next_action, next_log_prob = policy(state.actor, batch.next_obs, next_rng)
+        next_q = jnp.min(critics.apply({"params": state.target_critic}, batch.next_obs, next_action), axis=0)
+        soft_next = next_q - temperature * next_log_prob
+        target = batch.reward + config.gamma * (1.0 - batch.done.astype(w.dtype)) * soft_next
+    else:  # outcome critics towards the outcome
+        target = batch.outcome
     target = jax.lax.stop_gradient(target)
 
+    def squared_error(prediction):  # (count, N) or (count, N, K) -> (count, N)
+        error = (prediction - target) ** 2
+        return error if value is None else jnp.sum(error, axis=-1)
+
     def critic_loss(params):
-        q = critics.apply({"params": params}, batch.obs, batch.action)
-        return 0.5 * jnp.sum(jax.vmap(lambda qi: _weighted_mean((qi - target) ** 2, w))(q)), q
+        prediction = critics.apply({"params": params}, batch.obs, batch.action)
+        loss = 0.5 * jnp.sum(jax.vmap(lambda e: _weighted_mean(e, w))(squared_error(prediction)))
+        return loss, q_of(prediction)
 
     (c_loss, q), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
     c_update, critic_opt = opt.update(c_grad, state.critic_opt)
@@ -163,7 +194,7 @@ def update(state: SACState, batch: Transitions, rng: jax.Array, config: SACConfi
     # Actor, against the updated critics.
     def actor_loss(params):
         action, lp = policy(params, batch.obs, pi_rng)
-        q_pi = jnp.min(critics.apply({"params": critic}, batch.obs, action), axis=0)
+        q_pi = jnp.min(q_of(critics.apply({"params": critic}, batch.obs, action)), axis=0)
         return _weighted_mean(temperature * lp - q_pi, w), lp
 
     (a_loss, lp), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)

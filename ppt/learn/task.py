@@ -162,6 +162,18 @@ def scale_action(action: jax.Array, bounds: ActionBounds) -> jax.Array:
     return low + (jnp.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
 
 
+def _path_gaps(points: jax.Array, mask: jax.Array, target: jax.Array):
+    """From ``target`` to the launch point and to each segment's nearest point of a path: the
+    vectors (..., 3) and (..., T - 1, 3) and their lengths, an invalid segment's infinite."""
+    a, b = points[..., :-1, :], points[..., 1:, :]
+    ab, at = b - a, target[..., None, :] - a
+    t = jnp.clip(jnp.sum(at * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+    back = at - t[..., None] * ab  # from each segment's nearest point back to the target
+    first_back = target - points[..., 0, :]
+    gap = jnp.where(mask[..., 1:], jnp.linalg.norm(back, axis=-1), jnp.inf)
+    return -first_back, -back, jnp.linalg.norm(first_back, axis=-1), gap
+
+
 def path_distance(points: jax.Array, mask: jax.Array, target: jax.Array) -> jax.Array:
     """(...,) the least distance from ``target`` (..., 3) to the polyline through the valid points
     (..., T, 3) of a trajectory (masks (..., T), a prefix): the reward's miss recomputed from a
@@ -170,12 +182,17 @@ def path_distance(points: jax.Array, mask: jax.Array, target: jax.Array) -> jax.
     either way (a chord passes nearer or farther than the arc; centimetres at most for a glide).
     A throw with one valid point is that point's distance, and so is one with none (which no
     flight records: its launch point is always valid)."""
-    a, b = points[..., :-1, :], points[..., 1:, :]
-    ab, at = b - a, target[..., None, :] - a
-    t = jnp.clip(jnp.sum(at * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    segment = jnp.linalg.norm(at - t[..., None] * ab, axis=-1)
-    first = jnp.linalg.norm(target - points[..., 0, :], axis=-1)
-    return jnp.minimum(first, jnp.min(jnp.where(mask[..., 1:], segment, jnp.inf), axis=-1))
+    _, _, first, gap = _path_gaps(points, mask, target)
+    return jnp.minimum(first, jnp.min(gap, axis=-1))
+
+
+def path_offset(points: jax.Array, mask: jax.Array, target: jax.Array) -> jax.Array:
+    """(..., 3) from ``target`` (..., 3) to the nearest point of the polyline of ``path_distance``
+    (its length, up to rounding): which way the throw missed, as well as by how much."""
+    first, to_segment, first_gap, gap = _path_gaps(points, mask, target)
+    k = jnp.argmin(gap, axis=-1)[..., None, None]
+    nearest = jnp.take_along_axis(to_segment, k, axis=-2)[..., 0, :]
+    return jnp.where((first_gap <= jnp.min(gap, axis=-1))[..., None], first, nearest)
 
 
 def reward(flight: Flight, task: jax.Array) -> jax.Array:

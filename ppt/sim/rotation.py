@@ -48,6 +48,14 @@ def heading(vector: jax.Array) -> jax.Array:
     return jnp.arctan2(-vector[..., 0], vector[..., 1])
 
 
+def yaw_turn(vector: jax.Array, angle: jax.Array) -> jax.Array:
+    """Vectors (..., 3) turned about the vertical by ``angle`` (...) radians in the launch yaw's
+    sense: ``heading`` grows by ``angle``."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    x, y = vector[..., 0], vector[..., 1]
+    return jnp.stack([c * x - s * y, s * x + c * y, vector[..., 2]], axis=-1)
+
+
 def quat_integrate(q: jax.Array, omega: jax.Array, dt: jax.Array) -> jax.Array:
     """Rotate q by a body-frame angular velocity omega (3,) for dt (mju_quatIntegrate).
 

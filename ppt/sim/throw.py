@@ -27,7 +27,7 @@ from flax import struct
 
 from ppt.sim.dynamics import step_fn
 from ppt.sim.model import Fleet
-from ppt.sim.rotation import axis_angle, bank_angle, heading, quat_mul, quat_to_mat
+from ppt.sim.rotation import axis_angle, bank_angle, heading, quat_mul, quat_to_mat, yaw_turn
 
 TRAJECTORY_FEATURES = 10  # position (3), velocity (3), orientation quaternion (4)
 
@@ -246,12 +246,8 @@ def turned(trajectory: jax.Array, angle: jax.Array) -> jax.Array:
     radians, in the yaw's sense: positions, velocities and attitudes alike. Flights are the same
     turned (no wind, flat ground), so a throw turned by minus its ``launch_heading`` reads the
     same whatever way it was thrown."""
-    c, s = jnp.cos(angle)[..., None], jnp.sin(angle)[..., None]
-
-    def turn(xy):  # (..., T, 2)
-        return jnp.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], axis=-1)
-
     z_axis = jnp.array([0.0, 0.0, 1.0], trajectory.dtype)
     quat = quat_mul(axis_angle(z_axis, angle)[..., None, :], trajectory[..., 6:10])
-    parts = [turn(trajectory[..., 0:2]), trajectory[..., 2:3], turn(trajectory[..., 3:5]), trajectory[..., 5:6], quat]
+    each_point = angle[..., None]
+    parts = [yaw_turn(trajectory[..., 0:3], each_point), yaw_turn(trajectory[..., 3:6], each_point), quat]
     return jnp.concatenate(parts, axis=-1)

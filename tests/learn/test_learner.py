@@ -152,7 +152,7 @@ def test_relabelled_transitions_score_their_flights_against_new_targets():
     r, ends = _relabel_replay()
     slots = jnp.arange(64)
     config = _config("onestep", relabel=1.0)
-    features, _, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(0), config))
+    features, _, reward, _ = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(0), config))
     stored = np.asarray(r.task)
     np.testing.assert_array_equal(features[:, 6:], stored[:, 6:])  # what else a state holds is kept
     np.testing.assert_array_equal(features[:, 0], stored[:, 0])  # the launch height is the throw's own
@@ -175,7 +175,7 @@ def test_a_relabel_fraction_replaces_that_share_and_leaves_the_rest_as_stored():
     stored_features, stored_reward = np.asarray(r.task), np.asarray(r.reward)
     for fraction in (0.0, 0.3):
         config = _config("onestep", relabel=fraction)
-        features, _, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(2), config))
+        features, _, reward, _ = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(2), config))
         kept = np.all(features == stored_features, axis=-1)
         np.testing.assert_array_equal(reward[kept], stored_reward[kept])
         assert np.all(reward[~kept] != stored_reward[~kept])
@@ -573,6 +573,24 @@ def test_history_zero_trains_and_evaluates():
     for a, b in zip(jax.tree.leaves(state.vae), jax.tree.leaves(start.vae)):
         np.testing.assert_array_equal(a, b)
     assert int(state.vae_updates) == 0 and np.all(np.isnan(metrics["vae_loss"]))
+
+
+def test_a_miss_critic_regresses_each_throws_miss_vector_and_trains():
+    """``critic=miss``: the critics predict three numbers, the batch's outcomes are the misses its
+    rewards are minus the length of (a stored throw's per-step miss, a relabelled one's path
+    distance: centimetres apart), and the agent trains and evaluates."""
+    overrides = ("history=0", "critic=miss", "action_frame=target", "relabel=0.5")
+    config, fleets, trainer = tiny("onestep", *overrides)
+    state, metrics = trained("onestep", *overrides)
+    assert jax.tree.leaves(state.sac.critic)[-1].shape[-1] == learner.MISS_DIM
+    ran = np.isfinite(metrics["critic_loss"])
+    assert ran.any() and metrics["q"][ran].max() < 0  # Q is minus a length
+    ids = rb.sample(state.replay, jax.random.PRNGKey(0), 256)
+    batch = learner.sac_batch(state.vae, state.replay, ids, config, rng=jax.random.PRNGKey(1))
+    np.testing.assert_allclose(np.linalg.norm(batch.outcome, axis=-1), -np.asarray(batch.reward), atol=0.05)
+    assert np.abs(np.asarray(batch.outcome)).min(axis=0).max() < 1.0 and np.all(np.asarray(batch.outcome).std(0) > 0.1)
+    rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
+    assert np.all(np.isfinite(rewards))
 
 
 @pytest.mark.parametrize("identity", ["vae", "summary", "privileged", "none"])
@@ -1087,7 +1105,7 @@ def test_near_relabelling_aims_its_share_at_the_throws_own_paths():
     r, _ = _relabel_replay(count=512)
     slots = jnp.arange(512)
     config = _config("onestep", relabel=1.0, relabel_near=0.5, relabel_spread=0.0)
-    features, _, reward = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(4), config))
+    features, _, reward, _ = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(4), config))
     launch, target = _launch_and_target(features)
     on_path = np.abs(reward) < 1e-4  # a target on the throw's own path
     crosses = np.asarray(task.near_targets(r.trajectory[:, :, :3], r.mask, jax.random.PRNGKey(0), 0.0, config.task)[1])
@@ -1099,24 +1117,32 @@ def test_near_relabelling_aims_its_share_at_the_throws_own_paths():
     assert np.mean(np.abs(far) < 1e-4) < 0.02  # targets from the distribution rarely fall on a path
 
 
-def test_in_the_target_frame_a_throw_flies_the_world_throw_turned_by_the_bearing():
+@functools.cache
+def _turned_throws():
+    """Tiny planes thrown in the target frame at targets (6, 3), and the same throws at the
+    targets turned 40 degrees about the vertical (``rotate``)."""
     config, fleets, _ = tiny("onestep", "action_frame=target")
-    world = dataclasses.replace(config, action_frame="world")
     count = 6
     design = jnp.arange(count) % fleets[0].num_designs
     action = jax.random.uniform(jax.random.PRNGKey(0), (count, 3), minval=-0.8, maxval=0.8)
     launch = task.sample_launches(jax.random.PRNGKey(1), count, config.task)
     target = task.sample_targets(jax.random.PRNGKey(2), count, config.task)
+    turn = np.radians(40.0)
+    rotate = np.array([[np.cos(turn), -np.sin(turn), 0], [np.sin(turn), np.cos(turn), 0], [0, 0, 1]], np.float32)
+    one = learner.fly(fleets[0], design, action, launch, target, config)
+    other = learner.fly(fleets[0], design, action, launch, target @ rotate.T, config)
+    return config, action, launch, target, rotate, one, other
+
+
+def test_in_the_target_frame_a_throw_flies_the_world_throw_turned_by_the_bearing():
+    config, action, launch, target, rotate, one, other = _turned_throws()
+    world = dataclasses.replace(config, action_frame="world")
     framed = learner.launch_of(action, launch, target, config)
     turned = task.scale_action(action, config.task.bounds).at[:, 1].add(task.bearing(launch, target))
     as_world = launch_from_action(turned, launch, ActionBounds(yaw=(-180.0, 180.0)))  # past the bounds' 45
     np.testing.assert_allclose(framed.velocity, as_world.velocity, atol=1e-5)
     np.testing.assert_allclose(framed.quat, as_world.quat, atol=1e-6)
     # the same throw at the same target turned about the vertical: the same miss, the path turned
-    turn = np.radians(40.0)
-    rotate = np.array([[np.cos(turn), -np.sin(turn), 0], [np.sin(turn), np.cos(turn), 0], [0, 0, 1]], np.float32)
-    one = learner.fly(fleets[0], design, action, launch, target, config)
-    other = learner.fly(fleets[0], design, action, launch, target @ rotate.T, config)
     np.testing.assert_allclose(other.min_distance, one.min_distance, atol=2e-3)
     np.testing.assert_allclose(other.landing_position, one.landing_position @ rotate.T, atol=1e-2)
     yaw = learner.frame_yaw(one.trajectory, launch, target, config)  # the launch reads back as its action
@@ -1124,11 +1150,31 @@ def test_in_the_target_frame_a_throw_flies_the_world_throw_turned_by_the_bearing
     assert np.abs(np.asarray(learner.frame_yaw(one.trajectory, launch, target, world)) - action[:, 1]).max() > 0.05
 
 
+def test_a_stored_throw_tells_its_target_and_its_miss_vector_in_the_action_frame():
+    config, action, launch, target, rotate, one, other = _turned_throws()
+    world = dataclasses.replace(config, action_frame="world")
+    for frame in (config, world):  # the target read back from what the replay stores
+        features = task.task_features(launch, target, frame.action_frame)
+        np.testing.assert_allclose(learner.stored_targets(features, action, one.trajectory, frame), target, atol=1e-4)
+    framed = task.task_features(launch, target, "target")  # read as the world's, they lose the bearing
+    assert np.abs(np.asarray(learner.stored_targets(framed, action, one.trajectory, world)) - target).max() > 0.1
+    miss = np.asarray(learner.miss_vectors(one.trajectory[..., :3], one.mask, launch, target, config))
+    np.testing.assert_allclose(
+        np.linalg.norm(miss, axis=-1), task.path_distance(one.trajectory[..., :3], one.mask, target), rtol=1e-5
+    )
+    turned = learner.miss_vectors(other.trajectory[..., :3], other.mask, launch, target @ rotate.T, config)
+    np.testing.assert_allclose(turned, miss, atol=5e-3)  # in the target frame a turned throw misses alike
+    in_world = learner.miss_vectors(one.trajectory[..., :3], one.mask, launch, target, world)
+    other_world = learner.miss_vectors(other.trajectory[..., :3], other.mask, launch, target @ rotate.T, world)
+    np.testing.assert_allclose(other_world, np.asarray(in_world) @ rotate.T, atol=5e-3)  # in the world, turned
+    assert np.abs(np.asarray(in_world) - miss).max() > 0.05
+
+
 def test_target_frame_relabelling_turns_the_yaw_with_the_new_target():
     r, ends = _relabel_replay(count=512)
     config = _config("onestep", relabel=1.0, action_frame="target")
     rng = jax.random.PRNGKey(3)
-    features, action, reward = map(np.asarray, learner.relabel(r, jnp.arange(512), rng, config))
+    features, action, reward, _ = map(np.asarray, learner.relabel(r, jnp.arange(512), rng, config))
     launch, _ = _launch_and_target(features)
     target = np.asarray(learner.relabel_targets(r.trajectory[:, :, :3], r.mask, jax.random.split(rng)[1], config))
     kept = np.all(features == np.asarray(r.task), axis=-1)

@@ -1,4 +1,5 @@
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +11,7 @@ from ppt.learn.networks import Actor, Critics, sample_tanh_gaussian
 
 # Jitted once per shape and config: eager, each update's hundreds of small ops compile one by one.
 update = jax.jit(sac.update, static_argnums=3)
-init = jax.jit(sac.init, static_argnums=(1, 2, 3))
+init = jax.jit(sac.init, static_argnums=(1, 2, 3, 4))
 CONFIG = sac.SACConfig(hidden=(64, 64), batch_size=128, learning_rate=1e-3)
 
 
@@ -121,6 +122,56 @@ def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(target
     t_loss = -mean(jnp.log(alpha) * (log_prob + entropy_target))
     np.testing.assert_allclose(metrics["temperature_loss"], t_loss, rtol=1e-5)
     np.testing.assert_allclose(metrics["temperature"], alpha, rtol=1e-6)  # the step uses the temperature before it
+
+
+def _miss_value(miss):
+    return -jnp.linalg.norm(miss, axis=-1)
+
+
+def test_an_outcome_critic_regresses_the_outcome_and_the_actor_climbs_its_value():
+    """With ``value``, each critic predicts the outcome (here the bandit's miss vector, action less
+    context) and is regressed on it alone: no bootstrap, even where a transition does not end; the
+    actor minimizes alpha log pi - min_i value(prediction_i). Written out by hand."""
+    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7)
+    state = init(jax.random.PRNGKey(0), 3, 3, config, 3)
+    batch = _bandit_batch(jax.random.PRNGKey(1), 16)
+    batch = batch.replace(outcome=batch.action - batch.obs, done=jnp.arange(16) % 2 == 0, next_obs=batch.obs[::-1])
+    rng = jax.random.PRNGKey(2)
+    new, metrics = jax.jit(functools.partial(sac.update, value=_miss_value), static_argnums=3)(
+        state, batch, rng, config
+    )
+
+    actor, critics = Actor(config.hidden, 3), Critics(config.hidden, outputs=3)
+    pi_rng, _ = jax.random.split(rng)
+    prediction = critics.apply({"params": state.critic}, batch.obs, batch.action)  # (2, 16, 3)
+    assert prediction.shape == (2, 16, 3)
+    by_hand = 0.5 * float(jnp.sum(jnp.mean(jnp.sum((prediction - batch.outcome) ** 2, axis=-1), axis=1)))
+    np.testing.assert_allclose(metrics["critic_loss"], by_hand, rtol=1e-5)
+    np.testing.assert_allclose(metrics["q"], jnp.mean(_miss_value(prediction)), rtol=1e-5)
+    action, log_prob = sample_tanh_gaussian(pi_rng, *actor.apply({"params": state.actor}, batch.obs))
+    q_pi = _miss_value(critics.apply({"params": new.critic}, batch.obs, action)).min(axis=0)
+    np.testing.assert_allclose(metrics["actor_loss"], jnp.mean(0.7 * log_prob - q_pi), rtol=1e-5, atol=1e-6)
+    # the reward plays no part: another reward, the same update
+    _, other = jax.jit(functools.partial(sac.update, value=_miss_value), static_argnums=3)(
+        state, batch.replace(reward=batch.reward + 5.0), rng, config
+    )
+    np.testing.assert_allclose(other["critic_loss"], metrics["critic_loss"], rtol=1e-6)
+
+
+def test_an_outcome_critic_learns_the_contextual_bandit():
+    state = init(jax.random.PRNGKey(0), 3, 3, CONFIG, 3)
+    step = functools.partial(sac.update, config=CONFIG, value=_miss_value)
+
+    def one(state, key):
+        b_rng, u_rng = jax.random.split(key)
+        batch = _bandit_batch(b_rng)
+        return step(state, batch.replace(outcome=batch.action - batch.obs), u_rng)
+
+    state, metrics = jax.jit(lambda s, k: jax.lax.scan(one, s, k))(state, jax.random.split(jax.random.PRNGKey(1), 1500))
+    obs = jax.random.uniform(jax.random.PRNGKey(2), (256, 3), minval=-0.8, maxval=0.8)
+    error = jnp.linalg.norm(sac.act(state, obs, None, CONFIG) - obs, axis=-1)
+    assert float(error.mean()) < 0.15  # the value critic's test asks < 0.25 x random's (about 1.1)
+    assert np.all(np.isfinite(metrics["critic_loss"])) and metrics["critic_loss"][-1] < 0.1 * metrics["critic_loss"][0]
 
 
 def test_sampled_actions_are_the_squashed_gaussians_and_the_mode_without_a_key():

@@ -200,6 +200,22 @@ def test_path_distance_is_the_least_distance_to_the_path_through_the_valid_point
     assert float(task.path_distance(line, jnp.array([True, True, False]), jnp.array([4.0, 9.0, 0]))) == 9.0
 
 
+def test_path_offset_points_from_the_target_to_the_nearest_point_of_the_path():
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(4, 7, 3)).cumsum(axis=-2).astype(np.float32)
+    mask = np.arange(7) < np.array([7, 4, 1, 2])[:, None]
+    target = rng.normal(size=(4, 3)).astype(np.float32) * 2
+    offset = np.asarray(task.path_offset(jnp.asarray(points), jnp.asarray(mask), jnp.asarray(target)))
+    distance = np.asarray(task.path_distance(jnp.asarray(points), jnp.asarray(mask), jnp.asarray(target)))
+    np.testing.assert_allclose(np.linalg.norm(offset, axis=-1), distance, rtol=1e-5)
+    for i in range(4):  # where it points is on the path
+        assert _dense_distance(points[i], mask[i], target[i] + offset[i]) < 2e-3
+    np.testing.assert_allclose(offset[2], points[2, 0] - target[2], rtol=1e-6)  # one point: that point
+    line, held = jnp.array([[0.0, 0, 0], [4.0, 0, 0], [4.0, 9, 0]]), jnp.array([True, True, False])
+    np.testing.assert_allclose(task.path_offset(line, held, jnp.array([1.5, 1.0, 0])), [0.0, -1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(task.path_offset(line, held, jnp.array([-1.0, 0.5, 0])), [1.0, -0.5, 0.0], atol=1e-6)
+
+
 def test_the_target_region_is_where_targets_are_drawn():
     config = task.TaskConfig()
     targets = np.asarray(task.sample_targets(jax.random.PRNGKey(3), 512, config))
