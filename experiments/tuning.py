@@ -76,15 +76,37 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
+def unseen_misses(sets: list[dict]) -> dict:
+    """The last throw's mean miss per unseen-plane set (pooled and per seed) and every throw's."""
+    return {
+        "unseen_mean_miss": [s["agent_mean_miss"][-1] for s in sets],
+        "unseen_seed_means": [[m[-1] for m in s["agent_seed_means"]] for s in sets],
+        "per_throw_unseen": [s["agent_mean_miss"] for s in sets],
+    }
+
+
 def variant_result(
-    name: str, config, seeds: list[int], eval_seeds: list[int], out: Path, overrides: list[str] | None = None
+    name: str,
+    config,
+    seeds: list[int],
+    eval_seeds: list[int],
+    out: Path,
+    overrides: list[str] | None = None,
+    refine_steps: int = 0,
 ) -> dict:
     """Train ``config``'s seeds and evaluate them: per unseen-plane set and on the training planes,
     the mean miss of the last throw (metres, pooled over seeds and episodes) and each seed's.
-    ``overrides``: the variant's own, for the record (default ``VARIANTS[name]``)."""
+    ``overrides``: the variant's own, for the record (default ``VARIANTS[name]``). With
+    ``refine_steps`` (``critic=miss``), the same agents again with their launches refined on
+    their critics (``TrainConfig.refine_steps``), under ``refined``."""
     started = time.perf_counter()
     states, evals, train_seconds, _ = run_sweep(config, seeds, out / name)
     sets = [evaluation_set(dataclasses.replace(config, eval_seed=e), states, None) for e in eval_seeds]
+    refined = {}
+    if refine_steps:
+        again = dataclasses.replace(config, refine_steps=refine_steps)
+        runs = [evaluation_set(dataclasses.replace(again, eval_seed=e), states, None) for e in eval_seeds]
+        refined = {"refined": {"refine_steps": refine_steps, **unseen_misses(runs)}}
     train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
     estimates = {}
     if config.identity == "estimate":  # how well the history tells unseen planes, and the training planes
@@ -95,12 +117,11 @@ def variant_result(
         }
     return {
         "overrides": VARIANTS[name] if overrides is None else overrides,
-        "unseen_mean_miss": [s["agent_mean_miss"][-1] for s in sets],
-        "unseen_seed_means": [[m[-1] for m in s["agent_seed_means"]] for s in sets],
+        **unseen_misses(sets),
         "train_mean_miss": float(train_miss.mean()),
         "train_seed_means": train_miss.mean(axis=1).tolist(),
-        "per_throw_unseen": [s["agent_mean_miss"] for s in sets],
         **estimates,
+        **refined,
         "train_seconds": train_seconds,
         "seconds": time.perf_counter() - started,
         "config": to_dict(config),
@@ -195,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="the sweeps' folder (default runs/tuning-<time>)")
     p.add_argument("--json", type=Path, help="write the results here (rewritten after every variant)")
     p.add_argument("--table", type=Path, nargs="+", help="print the table of these result files and stop")
+    p.add_argument(
+        "--refine-steps", type=int, default=0, help="critic=miss: also evaluate the agents with refined launches"
+    )
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
     if args.table:
@@ -202,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         configs = {n: configure(args.preset, args.setting, overrides + VARIANTS[n]) for n in args.variants}
+        for config in configs.values():  # refused now, not after the training
+            dataclasses.replace(config, refine_steps=args.refine_steps)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -209,9 +235,11 @@ def main(argv: list[str] | None = None) -> int:
     result = {"setting": args.setting, "preset": args.preset, "overrides": overrides, "seeds": args.seeds,
               "eval_seeds": args.eval_seeds, "variants": {}, "versions": versions()}  # fmt: skip
     for name, config in configs.items():
-        result["variants"][name] = variant_result(name, config, args.seeds, args.eval_seeds, out)
-        print(f"{name}: unseen {np.round(result['variants'][name]['unseen_mean_miss'], 3).tolist()} m, "
-              f"training planes {result['variants'][name]['train_mean_miss']:.3f} m", flush=True)  # fmt: skip
+        v = variant_result(name, config, args.seeds, args.eval_seeds, out, refine_steps=args.refine_steps)
+        result["variants"][name] = v
+        refined = f", refined {np.round(v['refined']['unseen_mean_miss'], 3).tolist()} m" if "refined" in v else ""
+        print(f"{name}: unseen {np.round(v['unseen_mean_miss'], 3).tolist()} m{refined}, "
+              f"training planes {v['train_mean_miss']:.3f} m", flush=True)  # fmt: skip
         if args.json:
             write_json(args.json, result)
     return 0

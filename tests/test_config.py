@@ -58,7 +58,11 @@ def test_overrides_are_typed_and_nested():
         ("relabel_spread=-1", "relabel_spread must be >= 0 metres"),
         ("action_frame=plane", "action_frame must be one of ('world', 'target')"),
         ("critic=q", "critic must be one of ('reward', 'miss')"),
-        ("critic=miss", "critic=miss needs setting=onestep"),  # TrainConfig's setting is multistep
+        ("critic=miss", "critic=miss needs setting=onestep"),
+        (
+            "refine_steps=3",
+            "refine_steps must be >= 0, and > 0 only with critic=miss",
+        ),  # TrainConfig's setting is multistep
         ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
         ("reward_scale=0", "reward_scale must be > 0 metres"),
         ("reward_scale=-0.1", "reward_scale must be > 0 metres"),

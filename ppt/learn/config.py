@@ -80,6 +80,9 @@ class TrainConfig:
       learning reward of its length; ``ppt.learn.learner.miss_vectors``, ``ppt.learn.sac``'s
       outcome critic). The miss is a cone in the launch, its kink where the best launch is; the
       vector is smooth there, so a critic can place that launch more precisely.
+    refine_steps: with ``critic=miss``, evaluation's launches are the policy's mode moved by this
+      many Gauss-Newton steps towards the critics' predicted hit (``ppt.learn.sac.refine_to_zero_outcome``:
+      planning on the learned miss at decision time, no simulator); 0: the policy's mode.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
@@ -113,6 +116,7 @@ class TrainConfig:
     reward_scale: float = 0.1
     action_frame: str = "world"
     critic: str = "reward"
+    refine_steps: int = 0
     vae_checkpoint: str = ""
     seed: int = 0
     log_every: int = 12
@@ -186,6 +190,8 @@ class TrainConfig:
             raise ConfigError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.critic not in CRITICS:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
+        if self.refine_steps < 0 or (self.refine_steps and self.critic != "miss"):
+            raise ConfigError(f"refine_steps must be >= 0, and > 0 only with critic=miss, got {self.refine_steps}")
         if self.critic == "miss" and self.setting != "onestep":
             raise ConfigError("critic=miss needs setting=onestep: a multistep Q holds the throws to come, not one miss")
         if self.reward_shape not in REWARD_SHAPES:

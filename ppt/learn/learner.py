@@ -797,7 +797,8 @@ def evaluation_flights(
     state: TrainState, fleet: Fleet, tasks: EvalTasks, config: TrainConfig
 ) -> tuple[jax.Array, Flight, jax.Array]:
     """The deterministic policy's rewards (T, E), flights (T, E, ...) and the states it acted on
-    (T, E, ``obs_dim``) on ``tasks``; the history of each episode starts empty and fills throw by
+    (T, E, ``obs_dim``) on ``tasks``, its actions refined on the miss critic where
+    ``config.refine_steps`` says so; the history of each episode starts empty and fills throw by
     throw, through a replay of its own."""
     E, throws, n = tasks.design.shape[0], config.history + 1, config.history
     replay = new_replay(E * throws, config)
@@ -810,6 +811,8 @@ def evaluation_flights(
         state_features = state_task(fleet, tasks.design, launch, target, config)
         obs = observe(state.vae, state.estimator, state_features, *rb.lookup(replay, history), config)
         action = sac.act(state.sac, obs, None, config.sac)
+        if config.refine_steps:
+            action = sac.refine_to_zero_outcome(state.sac, obs, action, config.sac, config.refine_steps)
         flight = fly(fleet, tasks.design, action, launch, target, config)
         reward = task.reward(flight, features)
         done = jnp.zeros(E, bool)

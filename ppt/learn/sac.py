@@ -122,6 +122,30 @@ def act(state: SACState, obs: jax.Array, rng: jax.Array | None, config: SACConfi
     return sample_tanh_gaussian(rng, mean, log_std)[0]
 
 
+def refine_to_zero_outcome(
+    state: SACState, obs: jax.Array, action: jax.Array, config: SACConfig, steps: int, max_step: float = 0.05
+) -> jax.Array:
+    """Actions (N, A) moved towards the critics' zero outcome: ``steps`` damped Gauss-Newton steps
+    on their mean predicted outcome, each at most ``max_step`` long, inside (-1, 1). For an outcome
+    critic whose value is best at a zero outcome (a miss): the actor's mode is learned by ascent
+    on a critic averaged over its own noise, while this reads the critic's best action directly
+    at decision time, as a planner would with a learned model. States (N, O), actions (N, A)."""
+    _, critics = _nets(config, action.shape[-1], _outcome_dim(state))
+
+    def outcome(o, a):  # (O,), (A,) -> (K,)
+        return jnp.mean(critics.apply({"params": state.critic}, o[None], a[None]), axis=0)[0]
+
+    def step(a, _):
+        m, J = jax.vmap(outcome)(obs, a), jax.vmap(jax.jacfwd(outcome, argnums=1))(obs, a)  # (N, K), (N, K, A)
+        JtJ = jnp.einsum("nka,nkb->nab", J, J) + 1e-4 * jnp.eye(a.shape[-1])
+        delta = -jnp.linalg.solve(JtJ, jnp.einsum("nka,nk->na", J, m)[..., None])[..., 0]
+        length = jnp.linalg.norm(delta, axis=-1, keepdims=True)
+        delta = delta * jnp.minimum(1.0, max_step / jnp.maximum(length, 1e-12))
+        return jnp.clip(a + delta, -1.0 + 1e-6, 1.0 - 1e-6), None
+
+    return jax.lax.scan(step, action, None, length=steps)[0]
+
+
 def _weighted_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
     return jnp.sum(x * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 

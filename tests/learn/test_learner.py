@@ -591,6 +591,9 @@ def test_a_miss_critic_regresses_each_throws_miss_vector_and_trains():
     assert np.abs(np.asarray(batch.outcome)).min(axis=0).max() < 1.0 and np.all(np.asarray(batch.outcome).std(0) > 0.1)
     rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
     assert np.all(np.isfinite(rewards))
+    refining = functools.partial(learner.evaluate, config=dataclasses.replace(config, refine_steps=3))
+    refined = np.asarray(jax.jit(refining)(state, fleets[1], jax.random.PRNGKey(0)))
+    assert np.all(np.isfinite(refined)) and not np.array_equal(refined, rewards)  # other launches, same throws
 
 
 @pytest.mark.parametrize("identity", ["vae", "summary", "privileged", "none"])

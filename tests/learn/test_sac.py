@@ -172,6 +172,11 @@ def test_an_outcome_critic_learns_the_contextual_bandit():
     error = jnp.linalg.norm(sac.act(state, obs, None, CONFIG) - obs, axis=-1)
     assert float(error.mean()) < 0.15  # the value critic's test asks < 0.25 x random's (about 1.1)
     assert np.all(np.isfinite(metrics["critic_loss"])) and metrics["critic_loss"][-1] < 0.1 * metrics["critic_loss"][0]
+    # the critic knows the best action better than the actor: a few steps on it come nearer
+    mode = sac.act(state, obs, None, CONFIG)
+    refined = jax.jit(sac.refine_to_zero_outcome, static_argnums=(3, 4))(state, obs, mode, CONFIG, 5)
+    assert float(jnp.linalg.norm(refined - obs, axis=-1).mean()) < 0.5 * float(error.mean())
+    assert float(jnp.abs(refined - mode).max()) <= 5 * 0.05 + 1e-6  # each step at most max_step long
 
 
 def test_sampled_actions_are_the_squashed_gaussians_and_the_mode_without_a_key():
