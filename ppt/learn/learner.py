@@ -277,13 +277,19 @@ class Relabelled(NamedTuple):
     target: jax.Array  # (N, 3)
 
 
+def stored_launches(features: jax.Array) -> jax.Array:
+    """(N, 3) the launch points of stored states (N, S): above the origin (``task.sample_launches``),
+    at the launch height their task features begin with."""
+    height = features[:, 0]
+    return jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
+
+
 def stored_targets(features: jax.Array, action: jax.Array, trajectory: jax.Array, config: TrainConfig) -> jax.Array:
     """(N, 3) the targets that stored states were aimed at, read from their task features (N, S),
     actions (N, 3) and trajectories (N, T >= 1, F): the distance and direction give the vector from
     the launch to the target, and in the ``target`` frame the launch's heading less its yaw action
     gives the bearing it was turned by."""
-    height = features[:, 0]
-    launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
+    launch = stored_launches(features)
     direction = features[:, 3 : task.TASK_FEATURES]
     delta = direction * (features[:, 2] / jnp.maximum(jnp.linalg.norm(direction, axis=-1), 1e-12))[:, None]
     if config.action_frame == "target":
@@ -321,8 +327,7 @@ def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: 
     N = slots.shape[0]
     points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
     target = relabel_targets(points, mask, target_rng, config)
-    height = features[:, 0]
-    launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
+    launch = stored_launches(features)
     miss = task.path_distance(points, mask, target)
     new = features.at[:, : task.TASK_FEATURES].set(task.task_features(launch, target, config.action_frame))
     swap = jax.random.uniform(pick_rng, (N,)) < config.relabel
@@ -380,9 +385,8 @@ def sac_batch(
     next_obs = obs if config.setting == "onestep" else state(replay.next_task[slots], slice(1, None))
     outcome = None
     if config.critic == "miss":
-        height = features[:, 0]
-        launch = jnp.stack([jnp.zeros_like(height), jnp.zeros_like(height), height], axis=-1)
-        outcome = miss_vectors(replay.trajectory[slots, :, :3], replay.mask[slots], launch, target, config)
+        points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
+        outcome = miss_vectors(points, mask, stored_launches(features), target, config)
     return sac.Transitions(
         obs=obs, action=action, next_obs=next_obs,
         reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
