@@ -6,7 +6,8 @@ A run is one of:
   folder per training seed, its miss the last periodic evaluation in ``eval.csv`` (the unseen
   planes of the config's ``eval_seed``);
 - a ``results.py --json`` file: each seed's miss averaged over the file's evaluation sets;
-- ``FILE.json#VARIANT`` of a ``tuning.py`` or ``ablations.py`` JSON: likewise, for that variant.
+- ``FILE.json#VARIANT`` of a ``tuning.py`` or ``ablations.py`` JSON: likewise, for that variant;
+  ``FILE.json#VARIANT/refined`` for the same agents' refined launches (``tuning.py --refine-steps``).
 Several runs of disjoint seeds join with ``+`` (``a.json#v+b.json#v``). Seeds are paired by
 number, so both sides must hold the same seeds, and JSON runs the same evaluation sets.
 
@@ -58,9 +59,16 @@ def json_misses(path: Path, variant: str | None) -> tuple[dict[int, float], list
         run = {"unseen_seed_means": [[seed[-1] for seed in s["agent_seed_means"]] for s in data["sets"]]}
         eval_seeds = [s["eval_seed"] for s in data["sets"]]
     else:
+        variant, _, evaluation = variant.partition("/")
         if variant not in data.get("variants", {}):
             raise ValueError(f"{path} has no variant {variant!r}; it has {', '.join(data.get('variants', {}))}")
         run, eval_seeds = data["variants"][variant], data["eval_seeds"]
+        if evaluation:
+            if evaluation not in run or evaluation != "refined":
+                raise ValueError(
+                    f"{path}#{variant} has no {evaluation!r} evaluation (tuning.py --refine-steps writes 'refined')"
+                )
+            run = run[evaluation]
     return dict(zip(data["seeds"], seed_means(run).tolist())), eval_seeds
 
 

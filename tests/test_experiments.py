@@ -297,8 +297,9 @@ def test_paired_reads_results_and_tuning_jsons_each_seed_averaged_over_the_sets(
     ]}  # fmt: skip
     (tmp_path / "results.json").write_text(json.dumps(results))
     for name, seeds, per_set in (("t0.json", [0], [[1.0], [1.0]]), ("t1.json", [1], [[3.0], [1.0]])):
-        tuning = {"seeds": seeds, "eval_seeds": [1, 2], "variants": {"v": {"unseen_seed_means": per_set}, "w": {}}}
-        (tmp_path / name).write_text(json.dumps(tuning))
+        refined = {"unseen_seed_means": [[m[0] / 2] for m in per_set]}  # tuning.py --refine-steps: the same agents
+        variants = {"v": {"unseen_seed_means": per_set, "refined": refined}, "w": {}}
+        (tmp_path / name).write_text(json.dumps({"seeds": seeds, "eval_seeds": [1, 2], "variants": variants}))
     joined = f"{tmp_path / 't0.json'}#v+{tmp_path / 't1.json'}#v"
     got = paired.paired(joined, tmp_path / "results.json")
     assert got["seeds"] == ["seed_0", "seed_1"] and got["eval_seeds"] == [1, 2]
@@ -307,8 +308,12 @@ def test_paired_reads_results_and_tuning_jsons_each_seed_averaged_over_the_sets(
     np.testing.assert_allclose(got["difference"], [-1.0, -2.0])
     with pytest.raises(ValueError, match="repeats seeds"):
         paired.paired(f"{tmp_path / 't0.json'}#v+{tmp_path / 't0.json'}#v", tmp_path / "results.json")
+    refined = paired.paired(f"{tmp_path / 't0.json'}#v/refined+{tmp_path / 't1.json'}#v/refined", joined)
+    np.testing.assert_allclose(refined["a_miss"], [0.5, 1.0])
     with pytest.raises(ValueError, match="no variant 'x'"):
         paired.paired(f"{tmp_path / 't0.json'}#x", tmp_path / "results.json")
+    with pytest.raises(ValueError, match="no 'best' evaluation"):
+        paired.paired(f"{tmp_path / 't0.json'}#v/best", tmp_path / "results.json")
     with pytest.raises(ValueError, match="name a variant"):
         paired.paired(tmp_path / "t0.json", tmp_path / "results.json")
     results["sets"][1]["eval_seed"] = 3
@@ -328,6 +333,24 @@ def test_paired_reads_a_sweeps_own_evaluations(tiny_sweep, tmp_path):
     swept = [-_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
     np.testing.assert_allclose(got["a_miss"], swept, rtol=1e-5)
     assert got["difference"] == [0.0] * 4
+
+
+def test_tuning_refuses_refined_launches_without_a_miss_critic_before_training(tmp_path, capsys):
+    args = ["--preset", "tiny", "--variants", "base", "--refine-steps", "3", "--out", str(tmp_path / "sweeps")]
+    assert script("tuning").main(args) == 2
+    assert "only with critic=miss" in capsys.readouterr().err and not (tmp_path / "sweeps").exists()
+
+
+@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
+def test_tuning_evaluates_the_same_agents_with_refined_launches(tmp_path):
+    out = tmp_path / "refined.json"
+    args = ["--preset", "tiny", "--variants", "miss_critic_frame_privileged", "--seeds", "0", "--eval-seeds", "1", "2",
+            "--refine-steps", "3", "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
+    assert script("tuning").main(args) == 0
+    variant = _json(out)["variants"]["miss_critic_frame_privileged"]
+    refined = variant["refined"]
+    assert refined["refine_steps"] == 3 and len(refined["unseen_mean_miss"]) == 2
+    assert _finite(refined["unseen_mean_miss"]) and refined["unseen_mean_miss"] != variant["unseen_mean_miss"]
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
