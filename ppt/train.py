@@ -143,20 +143,21 @@ class Runner:
         finally:
             log.close()
 
-    def finish(self, rewards: dict) -> dict:
+    def finish(self, rewards: dict, best_launch: bool = True) -> dict:
         """The final evaluation's tables, beside the best launch on the same unseen planes and
-        targets, and the run's figures."""
+        targets (unless ``best_launch`` is off), and the run's figures."""
         summary = {split: report.summarize(r) for split, r in rewards.items()}
-        with (
-            self.clock.phase("best_launch"),
-            stage("searching the best launch for each unseen plane and target (what the planes allow)"),
-        ):
-            best = best_launch_misses(self.config, self.fleets[1], self.eval_rng, default_search())
-        summary["unseen_best_launch"] = report.summarize(-best)
         table = report.evaluation_table(self.config.setting, self.config.history, summary["unseen"])
-        table += "\n\nBest launch on the same unseen planes and targets (an achievable miss, metres): " + ", ".join(
-            f"throw {t}: {-s['mean']:.4f}" for t, s in summary["unseen_best_launch"].items()
-        )
+        if best_launch:
+            with (
+                self.clock.phase("best_launch"),
+                stage("searching the best launch for each unseen plane and target (what the planes allow)"),
+            ):
+                best = best_launch_misses(self.config, self.fleets[1], self.eval_rng, default_search())
+            summary["unseen_best_launch"] = report.summarize(-best)
+            table += "\n\nBest launch on the same unseen planes and targets (an achievable miss, metres): " + ", ".join(
+                f"throw {t}: {-s['mean']:.4f}" for t, s in summary["unseen_best_launch"].items()
+            )
         report.write_json(self.run_dir / "evaluation.json", summary)
         (self.run_dir / "evaluation.md").write_text(
             f"# Evaluation on {self.config.eval_designs} unseen planes, {self.config.eval_episodes} episodes\n\n"
@@ -183,6 +184,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="a line per chunk instead of a progress bar")
     p.add_argument("--no-clip", action="store_true", help="no clip of the throws at the end (figures/throws.gif)")
+    p.add_argument(
+        "--no-best-launch", action="store_true", help="no search of the best launch on the unseen planes at the end"
+    )
     return p
 
 
@@ -246,18 +250,17 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     state, rewards = runner.run(state, step, programs, resumed=bool(args.resume), progress=not args.no_progress)
     if rewards is None:  # a finished run resumed: its final evaluation again
         rewards = runner.evaluate(programs, state)
-    summary = runner.finish(rewards)
+    summary = runner.finish(rewards, best_launch=not args.no_best_launch)
     if not args.no_clip:
         with runner.clock.phase("clip"):
             render.clip_after_training(config, state, fleets[1], runner.eval_rng, run_dir)  # figures/throws.gif
     write_timing(run_dir, runner.clock, planes_seconds, time.perf_counter() - started)
     print((run_dir / "evaluation.md").read_text())
     last, throw = summary["unseen"][max(summary["unseen"])], max(summary["unseen"])
-    best = summary["unseen_best_launch"][throw]
-    print(
-        f"unseen planes, throw {throw}: agent's mean miss {-last['mean']:.3f} m, best launch's {-best['mean']:.3f} m "
-        f"(same planes and targets); run folder {run_dir}"
-    )
+    beside = ""
+    if "unseen_best_launch" in summary:
+        beside = f", best launch's {-summary['unseen_best_launch'][throw]['mean']:.3f} m (same planes and targets)"
+    print(f"unseen planes, throw {throw}: agent's mean miss {-last['mean']:.3f} m{beside}; run folder {run_dir}")
     return 0
 
 

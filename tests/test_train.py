@@ -23,7 +23,7 @@ from ppt.train import checkpoints, main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--no-progress", "episodes=12"]  # 18 steps: 9 chunks, a checkpoint each
-QUIET = ["--no-progress", "--no-clip"]  # runs other than the straight one film nothing (test time)
+QUIET = ["--no-progress", "--no-clip", "--no-best-launch"]  # runs other than the straight one film and search nothing
 CLI = [sys.executable, "-m", "ppt.train"]
 # python -m ppt.train with Ctrl-C's KeyboardInterrupt on even where the test runs as a shell's background
 # job, whose children start with SIGINT ignored (Python then keeps it ignored).
@@ -164,6 +164,8 @@ def test_sigkill_then_resume_gives_the_uninterrupted_metrics(straight, tmp_path)
     assert 4 <= killed_at < 18, "the run finished before it could be killed"
     _run(["--resume", str(run), *QUIET])  # in this process: the resume is the same code, one start-up less
     assert (run / "metrics.csv").read_text() == (Path(straight) / "metrics.csv").read_text()
+    assert "best_launch" not in json.loads((run / "timing.json").read_text())  # --no-best-launch: no search
+    assert "unseen_best_launch" not in json.loads((run / "evaluation.json").read_text())
 
 
 def _first_import(path: Path) -> str | None:

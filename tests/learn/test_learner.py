@@ -590,10 +590,7 @@ def test_a_miss_critic_regresses_each_throws_miss_vector_and_trains():
     np.testing.assert_allclose(np.linalg.norm(batch.outcome, axis=-1), -np.asarray(batch.reward), atol=0.05)
     assert np.abs(np.asarray(batch.outcome)).min(axis=0).max() < 1.0 and np.all(np.asarray(batch.outcome).std(0) > 0.1)
     rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
-    assert np.all(np.isfinite(rewards))
-    refining = functools.partial(learner.evaluate, config=dataclasses.replace(config, refine_steps=3))
-    refined = np.asarray(jax.jit(refining)(state, fleets[1], jax.random.PRNGKey(0)))
-    assert np.all(np.isfinite(refined)) and not np.array_equal(refined, rewards)  # other launches, same throws
+    assert np.all(np.isfinite(rewards))  # refined launches: make smoke's tuning test, beside these
 
 
 @pytest.mark.parametrize("identity", ["vae", "summary", "privileged", "none"])
