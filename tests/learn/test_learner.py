@@ -575,22 +575,27 @@ def test_history_zero_trains_and_evaluates():
     assert int(state.vae_updates) == 0 and np.all(np.isnan(metrics["vae_loss"]))
 
 
-def test_a_miss_critic_regresses_each_throws_miss_vector_and_trains():
+def test_a_miss_critic_regresses_each_throws_miss_vector():
     """``critic=miss``: the critics predict three numbers, the batch's outcomes are the misses its
     rewards are minus the length of (a stored throw's per-step miss, a relabelled one's path
-    distance: centimetres apart), and the agent trains and evaluates."""
-    overrides = ("history=0", "critic=miss", "action_frame=target", "relabel=0.5")
-    config, fleets, trainer = tiny("onestep", *overrides)
-    state, metrics = trained("onestep", *overrides)
-    assert jax.tree.leaves(state.sac.critic)[-1].shape[-1] == learner.MISS_DIM
-    ran = np.isfinite(metrics["critic_loss"])
-    assert ran.any() and metrics["q"][ran].max() < 0  # Q is minus a length
+    distance: centimetres apart), and the SAC steps learn from them. On the replay of the n = 0
+    run (its programs compiled already); a whole run trains under make smoke (tuning's test)."""
+    config, fleets, trainer = tiny("onestep", "history=0")
+    state, _ = trained("onestep", "history=0")
+    miss = override(config, ["critic=miss", "relabel=0.5"])
+    agent = sac.init(jax.random.PRNGKey(3), learner.obs_dim(miss), learner.ACTION_DIM, miss.sac, learner.MISS_DIM)
+    after, metrics = jax.jit(functools.partial(learner.sac_updates, config=miss))(
+        state.replace(sac=agent), jax.random.PRNGKey(1)
+    )
+    assert jax.tree.leaves(after.sac.critic)[-1].shape[-1] == learner.MISS_DIM
+    assert all(np.isfinite(float(v)) for v in metrics.values()) and float(metrics["q"]) < 0  # Q is minus a length
+    assert not np.array_equal(jax.tree.leaves(after.sac.actor)[0], jax.tree.leaves(agent.actor)[0])
     ids = rb.sample(state.replay, jax.random.PRNGKey(0), 256)
-    batch = learner.sac_batch(state.vae, state.replay, ids, config, rng=jax.random.PRNGKey(1))
+    batch = learner.sac_batch(state.vae, state.replay, ids, miss, rng=jax.random.PRNGKey(1))
     np.testing.assert_allclose(np.linalg.norm(batch.outcome, axis=-1), -np.asarray(batch.reward), atol=0.05)
     assert np.abs(np.asarray(batch.outcome)).min(axis=0).max() < 1.0 and np.all(np.asarray(batch.outcome).std(0) > 0.1)
-    rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
-    assert np.all(np.isfinite(rewards))  # refined launches: make smoke's tuning test, beside these
+    rewards = np.asarray(jax.jit(trainer.evaluate)(after, fleets[1], jax.random.PRNGKey(0)))  # the actor alone acts
+    assert np.all(np.isfinite(rewards))
 
 
 @pytest.mark.parametrize("identity", ["vae", "summary", "privileged", "none"])
