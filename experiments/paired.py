@@ -64,7 +64,7 @@ def json_misses(path: Path, variant: str | None) -> tuple[dict[int, float], list
             raise ValueError(f"{path} has no variant {variant!r}; it has {', '.join(data.get('variants', {}))}")
         run, eval_seeds = data["variants"][variant], data["eval_seeds"]
         if evaluation:
-            if evaluation not in run or evaluation != "refined":
+            if evaluation != "refined" or "refined" not in run:
                 raise ValueError(
                     f"{path}#{variant} has no {evaluation!r} evaluation (tuning.py --refine-steps writes 'refined')"
                 )

@@ -132,11 +132,12 @@ def refine_to_zero_outcome(
     at decision time, as a planner would with a learned model. States (N, O), actions (N, A)."""
     _, critics = _nets(config, action.shape[-1], _outcome_dim(state))
 
-    def outcome(o, a):  # (O,), (A,) -> (K,)
-        return jnp.mean(critics.apply({"params": state.critic}, o[None], a[None]), axis=0)[0]
+    def outcome(o, a):  # (O,), (A,) -> (K,) twice: jacfwd's output and, as its aux, the value
+        m = jnp.mean(critics.apply({"params": state.critic}, o[None], a[None]), axis=0)[0]
+        return m, m
 
     def step(a, _):
-        m, J = jax.vmap(outcome)(obs, a), jax.vmap(jax.jacfwd(outcome, argnums=1))(obs, a)  # (N, K), (N, K, A)
+        J, m = jax.vmap(jax.jacfwd(outcome, argnums=1, has_aux=True))(obs, a)  # (N, K, A), (N, K): one pass
         JtJ = jnp.einsum("nka,nkb->nab", J, J) + 1e-4 * jnp.eye(a.shape[-1])
         delta = -jnp.linalg.solve(JtJ, jnp.einsum("nka,nk->na", J, m)[..., None])[..., 0]
         length = jnp.linalg.norm(delta, axis=-1, keepdims=True)
