@@ -2,6 +2,7 @@
 
     python experiments/tuning.py --setting onestep --preset fast --variants base designs_100 \
         --seeds 0 1 --eval-seeds 1 2 3 --json runs/tuning.json [key=value ...]
+    python experiments/tuning.py ... critic=miss action_frame=target --refine-steps 10 --residual-width 0.2
     python experiments/tuning.py --table runs/tuning-*.json      # the markdown table of results so far
 
 Each variant is the preset plus the command line's overrides plus the variant's own (``VARIANTS``);
@@ -93,20 +94,26 @@ def variant_result(
     out: Path,
     overrides: list[str] | None = None,
     refine_steps: int = 0,
+    residual_width: float = 0.0,
 ) -> dict:
     """Train ``config``'s seeds and evaluate them: per unseen-plane set and on the training planes,
     the mean miss of the last throw (metres, pooled over seeds and episodes) and each seed's.
     ``overrides``: the variant's own, for the record (default ``VARIANTS[name]``). With
     ``refine_steps`` (``critic=miss``), the same agents again with their launches refined on
-    their critics (``TrainConfig.refine_steps``), under ``refined``."""
+    their critics (``TrainConfig.refine_steps``), under ``refined``; with ``residual_width`` too,
+    again with those refinements corrected by each episode's previous throws
+    (``TrainConfig.residual_width``), under ``refined_residual``."""
     started = time.perf_counter()
     states, evals, train_seconds, _ = run_sweep(config, seeds, out / name)
     sets = [evaluation_set(dataclasses.replace(config, eval_seed=e), states, None) for e in eval_seeds]
     refined = {}
-    if refine_steps:
-        again = dataclasses.replace(config, refine_steps=refine_steps)
+    evaluations = {"refined": {"refine_steps": refine_steps}} if refine_steps else {}
+    if residual_width:
+        evaluations["refined_residual"] = {"refine_steps": refine_steps, "residual_width": residual_width}
+    for key, changes in evaluations.items():
+        again = dataclasses.replace(config, **changes)
         runs = [evaluation_set(dataclasses.replace(again, eval_seed=e), states, None) for e in eval_seeds]
-        refined = {"refined": {"refine_steps": refine_steps, **unseen_misses(runs)}}
+        refined[key] = {**changes, **unseen_misses(runs)}
     train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
     estimates = {}
     if config.identity == "estimate":  # how well the history tells unseen planes, and the training planes
@@ -219,6 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--refine-steps", type=int, default=0, help="critic=miss: also evaluate the agents with refined launches"
     )
+    p.add_argument(
+        "--residual-width",
+        type=float,
+        default=0.0,
+        help="with --refine-steps: also evaluate the refinements corrected by each episode's previous throws",
+    )
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
     if args.table:
@@ -227,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         configs = {n: configure(args.preset, args.setting, overrides + VARIANTS[n]) for n in args.variants}
         for config in configs.values():  # refused now, not after the training
-            dataclasses.replace(config, refine_steps=args.refine_steps)
+            dataclasses.replace(config, refine_steps=args.refine_steps, residual_width=args.residual_width)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -235,9 +248,21 @@ def main(argv: list[str] | None = None) -> int:
     result = {"setting": args.setting, "preset": args.preset, "overrides": overrides, "seeds": args.seeds,
               "eval_seeds": args.eval_seeds, "variants": {}, "versions": versions()}  # fmt: skip
     for name, config in configs.items():
-        v = variant_result(name, config, args.seeds, args.eval_seeds, out, refine_steps=args.refine_steps)
+        v = variant_result(
+            name,
+            config,
+            args.seeds,
+            args.eval_seeds,
+            out,
+            refine_steps=args.refine_steps,
+            residual_width=args.residual_width,
+        )
         result["variants"][name] = v
-        refined = f", refined {np.round(v['refined']['unseen_mean_miss'], 3).tolist()} m" if "refined" in v else ""
+        refined = "".join(
+            f", {key.replace('_', ' ')} {np.round(v[key]['unseen_mean_miss'], 3).tolist()} m"
+            for key in ("refined", "refined_residual")
+            if key in v
+        )
         print(f"{name}: unseen {np.round(v['unseen_mean_miss'], 3).tolist()} m{refined}, "
               f"training planes {v['train_mean_miss']:.3f} m", flush=True)  # fmt: skip
         if args.json:

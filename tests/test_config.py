@@ -63,6 +63,11 @@ def test_overrides_are_typed_and_nested():
             "refine_steps=3",
             "refine_steps must be >= 0, and > 0 only with critic=miss",
         ),  # TrainConfig's setting is multistep
+        ("residual_width=-1", "residual_width must be >= 0 (action units)"),
+        (
+            "residual_width=0.2",
+            "residual_width corrects the refined launches by previous throws: it needs refine_steps",
+        ),
         ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
         ("reward_scale=0", "reward_scale must be > 0 metres"),
         ("reward_scale=-0.1", "reward_scale must be > 0 metres"),

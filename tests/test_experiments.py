@@ -310,6 +310,8 @@ def test_paired_reads_results_and_tuning_jsons_each_seed_averaged_over_the_sets(
         paired.paired(f"{tmp_path / 't0.json'}#v+{tmp_path / 't0.json'}#v", tmp_path / "results.json")
     refined = paired.paired(f"{tmp_path / 't0.json'}#v/refined+{tmp_path / 't1.json'}#v/refined", joined)
     np.testing.assert_allclose(refined["a_miss"], [0.5, 1.0])
+    with pytest.raises(ValueError, match="no 'refined_residual' evaluation"):  # tuning.py without --residual-width
+        paired.paired(f"{tmp_path / 't0.json'}#v/refined_residual", tmp_path / "results.json")
     with pytest.raises(ValueError, match="no variant 'x'"):
         paired.paired(f"{tmp_path / 't0.json'}#x", tmp_path / "results.json")
     with pytest.raises(ValueError, match="no 'best' evaluation"):
@@ -342,15 +344,18 @@ def test_tuning_refuses_refined_launches_without_a_miss_critic_before_training(t
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
-def test_tuning_evaluates_the_same_agents_with_refined_launches(tmp_path):
+def test_tuning_evaluates_the_same_agents_with_refined_and_corrected_launches(tmp_path):
     out = tmp_path / "refined.json"
     args = ["--preset", "tiny", "--variants", "miss_critic_frame_privileged", "--seeds", "0", "--eval-seeds", "1", "2",
-            "--refine-steps", "3", "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
+            "--refine-steps", "3", "--residual-width", "0.3", "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
     assert script("tuning").main(args) == 0
     variant = _json(out)["variants"]["miss_critic_frame_privileged"]
-    refined = variant["refined"]
+    refined, corrected = variant["refined"], variant["refined_residual"]
     assert refined["refine_steps"] == 3 and len(refined["unseen_mean_miss"]) == 2
     assert _finite(refined["unseen_mean_miss"]) and refined["unseen_mean_miss"] != variant["unseen_mean_miss"]
+    assert corrected["residual_width"] == 0.3 and _finite(corrected["unseen_mean_miss"])
+    for plain, fixed in zip(refined["per_throw_unseen"], corrected["per_throw_unseen"]):
+        assert fixed[0] == plain[0] and fixed[1:] != plain[1:]  # no previous throw before the first
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it

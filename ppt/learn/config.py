@@ -77,12 +77,17 @@ class TrainConfig:
       target frame one map from distance and heights to a launch serves every bearing.
     critic: what SAC's critics regress: ``reward`` (the paper: Q) or ``miss`` (one-step: the vector
       from the target to the nearest point of the throw's path, in ``action_frame``, with Q the
-      learning reward of its length; ``ppt.learn.learner.miss_vectors``, ``ppt.learn.sac``'s
+      learning reward of its length; ``ppt.learn.task.miss_vectors``, ``ppt.learn.sac``'s
       outcome critic). The miss is a cone in the launch, its kink where the best launch is; the
       vector is smooth there, so a critic can place that launch more precisely.
     refine_steps: with ``critic=miss``, evaluation's launches are the policy's mode moved by this
       many Gauss-Newton steps towards the critics' predicted hit (``ppt.learn.sac.refine_to_zero_outcome``:
       planning on the learned miss at decision time, no simulator); 0: the policy's mode.
+    residual_width: with ``refine_steps``, each refinement step corrects the critics' predicted
+      miss by what the plane's previous throws of the episode say of it (``ppt.learn.residual``:
+      their paths turned to the launch's heading and scored at the current target, against the
+      critics' prediction for them), each weighted by a Gaussian of this width in pitch and speed
+      (action units, of 2 across the bounds); 0: no correction.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
@@ -117,6 +122,7 @@ class TrainConfig:
     action_frame: str = "world"
     critic: str = "reward"
     refine_steps: int = 0
+    residual_width: float = 0.0
     vae_checkpoint: str = ""
     seed: int = 0
     log_every: int = 12
@@ -192,6 +198,12 @@ class TrainConfig:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
         if self.refine_steps < 0 or (self.refine_steps and self.critic != "miss"):
             raise ConfigError(f"refine_steps must be >= 0, and > 0 only with critic=miss, got {self.refine_steps}")
+        if not (np.isfinite(self.residual_width) and self.residual_width >= 0):
+            raise ConfigError(f"residual_width must be >= 0 (action units), got {self.residual_width}")
+        if self.residual_width and not (self.refine_steps and self.history):
+            raise ConfigError(
+                "residual_width corrects the refined launches by previous throws: it needs refine_steps > 0 and history > 0"
+            )
         if self.critic == "miss" and self.setting != "onestep":
             raise ConfigError("critic=miss needs setting=onestep: a multistep Q holds the throws to come, not one miss")
         if self.reward_shape not in REWARD_SHAPES:

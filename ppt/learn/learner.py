@@ -34,16 +34,16 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ppt.learn import estimator, sac, task, vae
+from ppt.learn import estimator, residual, sac, task, vae
 from ppt.learn import replay as rb
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
-from ppt.sim.rotation import heading, yaw_turn
+from ppt.sim.rotation import yaw_turn
 from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, Launch, launch_from_action, launch_heading, throw
 
 ACTION_DIM = 3
 LATENT_CHUNK = 1024  # replay slots per encoder call of latent_table
-MISS_DIM = 3  # a miss vector's numbers (``miss_vectors``)
+MISS_DIM = 3  # a miss vector's numbers (``task.miss_vectors``)
 SAC_METRICS = ("critic_loss", "actor_loss", "temperature", "entropy", "q", "temperature_loss")
 
 
@@ -298,14 +298,6 @@ def stored_targets(features: jax.Array, action: jax.Array, trajectory: jax.Array
     return launch + delta
 
 
-def miss_vectors(points: jax.Array, mask: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig):
-    """(N, 3) from targets (N, 3) to the nearest point of paths (N, T, 3) with masks (N, T), in
-    ``config.action_frame``: in the ``target`` frame turned as the target is onto the +y axis, so
-    that a miss to the left reads alike at every bearing. What ``critic=miss`` regresses."""
-    offset = task.path_offset(points, mask, target)
-    return offset if config.action_frame == "world" else yaw_turn(offset, -heading(target - launch))
-
-
 def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: TrainConfig) -> Relabelled:
     """The transitions in ``slots`` (N,), a ``config.relabel`` fraction of them aimed at new
     targets from the task's distribution (none without ``rng``: the stored ones), and a
@@ -386,7 +378,7 @@ def sac_batch(
     outcome = None
     if config.critic == "miss":
         points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
-        outcome = miss_vectors(points, mask, stored_launches(features), target, config)
+        outcome = task.miss_vectors(points, mask, stored_launches(features), target, config.action_frame)
     return sac.Transitions(
         obs=obs, action=action, next_obs=next_obs,
         reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
@@ -630,11 +622,10 @@ def launch_of(action: jax.Array, launch: jax.Array, target: jax.Array, config: T
     """Launch states of policy actions in [-1, 1] (B, 3) from launch points at targets (B, 3): in
     the ``target`` frame the yaw is counted from the target's bearing (``config.action_frame``)."""
     bounds = config.task.bounds
-    physical = task.scale_action(action, bounds)
-    if config.action_frame == "world":
-        return launch_from_action(physical, launch, bounds)
-    turned = physical.at[..., 1].add(task.bearing(launch, target))
-    return launch_from_action(turned, launch, dataclasses.replace(bounds, yaw=(-180.0, 180.0)))
+    physical = task.world_action(action, launch, target, bounds, config.action_frame)
+    if config.action_frame == "target":  # the world's yaw may lie anywhere the bearing turns it
+        bounds = dataclasses.replace(bounds, yaw=(-180.0, 180.0))
+    return launch_from_action(physical, launch, bounds)
 
 
 def frame_yaw(trajectory: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig) -> jax.Array:
@@ -802,7 +793,8 @@ def evaluation_flights(
 ) -> tuple[jax.Array, Flight, jax.Array]:
     """The deterministic policy's rewards (T, E), flights (T, E, ...) and the states it acted on
     (T, E, ``obs_dim``) on ``tasks``, its actions refined on the miss critic where
-    ``config.refine_steps`` says so; the history of each episode starts empty and fills throw by
+    ``config.refine_steps`` says so (and corrected by the episode's previous throws where
+    ``config.residual_width`` does); the history of each episode starts empty and fills throw by
     throw, through a replay of its own."""
     E, throws, n = tasks.design.shape[0], config.history + 1, config.history
     replay = new_replay(E * throws, config)
@@ -813,10 +805,16 @@ def evaluation_flights(
         launch, target = launch_target
         features = task.task_features(launch, target)
         state_features = state_task(fleet, tasks.design, launch, target, config)
-        obs = observe(state.vae, state.estimator, state_features, *rb.lookup(replay, history), config)
+        previous = residual.previous_throws(replay, history)
+        obs = observe(state.vae, state.estimator, state_features, *previous[:3], config)
         action = sac.act(state.sac, obs, None, config.sac)
         if config.refine_steps:
-            action = sac.refine_to_zero_outcome(state.sac, obs, action, config.sac, config.refine_steps)
+            correct = (
+                residual.correction(state.sac, obs, previous, launch, target, config) if config.residual_width else None
+            )
+            action = sac.refine_to_zero_outcome(
+                state.sac, obs, action, config.sac, config.refine_steps, correction=correct
+            )
         flight = fly(fleet, tasks.design, action, launch, target, config)
         reward = task.reward(flight, features)
         done = jnp.zeros(E, bool)

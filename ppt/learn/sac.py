@@ -122,22 +122,39 @@ def act(state: SACState, obs: jax.Array, rng: jax.Array | None, config: SACConfi
     return sample_tanh_gaussian(rng, mean, log_std)[0]
 
 
+def predicted_outcome(state: SACState, obs: jax.Array, action: jax.Array, config: SACConfig) -> jax.Array:
+    """(N, K) the outcome critics' mean prediction for states (N, O) and actions (N, A)."""
+    _, critics = _nets(config, action.shape[-1], _outcome_dim(state))
+    return jnp.mean(critics.apply({"params": state.critic}, obs, action), axis=0)
+
+
 def refine_to_zero_outcome(
-    state: SACState, obs: jax.Array, action: jax.Array, config: SACConfig, steps: int, max_step: float = 0.05
+    state: SACState,
+    obs: jax.Array,
+    action: jax.Array,
+    config: SACConfig,
+    steps: int,
+    max_step: float = 0.05,
+    correction: Callable[[jax.Array], jax.Array] | None = None,
 ) -> jax.Array:
     """Actions (N, A) moved towards the critics' zero outcome: ``steps`` damped Gauss-Newton steps
     on their mean predicted outcome, each at most ``max_step`` long, inside (-1, 1). For an outcome
     critic whose value is best at a zero outcome (a miss): the actor's mode is learned by ascent
     on a critic averaged over its own noise, while this reads the critic's best action directly
-    at decision time, as a planner would with a learned model. States (N, O), actions (N, A)."""
-    _, critics = _nets(config, action.shape[-1], _outcome_dim(state))
+    at decision time, as a planner would with a learned model. States (N, O), actions (N, A).
+
+    ``correction``: actions (N, A) -> (N, K) added to the prediction at every step, where more is
+    known of each state's outcomes than the critics learned (``ppt.learn.residual``); constant in
+    the step's Jacobian."""
 
     def outcome(o, a):  # (O,), (A,) -> (K,) twice: jacfwd's output and, as its aux, the value
-        m = jnp.mean(critics.apply({"params": state.critic}, o[None], a[None]), axis=0)[0]
+        m = predicted_outcome(state, o[None], a[None], config)[0]
         return m, m
 
     def step(a, _):
         J, m = jax.vmap(jax.jacfwd(outcome, argnums=1, has_aux=True))(obs, a)  # (N, K, A), (N, K): one pass
+        if correction is not None:
+            m = m + jax.lax.stop_gradient(correction(a))
         JtJ = jnp.einsum("nka,nkb->nab", J, J) + 1e-4 * jnp.eye(a.shape[-1])
         delta = -jnp.linalg.solve(JtJ, jnp.einsum("nka,nk->na", J, m)[..., None])[..., 0]
         length = jnp.linalg.norm(delta, axis=-1, keepdims=True)

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ppt.sim.plane import DesignRanges
-from ppt.sim.rotation import heading
+from ppt.sim.rotation import heading, yaw_turn
 from ppt.sim.throw import ActionBounds, Flight
 
 TASK_FEATURES = 6  # z_initial, z_target, d, v (3)
@@ -162,6 +162,16 @@ def scale_action(action: jax.Array, bounds: ActionBounds) -> jax.Array:
     return low + (jnp.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
 
 
+def world_action(
+    action: jax.Array, launch: jax.Array, target: jax.Array, bounds: ActionBounds, frame: str
+) -> jax.Array:
+    """Policy actions in [-1, 1] (..., 3) from launch points at targets (..., 3) -> pitch (deg), yaw
+    in the world (deg), speed (m/s): in the ``target`` frame the yaw is counted from the target's
+    bearing (``TrainConfig.action_frame``), so the world's is that plus the bearing."""
+    physical = scale_action(action, bounds)
+    return physical if frame == "world" else physical.at[..., 1].add(bearing(launch, target))
+
+
 def _path_gaps(points: jax.Array, mask: jax.Array, target: jax.Array):
     """From ``target`` to the launch point and to each segment's nearest point of a path: the
     vectors (..., 3) and (..., T - 1, 3) and their lengths, an invalid segment's infinite."""
@@ -193,6 +203,14 @@ def path_offset(points: jax.Array, mask: jax.Array, target: jax.Array) -> jax.Ar
     k = jnp.argmin(gap, axis=-1)[..., None, None]
     nearest = jnp.take_along_axis(to_segment, k, axis=-2)[..., 0, :]
     return jnp.where((first_gap <= jnp.min(gap, axis=-1))[..., None], first, nearest)
+
+
+def miss_vectors(points: jax.Array, mask: jax.Array, launch: jax.Array, target: jax.Array, frame: str) -> jax.Array:
+    """(..., 3) from targets (..., 3) to the nearest point of paths (..., T, 3) with masks (..., T)
+    (``path_offset``), in the action ``frame``: in the ``target`` frame turned as the target is onto
+    the +y axis, so that a miss to the left reads alike at every bearing."""
+    offset = path_offset(points, mask, target)
+    return offset if frame == "world" else yaw_turn(offset, -heading(target - launch))
 
 
 def reward(flight: Flight, task: jax.Array) -> jax.Array:

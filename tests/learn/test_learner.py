@@ -1163,14 +1163,16 @@ def test_a_stored_throw_tells_its_target_and_its_miss_vector_in_the_action_frame
         np.testing.assert_allclose(learner.stored_targets(features, action, one.trajectory, frame), target, atol=1e-4)
     framed = task.task_features(launch, target, "target")  # read as the world's, they lose the bearing
     assert np.abs(np.asarray(learner.stored_targets(framed, action, one.trajectory, world)) - target).max() > 0.1
-    miss = np.asarray(learner.miss_vectors(one.trajectory[..., :3], one.mask, launch, target, config))
+    miss = np.asarray(task.miss_vectors(one.trajectory[..., :3], one.mask, launch, target, config.action_frame))
     np.testing.assert_allclose(
         np.linalg.norm(miss, axis=-1), task.path_distance(one.trajectory[..., :3], one.mask, target), rtol=1e-5
     )
-    turned = learner.miss_vectors(other.trajectory[..., :3], other.mask, launch, target @ rotate.T, config)
+    turned = task.miss_vectors(other.trajectory[..., :3], other.mask, launch, target @ rotate.T, config.action_frame)
     np.testing.assert_allclose(turned, miss, atol=5e-3)  # in the target frame a turned throw misses alike
-    in_world = learner.miss_vectors(one.trajectory[..., :3], one.mask, launch, target, world)
-    other_world = learner.miss_vectors(other.trajectory[..., :3], other.mask, launch, target @ rotate.T, world)
+    in_world = task.miss_vectors(one.trajectory[..., :3], one.mask, launch, target, world.action_frame)
+    other_world = task.miss_vectors(
+        other.trajectory[..., :3], other.mask, launch, target @ rotate.T, world.action_frame
+    )
     np.testing.assert_allclose(other_world, np.asarray(in_world) @ rotate.T, atol=5e-3)  # in the world, turned
     assert np.abs(np.asarray(in_world) - miss).max() > 0.05
 

@@ -177,6 +177,11 @@ def test_an_outcome_critic_learns_the_contextual_bandit():
     refined = jax.jit(sac.refine_to_zero_outcome, static_argnums=(3, 4))(state, obs, mode, CONFIG, 5)
     assert float(jnp.linalg.norm(refined - obs, axis=-1).mean()) < 0.5 * float(error.mean())
     assert float(jnp.abs(refined - mode).max()) <= 5 * 0.05 + 1e-6  # each step at most max_step long
+    # a correction of the predicted outcome moves its zero: outcome a - obs + 0.1 is zero at obs - 0.1
+    shifted = jax.jit(functools.partial(sac.refine_to_zero_outcome, correction=lambda a: jnp.full_like(a, 0.1)),
+                      static_argnums=(3, 4))(state, obs, mode, CONFIG, 5)  # fmt: skip
+    near = lambda a: float(jnp.linalg.norm(a - (obs - 0.1), axis=-1).mean())  # noqa: E731
+    assert near(shifted) < 0.5 * near(mode) and near(shifted) < 0.5 * near(refined)
 
 
 def test_sampled_actions_are_the_squashed_gaussians_and_the_mode_without_a_key():
