@@ -1044,11 +1044,13 @@ def test_the_estimator_practises_on_planes_of_its_own_before_the_first_throw():
     practise = jax.jit(functools.partial(learner.estimator_practice, updates=1, config=config))
     for planes, same in ((practice, True), (fleets[0], False)):
         want, _ = practise(start.estimator, planes, start.replay, key)
-        close = [
-            np.allclose(a, b, rtol=1e-4, atol=1e-6)
+        close = np.concatenate([
+            np.isclose(a, b, rtol=1e-4, atol=1e-6).ravel()
             for a, b in zip(jax.tree.leaves(pretrained.params), jax.tree.leaves(want.params))
-        ]
-        assert all(close) == same
+        ])  # fmt: skip
+        # Adam's first step is +-lr wherever the gradient is not nearly 0, so the two programs'
+        # rounding flips the odd parameter whose gradient is (one in 10,000 on one CPU, none on another)
+        assert (close.mean() > 0.999) == same, close.mean()
 
 
 BANKED = ("identity=estimate", "estimator.source=bank", "estimator.histories=8", "estimator.throws=6")
