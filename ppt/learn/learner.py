@@ -367,7 +367,7 @@ def sac_batch(
         if table is None:
             z = throw_features(vae_state, trajectory, mask, available, config)
         else:
-            z = jnp.where(available[..., None], table[jnp.where(wanted >= 0, wanted, 0) % replay.capacity], 0.0)
+            z = jnp.where(available[..., None], table[rb.slots_of(replay, wanted)], 0.0)
 
         def state(stored, part):
             return task.observation(stored, z[:, part])

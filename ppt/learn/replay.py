@@ -80,12 +80,17 @@ def add(replay: Replay, task, next_task, action, reward, done, history, trajecto
     return new, ids
 
 
+def slots_of(replay: Replay, ids: jax.Array) -> jax.Array:
+    """The ring slots (any shape) where throw ids would be held; a missing id reads slot 0."""
+    return jnp.where(ids >= 0, ids, 0) % replay.capacity
+
+
 def lookup(replay: Replay, ids: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Trajectories (..., T, F), masks (..., T) and availability (...) of throw ids (any shape).
 
     Missing or overwritten ids come back unavailable, with an all-False mask.
     """
-    slots = jnp.where(ids >= 0, ids, 0) % replay.capacity
+    slots = slots_of(replay, ids)
     available = (ids >= 0) & (replay.slot_id[slots] == ids)
     return replay.trajectory[slots], replay.mask[slots] & available[..., None], available
 

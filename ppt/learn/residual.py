@@ -44,7 +44,7 @@ class Previous(NamedTuple):
 def previous_throws(replay: rb.Replay, history: jax.Array) -> Previous:
     """The throws of histories (N, n) of ids (``rb.lookup``) with the actions that launched them."""
     trajectory, mask, available = rb.lookup(replay, history)
-    return Previous(trajectory, mask, available, replay.action[jnp.where(history >= 0, history, 0) % replay.capacity])
+    return Previous(trajectory, mask, available, replay.action[rb.slots_of(replay, history)])
 
 
 def turned_misses(previous: Previous, heading: jax.Array, launch: jax.Array, target: jax.Array, frame: str):
