@@ -8,7 +8,8 @@ A run is one of:
 - a ``results.py --json`` file: each seed's miss averaged over the file's evaluation sets;
 - ``FILE.json#VARIANT`` of a ``tuning.py`` or ``ablations.py`` JSON: likewise, for that variant;
   ``FILE.json#VARIANT/refined`` for the same agents' refined launches (``tuning.py --refine-steps``),
-  ``FILE.json#VARIANT/refined_residual`` for those corrected by previous throws (``--residual-width``).
+  ``FILE.json#VARIANT/refined_residual`` for those corrected by previous throws (``--residual-width``),
+  ``FILE.json#VARIANT/fitted`` for those of states whose plane was fitted to those throws (``--fit-steps``).
 Several runs of disjoint seeds join with ``+`` (``a.json#v+b.json#v``). Seeds are paired by
 number, so both sides must hold the same seeds, and JSON runs the same evaluation sets.
 
@@ -30,7 +31,7 @@ from tuning import seed_means, t_interval
 from ppt.report import write_json
 
 UNSEEN = 1  # eval.csv's split column: 0 the training planes, 1 the unseen planes
-EVALUATIONS = ("refined", "refined_residual")  # a tuning variant's evaluations of the same agents
+EVALUATIONS = ("refined", "refined_residual", "fitted")  # a tuning variant's evaluations of the same agents
 
 
 def final_unseen_miss(run: Path) -> float:
@@ -69,7 +70,7 @@ def json_misses(path: Path, variant: str | None) -> tuple[dict[int, float], list
             if evaluation not in EVALUATIONS or evaluation not in run:
                 raise ValueError(
                     f"{path}#{variant} has no {evaluation!r} evaluation (tuning.py --refine-steps writes 'refined', "
-                    "and with --residual-width 'refined_residual')"
+                    "with --residual-width 'refined_residual', with --fit-steps 'fitted')"
                 )
             run = run[evaluation]
     return dict(zip(data["seeds"], seed_means(run).tolist())), eval_seeds

@@ -2,7 +2,8 @@
 
     python experiments/tuning.py --setting onestep --preset fast --variants base designs_100 \
         --seeds 0 1 --eval-seeds 1 2 3 --json runs/tuning.json [key=value ...]
-    python experiments/tuning.py ... critic=miss action_frame=target --refine-steps 10 --residual-width 0.2
+    python experiments/tuning.py ... critic=miss action_frame=target --refine-steps 10 --residual-width 0.2 \
+        --fit-steps 3 --fit-prior 1
     python experiments/tuning.py --table runs/tuning-*.json      # the markdown table of results so far
 
 Each variant is the preset plus the command line's overrides plus the variant's own (``VARIANTS``);
@@ -86,6 +87,24 @@ def unseen_misses(sets: list[dict]) -> dict:
     }
 
 
+def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps: int = 0, fit_prior: float = 1.0):
+    """The evaluations of the same agents beside the policy's mode, by name, each the config
+    changes it makes: ``refined`` (``TrainConfig.refine_steps``, ``critic=miss``), with
+    ``residual_width`` also ``refined_residual`` (corrected by each episode's previous throws,
+    ``TrainConfig.residual_width``), with ``fit_steps`` also ``fitted`` (the refined and corrected
+    launches of states whose plane was fitted to those throws, ``TrainConfig.fit_steps``)."""
+    if not refine_steps:
+        return {}
+    evaluations = {"refined": {"refine_steps": refine_steps}}
+    if residual_width:
+        evaluations["refined_residual"] = {"refine_steps": refine_steps, "residual_width": residual_width}
+    if fit_steps:
+        evaluations["fitted"] = {
+            "refine_steps": refine_steps, "residual_width": residual_width, "fit_steps": fit_steps, "fit_prior": fit_prior
+        }  # fmt: skip
+    return evaluations
+
+
 def variant_result(
     name: str,
     config,
@@ -93,24 +112,17 @@ def variant_result(
     eval_seeds: list[int],
     out: Path,
     overrides: list[str] | None = None,
-    refine_steps: int = 0,
-    residual_width: float = 0.0,
+    evaluations: dict[str, dict] | None = None,
 ) -> dict:
     """Train ``config``'s seeds and evaluate them: per unseen-plane set and on the training planes,
     the mean miss of the last throw (metres, pooled over seeds and episodes) and each seed's.
-    ``overrides``: the variant's own, for the record (default ``VARIANTS[name]``). With
-    ``refine_steps`` (``critic=miss``), the same agents again with their launches refined on
-    their critics (``TrainConfig.refine_steps``), under ``refined``; with ``residual_width`` too,
-    again with those refinements corrected by each episode's previous throws
-    (``TrainConfig.residual_width``), under ``refined_residual``."""
+    ``overrides``: the variant's own, for the record (default ``VARIANTS[name]``). ``evaluations``
+    (``evaluations_of``): the same agents again under each, its results under its name."""
     started = time.perf_counter()
     states, evals, train_seconds, _ = run_sweep(config, seeds, out / name)
     sets = [evaluation_set(dataclasses.replace(config, eval_seed=e), states, None) for e in eval_seeds]
     refined = {}
-    evaluations = {"refined": {"refine_steps": refine_steps}} if refine_steps else {}
-    if residual_width:
-        evaluations["refined_residual"] = {"refine_steps": refine_steps, "residual_width": residual_width}
-    for key, changes in evaluations.items():
+    for key, changes in (evaluations or {}).items():
         again = dataclasses.replace(config, **changes)
         runs = [evaluation_set(dataclasses.replace(again, eval_seed=e), states, None) for e in eval_seeds]
         refined[key] = {**changes, **unseen_misses(runs)}
@@ -232,6 +244,13 @@ def main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="with --refine-steps: also evaluate the refinements corrected by each episode's previous throws",
     )
+    p.add_argument(
+        "--fit-steps",
+        type=int,
+        default=0,
+        help="with --refine-steps: also evaluate them on states whose plane is fitted to the previous throws",
+    )
+    p.add_argument("--fit-prior", type=float, default=1.0, help="with --fit-steps: the fit's prior weight")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
     if args.table:
@@ -239,8 +258,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         configs = {n: configure(args.preset, args.setting, overrides + VARIANTS[n]) for n in args.variants}
+        evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
+        if (args.residual_width or args.fit_steps) and not args.refine_steps:
+            raise ConfigError("--residual-width and --fit-steps evaluate refined launches: they need --refine-steps")
         for config in configs.values():  # refused now, not after the training
-            dataclasses.replace(config, refine_steps=args.refine_steps, residual_width=args.residual_width)
+            for changes in evaluations.values():
+                dataclasses.replace(config, **changes)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -254,14 +277,11 @@ def main(argv: list[str] | None = None) -> int:
             args.seeds,
             args.eval_seeds,
             out,
-            refine_steps=args.refine_steps,
-            residual_width=args.residual_width,
+            evaluations=evaluations,
         )
         result["variants"][name] = v
         refined = "".join(
-            f", {key.replace('_', ' ')} {np.round(v[key]['unseen_mean_miss'], 3).tolist()} m"
-            for key in ("refined", "refined_residual")
-            if key in v
+            f", {key.replace('_', ' ')} {np.round(v[key]['unseen_mean_miss'], 3).tolist()} m" for key in evaluations
         )
         print(f"{name}: unseen {np.round(v['unseen_mean_miss'], 3).tolist()} m{refined}, "
               f"training planes {v['train_mean_miss']:.3f} m", flush=True)  # fmt: skip

@@ -68,6 +68,9 @@ def test_overrides_are_typed_and_nested():
             "residual_width=0.2",
             "residual_width corrects the refined launches by previous throws: it needs refine_steps",
         ),
+        ("fit_steps=2", "fit_steps must be >= 0, and > 0 only with critic=miss, history > 0 and identity one of"),
+        ("fit_prior=0", "fit_prior must be > 0"),
+        ("fit_prior=-1", "fit_prior must be > 0"),
         ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
         ("reward_scale=0", "reward_scale must be > 0 metres"),
         ("reward_scale=-0.1", "reward_scale must be > 0 metres"),
@@ -93,6 +96,15 @@ def test_an_estimate_needs_throws_to_estimate_from():
     for bad in ("estimator.source=memory", "estimator.histories=0", "estimator.throws=0", "estimator.designs=-1"):
         with pytest.raises(ConfigError):
             override(TrainConfig(), ["identity=estimate", bad])
+
+
+def test_the_planes_fit_needs_a_miss_critic_a_history_and_a_state_holding_the_plane():
+    fitted = ["setting=onestep", "critic=miss", "fit_steps=3"]
+    for identity in ("estimate", "privileged"):
+        assert override(TrainConfig(), [*fitted, f"identity={identity}"]).fit_steps == 3
+    for bad in (["identity=vae"], ["identity=privileged", "history=0"], ["identity=summary"]):
+        with pytest.raises(ConfigError, match="fit_steps must be >= 0, and > 0 only with critic=miss"):
+            override(TrainConfig(), [*fitted, *bad])
 
 
 def test_cli_reports_bad_config_in_one_line_without_compiling(capsys, tmp_path):

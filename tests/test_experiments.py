@@ -341,21 +341,42 @@ def test_tuning_refuses_refined_launches_without_a_miss_critic_before_training(t
     args = ["--preset", "tiny", "--variants", "base", "--refine-steps", "3", "--out", str(tmp_path / "sweeps")]
     assert script("tuning").main(args) == 2
     assert "only with critic=miss" in capsys.readouterr().err and not (tmp_path / "sweeps").exists()
+    fitted = [
+        "--preset",
+        "tiny",
+        "--variants",
+        "miss_critic_frame",
+        "--fit-steps",
+        "2",
+        "--out",
+        str(tmp_path / "sweeps"),
+    ]
+    assert script("tuning").main(fitted) == 2
+    assert "they need --refine-steps" in capsys.readouterr().err
+    assert script("tuning").main([*fitted, "--refine-steps", "3"]) == 2  # the VAE's state holds no plane to fit
+    assert (
+        "identity one of ('estimate', 'privileged')" in capsys.readouterr().err and not (tmp_path / "sweeps").exists()
+    )
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
-def test_tuning_evaluates_the_same_agents_with_refined_and_corrected_launches(tmp_path):
+def test_tuning_evaluates_the_same_agents_with_refined_corrected_and_fitted_launches(tmp_path):
     out = tmp_path / "refined.json"
     args = ["--preset", "tiny", "--variants", "miss_critic_frame_privileged", "--seeds", "0", "--eval-seeds", "1", "2",
-            "--refine-steps", "3", "--residual-width", "0.3", "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
+            "--refine-steps", "3", "--residual-width", "0.3", "--fit-steps", "2", "--fit-prior", "5",
+            "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
     assert script("tuning").main(args) == 0
     variant = _json(out)["variants"]["miss_critic_frame_privileged"]
-    refined, corrected = variant["refined"], variant["refined_residual"]
+    refined, corrected, fitted = variant["refined"], variant["refined_residual"], variant["fitted"]
     assert refined["refine_steps"] == 3 and len(refined["unseen_mean_miss"]) == 2
     assert _finite(refined["unseen_mean_miss"]) and refined["unseen_mean_miss"] != variant["unseen_mean_miss"]
     assert corrected["residual_width"] == 0.3 and _finite(corrected["unseen_mean_miss"])
-    for plain, fixed in zip(refined["per_throw_unseen"], corrected["per_throw_unseen"]):
+    assert (fitted["fit_steps"], fitted["fit_prior"], fitted["residual_width"]) == (2, 5.0, 0.3)
+    for plain, fixed, fit in zip(
+        refined["per_throw_unseen"], corrected["per_throw_unseen"], fitted["per_throw_unseen"]
+    ):
         assert fixed[0] == plain[0] and fixed[1:] != plain[1:]  # no previous throw before the first
+        assert fit[0] == fixed[0] and fit[1:] != fixed[1:]  # nor a plane to fit to it
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it

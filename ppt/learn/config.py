@@ -25,6 +25,7 @@ from ppt.sim.throw import FlightConfig
 SETTINGS = ("onestep", "multistep")
 DESIGN_DRAWS = ("store", "fresh")
 IDENTITIES = ("vae", "summary", "privileged", "estimate", "none")
+FITTED_IDENTITIES = ("estimate", "privileged")  # the states that hold the plane's design parameters
 REWARD_SHAPES = ("linear", "log")
 ACTION_FRAMES = ("world", "target")
 CRITICS = ("reward", "miss")
@@ -88,6 +89,13 @@ class TrainConfig:
       their paths turned to the launch's heading and scored at the current target, against the
       critics' prediction for them), each weighted by a Gaussian of this width in pitch and speed
       (action units, of 2 across the bounds); 0: no correction.
+    fit_steps: with ``critic=miss``, ``history`` and a state that holds the plane's parameters
+      (``identity`` ``estimate`` or ``privileged``), evaluation first moves those parameters by
+      this many Gauss-Newton steps so that the critics' predictions explain the episode's previous
+      throws (``ppt.learn.residual.fit_plane``), then acts and refines on the fitted state; 0: none.
+    fit_prior: the weight, per squared design half-width, of the plane's distance from where the
+      fit started, beside the throws' squared residuals (metres squared): how far a few throws may
+      move it.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
@@ -123,6 +131,8 @@ class TrainConfig:
     critic: str = "reward"
     refine_steps: int = 0
     residual_width: float = 0.0
+    fit_steps: int = 0
+    fit_prior: float = 1.0
     vae_checkpoint: str = ""
     seed: int = 0
     log_every: int = 12
@@ -204,6 +214,15 @@ class TrainConfig:
             raise ConfigError(
                 "residual_width corrects the refined launches by previous throws: it needs refine_steps > 0 and history > 0"
             )
+        if self.fit_steps < 0 or (
+            self.fit_steps and not (self.critic == "miss" and self.history and self.identity in FITTED_IDENTITIES)
+        ):
+            raise ConfigError(
+                f"fit_steps must be >= 0, and > 0 only with critic=miss, history > 0 and identity one of "
+                f"{FITTED_IDENTITIES} (a state that holds the plane's parameters), got {self.fit_steps}"
+            )
+        if not (np.isfinite(self.fit_prior) and self.fit_prior > 0):
+            raise ConfigError(f"fit_prior must be > 0, got {self.fit_prior}")
         if self.critic == "miss" and self.setting != "onestep":
             raise ConfigError("critic=miss needs setting=onestep: a multistep Q holds the throws to come, not one miss")
         if self.reward_shape not in REWARD_SHAPES:

@@ -794,7 +794,8 @@ def evaluation_flights(
     """The deterministic policy's rewards (T, E), flights (T, E, ...) and the states it acted on
     (T, E, ``obs_dim``) on ``tasks``, its actions refined on the miss critic where
     ``config.refine_steps`` says so (and corrected by the episode's previous throws where
-    ``config.residual_width`` does); the history of each episode starts empty and fills throw by
+    ``config.residual_width`` does), on states whose plane is first fitted to those throws where
+    ``config.fit_steps`` says so; the history of each episode starts empty and fills throw by
     throw, through a replay of its own."""
     E, throws, n = tasks.design.shape[0], config.history + 1, config.history
     replay = new_replay(E * throws, config)
@@ -808,6 +809,9 @@ def evaluation_flights(
         previous = residual.previous_throws(replay, history)
         obs = observe(state.vae, state.estimator, state_features, *previous[:3], config)
         action = sac.act(state.sac, obs, None, config.sac)
+        if config.fit_steps:
+            obs = residual.fitted_states(state.sac, obs, previous, launch, target, action, config)
+            action = sac.act(state.sac, obs, None, config.sac)
         if config.refine_steps:
             correct = (
                 residual.correction(state.sac, obs, previous, launch, target, config) if config.residual_width else None

@@ -7,6 +7,7 @@ import numpy as np
 from ppt.config import override, preset
 from ppt.host import build_fleets
 from ppt.learn import learner, residual, sac, task
+from ppt.learn.config import FITTED_IDENTITIES
 from ppt.learn.residual import PRIOR_WEIGHT, Previous
 
 COUNT = 6
@@ -96,3 +97,74 @@ def test_the_correction_is_the_previous_throws_residuals_weighted_by_pitch_and_s
     truth = residual.turned_misses(alone, _heading(now, launch, turned_target, config), launch, turned_target, "target")
     predicted = sac.predicted_outcome(agent, obs, now, config.sac)
     np.testing.assert_allclose(same, (truth[:, 0] - predicted) / (1 + PRIOR_WEIGHT), rtol=2e-4, atol=1e-6)
+
+
+@functools.cache
+def _fit_case():
+    """A random outcome critic, states (N, O) and two previous throws per state (N, 2, A), some not
+    held, whose outcomes (N, 2, K) are the critic's own for the same states of other planes."""
+    config = override(preset("tiny", "onestep"), ["identity=estimate", "critic=miss", "fit_steps=1"])
+    obs_dim, part = learner.obs_dim(config), residual.plane_slice(config)
+    agent = sac.init(jax.random.PRNGKey(3), obs_dim, learner.ACTION_DIM, config.sac, learner.MISS_DIM)
+    obs = jax.random.uniform(jax.random.PRNGKey(4), (COUNT, obs_dim), minval=-0.5, maxval=0.5)
+    tried = jax.random.uniform(jax.random.PRNGKey(5), (COUNT, 2, 3), minval=-0.8, maxval=0.8)
+    shift = jax.random.uniform(jax.random.PRNGKey(6), (COUNT, part.stop - part.start), minval=-0.3, maxval=0.3)
+    available = jnp.asarray([[True, True], [True, False], [False, True], [False, False], [True, True], [True, True]])
+    return config, part, agent, obs, tried, _predicted(agent, obs.at[:, part].add(shift), tried, config), available
+
+
+def _predicted(agent, obs, tried, config):
+    """(N, n, K) the critics' predictions at states (N, O) for actions (N, n, A)."""
+    n = tried.shape[1]
+    return jax.vmap(lambda o, a: sac.predicted_outcome(agent, jnp.broadcast_to(o, (n, o.shape[-1])), a, config.sac))(
+        obs, tried
+    )
+
+
+def test_a_step_of_the_planes_fit_solves_the_ridge_regression_of_the_held_throws_residuals():
+    """One Gauss-Newton step: the plane moves by -(J'J + prior I)^-1 J'r, J and r the held throws'
+    Jacobian and residuals of the critics' predictions in the plane; nothing else in the state moves."""
+    config, part, agent, obs, tried, actual, available = _fit_case()
+    for identity in FITTED_IDENTITIES:  # the design parameters the replay stores, after the task features
+        stored = override(config, [f"identity={identity}"])
+        assert residual.plane_slice(stored) == slice(task.TASK_FEATURES, learner.task_dim(stored))
+    config = override(config, ["fit_prior=0.3"])
+    got = np.asarray(residual.fit_plane(agent, obs, tried, actual, available, config))
+    others = np.setdiff1d(np.arange(obs.shape[-1]), np.arange(part.start, part.stop))
+    np.testing.assert_array_equal(got[:, others], np.asarray(obs)[:, others])
+    for e in range(COUNT):
+        held = np.asarray(available[e])
+
+        def predict(plane, e=e, held=held):  # (P,) -> (held throws x K,)
+            o = obs[e : e + 1].at[:, part].set(plane)
+            return _predicted(agent, o, tried[e : e + 1], config)[0][held].reshape(-1)
+
+        plane = obs[e, part]
+        J, r = np.asarray(jax.jacfwd(predict)(plane)), np.asarray(predict(plane) - actual[e][held].reshape(-1))
+        step = -np.linalg.solve(J.T @ J + 0.3 * np.eye(len(plane)), J.T @ r)
+        assert np.linalg.norm(step) < residual.FIT_STEP  # not shortened
+        np.testing.assert_allclose(got[e, part], np.asarray(plane) + step, rtol=1e-4, atol=1e-6)
+        assert (np.abs(step).max() > 1e-3) == held.any()  # no throw held: no step
+    assert np.all(got[3] == np.asarray(obs[3]))
+
+
+def test_the_fitted_plane_explains_the_previous_throws_as_far_as_its_prior_lets_it():
+    """Outcomes the critics predict for other planes: several steps under a weak prior fit planes
+    whose predictions come near them, a strong prior keeps each plane where it was."""
+    config, part, agent, obs, tried, actual, available = _fit_case()
+    held, keep = np.asarray(available)[..., None], [0, 1, 2, 4, 5]
+
+    def fit(prior):
+        return residual.fit_plane(
+            agent, obs, tried, actual, available, override(config, ["fit_steps=5", f"fit_prior={prior}"])
+        )
+
+    def off(states):  # (kept N,) the largest held residual
+        return np.abs(np.where(held, _predicted(agent, states, tried, config) - actual, 0.0)).max(axis=(1, 2))[keep]
+
+    def moved(states):
+        return np.linalg.norm(np.asarray(states - obs)[:, part], axis=-1)[keep]
+
+    weak, strong = fit(1e-4), fit(1e4)
+    assert off(obs).min() > 1e-3 and np.all(off(weak) < off(obs)) and off(weak).mean() < 0.5 * off(obs).mean()
+    assert np.all(moved(weak) > 0.01) and np.all(moved(strong) < 0.01 * moved(weak))
