@@ -42,6 +42,7 @@ MODULES = {
     "task": "tests/learn/test_task.py",
     "sac": "tests/learn/test_sac.py",
     "learner": "tests/learn/test_learner.py",
+    "residual": "tests/learn/test_residual.py",
 }
 KEEP = re.compile(
     r"core/(ReplaceBinaryOperator_(Add|Sub|Mul|Div)_(Add|Sub|Mul|Div)"
