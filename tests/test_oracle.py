@@ -26,6 +26,9 @@ SEARCH = SearchConfig(grid=(4, 5, 4), population=16, elites=4, iterations=12, gr
 TRUE = jnp.array([[10.0, 5.0, 14.0], [0.0, -20.0, 8.0]])  # on no grid point of SEARCH
 LAUNCH = jnp.array([[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]])
 DESIGN = jnp.zeros(2, jnp.int32)
+# The tests of the planted targets share a worker (make test: --dist loadgroup): it throws the
+# planted launches once and compiles the search once, for both of the tests that run it.
+PLANTED = pytest.mark.xdist_group("planted")
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +71,7 @@ def test_best_miss_throws_within_the_given_bounds(fleet):
     assert miss[0, 0] < 1e-4 and 0.0 < miss[0, 1] <= 5.0
 
 
+@PLANTED
 def test_best_launch_finds_planted_targets_outside_the_default_bounds(fleet, planted):
     found = search(fleet, planted)
     miss, grid_miss, cem_miss = (np.asarray(x) for x in (found.miss, found.grid_miss, found.cem_miss))
@@ -80,6 +84,7 @@ def test_best_launch_finds_planted_targets_outside_the_default_bounds(fleet, pla
     )
 
 
+@PLANTED
 def test_best_launch_is_deterministic_in_its_rng(fleet, planted):
     first, again, other = search(fleet, planted), search(fleet, planted), search(fleet, planted, seed=1)
     np.testing.assert_array_equal(first.action, again.action)
@@ -87,6 +92,7 @@ def test_best_launch_is_deterministic_in_its_rng(fleet, planted):
     assert not np.array_equal(first.cem_miss, other.cem_miss)
 
 
+@PLANTED
 def test_cem_never_returns_worse_than_its_start(fleet, planted):
     start = jnp.stack([TRUE[0], jnp.array([40.0, 40.0, 4.0])])  # the optimum, and a poor launch
     start_miss = launch_miss(fleet, DESIGN, LAUNCH, planted, start, BOUNDS, FLIGHT)
@@ -98,6 +104,7 @@ def test_cem_never_returns_worse_than_its_start(fleet, planted):
     np.testing.assert_allclose(launch_miss(fleet, DESIGN, LAUNCH, planted, action, BOUNDS, FLIGHT), miss, atol=1e-4)
 
 
+@PLANTED
 def test_gradient_steps_approach_a_planted_target(fleet, planted):
     start = TRUE + jnp.array([[1.0, -1.0, 0.3], [-1.0, 1.0, -0.3]])
     start_miss = launch_miss(fleet, DESIGN, LAUNCH, planted, start, BOUNDS, FLIGHT)

@@ -47,6 +47,16 @@ def trained(setting: str, *overrides: str):
     return run(trainer, config)
 
 
+def reads_run(setting: str, *overrides: str):
+    """The xdist group of the tests that read one memoized tiny run: make test's --dist loadgroup
+    gives them one worker, which trains it and compiles its programs once; spread over both
+    workers, each would."""
+    return pytest.mark.xdist_group("tiny_" + "_".join((setting, *overrides)))
+
+
+RUN_SETTINGS = [pytest.param(setting, marks=reads_run(setting)) for setting in ("onestep", "multistep")]
+
+
 # --- hand-built replays --------------------------------------------------------------------------
 
 
@@ -213,6 +223,7 @@ def test_the_learner_sees_the_shaped_reward_of_the_stored_or_relabelled_miss(rng
         np.testing.assert_array_equal(getattr(shaped, name), getattr(plain, name))
 
 
+@reads_run("onestep")
 def test_relabelling_reaches_the_sac_updates():
     config, _, _ = tiny("onestep")
     state, _ = trained("onestep")
@@ -225,6 +236,7 @@ def test_relabelling_reaches_the_sac_updates():
     assert not np.array_equal(critic(agents[0.0]), critic(agents[1.0]))
 
 
+@reads_run("onestep")
 def test_the_recorded_path_of_each_stored_throw_gives_back_its_reward():
     """What relabelling scores a throw by, the path through its recorded points, misses each
     training throw's own target by what the simulator measured at every physics step, to within a
@@ -318,7 +330,7 @@ def test_vae_learns_from_every_block_of_k_throws_once(envs, every):
 
 def _state_for_vae(config, count):
     histories = np.full((count, config.history), -1)
-    r = _replay(max(count, 8), histories)
+    r = _replay(12, histories)  # one capacity for every count, so each case's programs are the same
     return learner.TrainState(
         sac=None, vae=_vae(config), replay=r, plane_store=None, envs=None, rng=None,
         step=jnp.zeros((), jnp.int32), vae_updates=jnp.zeros((), jnp.int32),
@@ -333,17 +345,18 @@ def test_vae_update_applies_adam_steps_on_the_due_throws(envs, every, count, due
     config = _config("multistep", envs=envs, vae_update_every=every)
     state = _state_for_vae(config, count)
     rng = jax.random.PRNGKey(3)
-    new, updates, metrics = learner.vae_updates(state, rng, config)
+    new, updates, metrics = jax.jit(functools.partial(learner.vae_updates, config=config))(state, rng)
     runs = max(1, envs // every)
     assert int(updates) == (runs if due else 0) and np.isfinite(float(metrics["vae_loss"])) == due
     # The loss of each run is the loss of the expected throws under the expected key: it pins
     # both. (Parameters are not compared one by one: Adam's first step is about +-lr for every
     # parameter, so rounding flips the sign of near-zero gradients.)
     expected, losses = state.vae, []
+    update = jax.jit(vae.update, static_argnums=4)  # one program, not op by op
     for j in range(runs if due else 0):
         ids = np.arange(count - (runs - j) * every, count - (runs - j - 1) * every)
         traj, mask, _ = rb.lookup(state.replay, jnp.asarray(ids))
-        expected, m = vae.update(expected, traj, mask, jax.random.fold_in(rng, j), config.vae)
+        expected, m = update(expected, traj, mask, jax.random.fold_in(rng, j), config.vae)
         losses.append(float(m["loss"]))
     if due:
         np.testing.assert_allclose(float(metrics["vae_loss"]), np.mean(losses), rtol=1e-3)
@@ -405,7 +418,7 @@ def test_store_positions_put_each_designs_newest_throws_last_and_drop_the_rest()
 # --- the assembled program -----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+@pytest.mark.parametrize("setting", RUN_SETTINGS)
 def test_fused_step_runs_and_fills_replay(setting):
     config, _, _ = tiny(setting)
     state, metrics = trained(setting)
@@ -416,6 +429,7 @@ def test_fused_step_runs_and_fills_replay(setting):
     assert int(state.vae_updates) == config.throws // config.vae_update_every
 
 
+@reads_run("onestep")
 def test_train_is_init_then_every_chunk_in_one_program():
     """``make_train``'s pure ``train(rng)`` (PureJaxRL's shape): one scan over the chunks gives the
     state and the metrics, one row per step, of running them one by one."""
@@ -447,6 +461,7 @@ def test_vae_learns_when_k_exceeds_the_parallel_throws():
     )
 
 
+@reads_run("multistep")
 def test_multistep_history_fills_throw_by_throw_and_resets():
     config, _, _ = tiny("multistep")
     _, metrics = trained("multistep")
@@ -455,6 +470,7 @@ def test_multistep_history_fills_throw_by_throw_and_resets():
     np.testing.assert_array_equal(metrics["history_filled"], np.arange(config.steps) % episode)
 
 
+@reads_run("multistep")
 def test_multistep_replay_histories_are_the_episodes_earlier_throws():
     config, _, _ = tiny("multistep")
     state, _ = trained("multistep")
@@ -468,6 +484,7 @@ def test_multistep_replay_histories_are_the_episodes_earlier_throws():
         np.testing.assert_array_equal(history[i % state.replay.capacity], expected, err_msg=f"throw {i}")
 
 
+@reads_run("onestep")
 def test_onestep_plane_store_holds_each_throw_once_oldest_first():
     config, _, _ = tiny("onestep")
     state, _ = trained("onestep")
@@ -480,6 +497,7 @@ def test_onestep_plane_store_holds_each_throw_once_oldest_first():
         assert np.all(np.diff(ids) > 0) and np.all(row[: len(row) - len(ids)] == rb.MISSING)
 
 
+@reads_run("multistep")
 def test_vmapped_seeds_match_single_seeds():
     config, _, trainer = tiny("multistep")
     keys = jax.random.split(jax.random.PRNGKey(7), 2)
@@ -490,6 +508,7 @@ def test_vmapped_seeds_match_single_seeds():
     assert not np.allclose(batched["reward"][0], batched["reward"][1])
 
 
+@reads_run("onestep")
 def test_same_seed_same_result_from_independently_built_programs():
     config = override(preset("tiny", "onestep"), [])
     a, b = (make_train(config, build_fleets(config)[0]) for _ in range(2))
@@ -521,6 +540,7 @@ def _reference_evaluation(state, fleet, config, rng):
     return np.stack(rewards, axis=1)
 
 
+@reads_run("multistep")
 def test_evaluation_history_is_built_as_a_plain_loop_builds_it():
     config, fleets, trainer = tiny("multistep")
     state, _ = trained("multistep")
@@ -530,6 +550,7 @@ def test_evaluation_history_is_built_as_a_plain_loop_builds_it():
     assert got.shape == (config.eval_episodes, config.history + 1)
 
 
+@reads_run("multistep")
 def test_evaluation_is_deterministic_across_programs():
     config, fleets, trainer = tiny("multistep")
     state, _ = trained("multistep")
@@ -560,6 +581,7 @@ def test_evaluation_tasks_of_a_large_training_pool_take_its_first_eval_designs()
 # --- paths -----------------------------------------------------------------------------------------
 
 
+@reads_run("onestep", "history=0")
 def test_history_zero_trains_and_evaluates():
     """The paper's n = 0 row: no latents in the state, one throw per evaluation episode."""
     config, fleets, trainer = tiny("onestep", "history=0")
@@ -575,6 +597,7 @@ def test_history_zero_trains_and_evaluates():
     assert int(state.vae_updates) == 0 and np.all(np.isnan(metrics["vae_loss"]))
 
 
+@reads_run("onestep", "history=0")
 def test_a_miss_critic_regresses_each_throws_miss_vector():
     """``critic=miss``: the critics predict three numbers, the batch's outcomes are the misses its
     rewards are minus the length of (a stored throw's per-step miss, a relabelled one's path
@@ -605,7 +628,8 @@ def test_the_vae_trains_exactly_when_the_states_read_its_latents(identity, histo
     assert learner.trains_vae(config) == (identity == "vae" and history >= 1)
 
 
-@pytest.mark.parametrize("steps", [1, 3])
+@reads_run("onestep")
+@pytest.mark.parametrize("steps", [1, 2])  # 2: the tiny preset's, whose program the relabelling test compiles too
 def test_sac_updates_take_g_steps_once_learning_starts(steps):
     """Every G >= 1 (the paper preset's G = 1 included) updates the agent once ``learning_starts``
     throws are held, and leaves it untouched before."""
@@ -637,6 +661,7 @@ def test_zero_gradient_steps_leave_the_agent_untouched():
     assert np.all(np.isnan(metrics["critic_loss"])) and int(state.replay.count) == config.throws
 
 
+@reads_run("multistep")
 def test_a_pretrained_vae_is_where_training_starts():
     config, fleets, _ = tiny("multistep")
     pretrained = _vae(config)
@@ -648,6 +673,7 @@ def test_a_pretrained_vae_is_where_training_starts():
     assert not np.array_equal(np.asarray(fresh.vae.normalizer.mean), np.asarray(pretrained.normalizer.mean))
 
 
+@reads_run("multistep")
 def test_fleet_size_must_match_the_config():
     config, fleets, _ = tiny("multistep")
     with pytest.raises(ValueError, match="designs"):
@@ -785,7 +811,11 @@ def test_privileged_states_carry_the_design_parameters_in_training_and_evaluatio
     assert np.abs(expected[0] - expected[1]).max() > 0.1 and np.abs(expected).max() <= 1.5
 
 
-@pytest.mark.parametrize("setting", ["onestep", pytest.param("multistep", marks=pytest.mark.smoke)])  # smoke: CI time
+@pytest.mark.parametrize(
+    "setting",
+    [pytest.param("onestep", marks=reads_run("onestep", "identity=estimate")),
+     pytest.param("multistep", marks=pytest.mark.smoke)],  # smoke: CI time
+)  # fmt: skip
 def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_evaluation(setting, monkeypatch):
     """The agent sees the task, the estimator's reading of the throws it refers to and the share of
     them held: when it acts, when it evaluates and when SAC learns; the replay keeps the true design
@@ -844,6 +874,7 @@ def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_eva
     )
 
 
+@reads_run("onestep", "identity=estimate")
 def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
     """Each of the G gradient steps gives the estimator one Adam step, on the sampled states'
     histories against their designs."""
@@ -868,6 +899,7 @@ def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
+@reads_run("onestep", "identity=estimate")
 def test_evaluate_estimates_scores_each_evaluation_states_estimate_against_its_design(monkeypatch):
     config, fleets, _ = tiny("onestep", "identity=estimate")
     state, _ = trained("onestep", "identity=estimate")
@@ -884,6 +916,7 @@ def test_evaluate_estimates_scores_each_evaluation_states_estimate_against_its_d
         learner.evaluate_estimates(state, fleets[1], rng, override(config, ["identity=privileged"]))
 
 
+@reads_run("onestep", "identity=estimate")
 def test_a_checkpoint_of_an_estimate_run_continues_it_exactly(tmp_path):
     """The estimator learns inside the train state, so its checkpoint holds it: the run continues
     from the loaded state as from the one saved."""
@@ -924,7 +957,7 @@ REGRESSION_RUNS = {  # nansum over the tiny run's steps
 }  # fmt: skip
 
 
-@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+@pytest.mark.parametrize("setting", RUN_SETTINGS)
 def test_the_vae_identity_on_all_parts_is_the_code_before_the_ablations(setting):
     config = _config(setting)
     assert (config.identity, config.vae.parts) == ("vae", "all")
@@ -1136,11 +1169,13 @@ def _turned_throws():
     target = task.sample_targets(jax.random.PRNGKey(2), count, config.task)
     turn = np.radians(40.0)
     rotate = np.array([[np.cos(turn), -np.sin(turn), 0], [np.sin(turn), np.cos(turn), 0], [0, 0, 1]], np.float32)
-    one = learner.fly(fleets[0], design, action, launch, target, config)
-    other = learner.fly(fleets[0], design, action, launch, target @ rotate.T, config)
+    fly = jax.jit(functools.partial(learner.fly, config=config))  # one program (test_residual.py's too), not op by op
+    one = fly(fleets[0], design, action, launch, target)
+    other = fly(fleets[0], design, action, launch, target @ rotate.T)
     return config, action, launch, target, rotate, one, other
 
 
+@reads_run("onestep", "action_frame=target")
 def test_in_the_target_frame_a_throw_flies_the_world_throw_turned_by_the_bearing():
     config, action, launch, target, rotate, one, other = _turned_throws()
     world = dataclasses.replace(config, action_frame="world")
@@ -1157,6 +1192,7 @@ def test_in_the_target_frame_a_throw_flies_the_world_throw_turned_by_the_bearing
     assert np.abs(np.asarray(learner.frame_yaw(one.trajectory, launch, target, world)) - action[:, 1]).max() > 0.05
 
 
+@reads_run("onestep", "action_frame=target")
 def test_a_stored_throw_tells_its_target_and_its_miss_vector_in_the_action_frame():
     config, action, launch, target, rotate, one, other = _turned_throws()
     world = dataclasses.replace(config, action_frame="world")
