@@ -1,18 +1,20 @@
 """CPU-only test settings: a persistent compilation cache, so each program compiles once; XLA's
-CPU backend at optimization level 0, because the tests' programs are tiny and compiling them is
-most of the suite's time (a quarter less at level 0 on the learner's and the throw's tests, cold
-cache, one core; every check passes at either level, their tolerances cover the rounding); and
-absl (orbax's logger) at errors only, so a passing run prints only pytest's own lines. Processes
-the tests start inherit the flags through the environment."""
+CPU backend at optimization level 0 and with its older loop emitters in place of the fusion
+emitters, because the tests' programs are tiny and compiling them is most of the suite's time
+(level 0: a quarter less on the learner's and the throw's tests; the older emitters then another
+two fifths of the whole suite, cold cache, 2 cores: docs/testing.md); every check passes either
+way, their tolerances cover the rounding. absl (orbax's logger) at errors only, so a passing run
+prints only pytest's own lines. Processes the tests start inherit the flags through the environment."""
 
 import os
 import sys
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+for _flag, _value in TEST_XLA_FLAGS.items():  # a flag the environment sets wins
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

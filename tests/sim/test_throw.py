@@ -116,8 +116,10 @@ def test_a_flight_that_outlasts_max_time_ends_there_unlanded():
 def test_unrolled_physics_steps_fly_the_same_throw():
     once = _throw_base(GLIDES)
     unrolled = _throw_base(GLIDES, config=FlightConfig(unroll=4))
+    # Unrolling changes only how XLA fuses the steps: float32 rounding over the flight's thousands of
+    # steps (up to 1.1e-5 m seen with the tests' XLA flags), where a changed step would move metres.
     for a, b in zip(jax.tree.leaves(once), jax.tree.leaves(unrolled)):
-        np.testing.assert_allclose(np.asarray(b, np.float64), np.asarray(a, np.float64), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(b, np.float64), np.asarray(a, np.float64), rtol=1e-5, atol=5e-5)
 
 
 def test_outputs_are_consistent():
