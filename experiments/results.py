@@ -52,6 +52,9 @@ def estimates_program(config: TrainConfig):
     return jax.jit(jax.vmap(functools.partial(learner.evaluate_estimates, config=config), in_axes=(0, None, None)))
 
 
+REACH = 0.1  # metres: a target the best launch comes this close to counts as reachable
+
+
 def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | None, cache: Path | None = None) -> dict:
     """The agents' and the best launch's misses (metres) on the unseen planes of ``config.eval_seed``
     (without ``search``, the agents' alone: for quick comparisons of training settings), the search
@@ -70,6 +73,7 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
         "agent_mean_miss": miss.mean(axis=(0, 1)).tolist(),  # per throw, pooled over seeds and episodes
         "agent_seed_means": miss.mean(axis=1).tolist(),  # (seeds, T)
         "agent_std": miss.reshape(-1, miss.shape[-1]).std(axis=0).tolist(),
+        f"agent_within_{REACH}": (miss <= REACH).mean(axis=(0, 1)).tolist(),
     }
     if config.identity == "estimate":
         agent["estimate_error"] = np.asarray(errors).mean(axis=(0, 1)).tolist()  # per throw, pooled
@@ -79,7 +83,29 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
     return {
         **agent,
         "best_launch_mean_miss": best.mean(axis=0).tolist(),
-        "best_launch_within_0.1": (best <= 0.1).mean(axis=0).tolist(),
+        f"best_launch_within_{REACH}": (best <= REACH).mean(axis=0).tolist(),
+        **reach_split(miss, best),
+    }
+
+
+def reach_split(miss: np.ndarray, best: np.ndarray, reach: float = REACH) -> dict:
+    """Per throw, the agent's misses (seeds, E, T) and the best launch's (E, T) on the episodes
+    whose best launch comes within ``reach`` metres (the targets its plane can be seen to reach)
+    and on the rest: an agent that misses targets no launch reaches is told apart from one that
+    misses reachable ones. A split with no episode is None."""
+    reachable = best <= reach  # (E, T)
+
+    def mean_where(x, where):  # (..., E, T), (E, T) -> (T,), None where no episode
+        where = np.broadcast_to(where, x.shape).reshape(-1, x.shape[-1])
+        total, count = np.sum(x.reshape(where.shape) * where, axis=0), np.sum(where, axis=0)
+        return [float(t / c) if c else None for t, c in zip(total, count)]
+
+    return {
+        "reachable_share": reachable.mean(axis=0).tolist(),
+        "agent_mean_miss_reachable": mean_where(miss, reachable),
+        "best_launch_mean_miss_reachable": mean_where(best, reachable),
+        "agent_mean_miss_unreachable": mean_where(miss, ~reachable),
+        "best_launch_mean_miss_unreachable": mean_where(best, ~reachable),
     }
 
 
@@ -161,6 +187,14 @@ def main(argv: list[str] | None = None) -> int:
             f"eval_seed {s['eval_seed']}: agent {np.round(s['agent_mean_miss'], 3).tolist()} m, "
             f"best launch {np.round(s.get('best_launch_mean_miss', []), 3).tolist()} m (per throw)"
         )
+        if "reachable_share" in s:  # the last throw on the targets its best launch comes within REACH of
+            share, agent, best = (
+                s[k][-1] for k in ("reachable_share", "agent_mean_miss_reachable", "best_launch_mean_miss_reachable")
+            )
+            if share:
+                print(
+                    f"  last throw, the {share:.0%} of targets within {REACH} m of a launch: agent {agent:.3f} m, best launch {best:.3f} m"
+                )
     result = {
         "name": args.name, "seeds": args.seeds, "sets": sets, "search": args.search,
         "train_seconds": train_seconds, "seconds": time.perf_counter() - started,

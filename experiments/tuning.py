@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from results import estimates_program, evaluation_set
+from results import REACH, estimates_program, evaluation_set
 from scipy import stats
 from sweep import run_sweep
 
@@ -84,6 +84,7 @@ def unseen_misses(sets: list[dict]) -> dict:
         "unseen_mean_miss": [s["agent_mean_miss"][-1] for s in sets],
         "unseen_seed_means": [[m[-1] for m in s["agent_seed_means"]] for s in sets],
         "per_throw_unseen": [s["agent_mean_miss"] for s in sets],
+        f"unseen_within_{REACH}": [s[f"agent_within_{REACH}"][-1] for s in sets],  # the share of last throws that close
     }
 
 

@@ -74,7 +74,21 @@ def test_results(tmp_path):
         assert len(s["agent_mean_miss"]) == 6 and np.shape(s["agent_seed_means"]) == (4, 6)
         assert _finite(s["agent_mean_miss"], s["best_launch_mean_miss"], s["best_launch_within_0.1"])
         assert min(s["agent_mean_miss"]) >= 0 and min(s["best_launch_mean_miss"]) >= 0
+        assert len(s["reachable_share"]) == len(s["agent_mean_miss_reachable"]) == 6
     assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
+
+
+def test_the_reach_split_averages_the_agent_and_the_best_launch_over_the_targets_a_launch_comes_close_to():
+    results = script("results")
+    best = np.array([[0.02, 0.5], [0.1, 0.3], [0.4, 0.05]])  # (E=3, T=2); 0.1 m counts as within
+    miss = np.stack([best + 0.1, best + 0.3])  # two seeds
+    split = results.reach_split(miss, best, reach=0.1)
+    np.testing.assert_allclose(split["reachable_share"], [2 / 3, 1 / 3])
+    np.testing.assert_allclose(split["best_launch_mean_miss_reachable"], [0.06, 0.05])
+    np.testing.assert_allclose(split["agent_mean_miss_reachable"], [0.06 + 0.2, 0.05 + 0.2])  # pooled over seeds
+    np.testing.assert_allclose(split["agent_mean_miss_unreachable"], [0.6, 0.6])
+    np.testing.assert_allclose(split["best_launch_mean_miss_unreachable"], [0.4, 0.4])
+    assert results.reach_split(miss, best, reach=0.0)["agent_mean_miss_reachable"] == [None, None]  # no episode
 
 
 def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp_path):
