@@ -75,6 +75,7 @@ def test_results(tmp_path):
         assert _finite(s["agent_mean_miss"], s["best_launch_mean_miss"], s["best_launch_within_0.1"])
         assert min(s["agent_mean_miss"]) >= 0 and min(s["best_launch_mean_miss"]) >= 0
         assert len(s["reachable_share"]) == len(s["agent_mean_miss_reachable"]) == 6
+        assert all(0 <= share <= 1 for share in s["agent_within_0.1"])
     assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
 
 

@@ -109,8 +109,7 @@ def stores_design(config: TrainConfig) -> bool:
 
 def task_dim(config: TrainConfig) -> int:
     """Numbers per state that the replay stores: the task features and (``stores_design``) the design's parameters."""
-    design = int(task.free_coordinates(config.ranges)[0].sum()) if stores_design(config) else 0
-    return task.TASK_FEATURES + design
+    return task.design_slice(config.ranges).stop if stores_design(config) else task.TASK_FEATURES
 
 
 def obs_dim(config: TrainConfig) -> int:
@@ -848,7 +847,7 @@ def evaluate_estimates(
     tasks = evaluation_tasks(config, fleet.num_designs, rng)
     rewards, _, obs = evaluation_flights(state, fleet, tasks, config)
     true = task.design_parameters(fleet.vertices[tasks.design], config.ranges)  # (E, P)
-    guess = obs[..., task.TASK_FEATURES : task.TASK_FEATURES + true.shape[-1]]  # (T, E, P)
+    guess = obs[..., task.design_slice(config.ranges)]  # (T, E, P)
     return rewards.T, jnp.mean((guess - true) ** 2, axis=-1).T
 
 

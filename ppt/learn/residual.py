@@ -103,11 +103,6 @@ def correction(
     return residual
 
 
-def plane_slice(config: TrainConfig) -> slice:
-    """Where a state holds its plane's design parameters (``identity`` ``estimate`` or ``privileged``)."""
-    return slice(task.TASK_FEATURES, task.TASK_FEATURES + int(task.free_coordinates(config.ranges)[0].sum()))
-
-
 def fitted_states(
     sac_state: sac.SACState,
     obs: jax.Array,
@@ -117,7 +112,7 @@ def fitted_states(
     action: jax.Array,
     config: TrainConfig,
 ) -> jax.Array:
-    """States (N, O) whose plane (``plane_slice``: the estimate, or the truth) is moved by
+    """States (N, O) whose plane (``task.design_slice``: the estimate, or the truth) is moved by
     ``fit_plane`` to explain the previous throws launched at the heading of actions (N, A), as
     ``at_heading`` flies them: the critics, which learned how outcomes change with the plane, then
     read the whole plane from its throws, not only the launches near them (``correction``)."""
@@ -138,7 +133,7 @@ def fit_plane(
     outcomes ``actual`` (N, n, K) where ``available`` (N, n), plus ``config.fit_prior`` times the
     squared distance (design half-widths) from where the plane started. Each step at most
     ``FIT_STEP`` long; with no throw available the state is unchanged."""
-    part = plane_slice(config)
+    part = task.design_slice(config.ranges)
     ridge = jnp.sqrt(config.fit_prior)
 
     def residuals(plane, o, tr, act, avail):  # (P,), (O,), (n, A), (n, K), (n,) -> (n K + P,)

@@ -147,6 +147,12 @@ def free_coordinates(ranges: DesignRanges) -> tuple[np.ndarray, np.ndarray, np.n
     return high > low, (low + high) / 2, (high - low) / 2
 
 
+def design_slice(ranges: DesignRanges) -> slice:
+    """Where a state that holds its plane's design parameters (``design_parameters``: privileged,
+    or an estimate of them) holds them: right after the task features."""
+    return slice(TASK_FEATURES, TASK_FEATURES + int(free_coordinates(ranges)[0].sum()))
+
+
 def design_parameters(vertices: jax.Array, ranges: DesignRanges) -> jax.Array:
     """(..., P) a design's free vertex coordinates (..., 10, 3) as offsets from their intervals'
     midpoints in half-widths: -1 to 1 as drawn, up to the folds' asymmetry beyond. P is the

@@ -104,7 +104,7 @@ def _fit_case():
     """A random outcome critic, states (N, O) and two previous throws per state (N, 2, A), some not
     held, whose outcomes (N, 2, K) are the critic's own for the same states of other planes."""
     config = override(preset("tiny", "onestep"), ["identity=estimate", "critic=miss", "fit_steps=1"])
-    obs_dim, part = learner.obs_dim(config), residual.plane_slice(config)
+    obs_dim, part = learner.obs_dim(config), task.design_slice(config.ranges)
     agent = sac.init(jax.random.PRNGKey(3), obs_dim, learner.ACTION_DIM, config.sac, learner.MISS_DIM)
     obs = jax.random.uniform(jax.random.PRNGKey(4), (COUNT, obs_dim), minval=-0.5, maxval=0.5)
     tried = jax.random.uniform(jax.random.PRNGKey(5), (COUNT, 2, 3), minval=-0.8, maxval=0.8)
@@ -127,7 +127,8 @@ def test_a_step_of_the_planes_fit_solves_the_ridge_regression_of_the_held_throws
     config, part, agent, obs, tried, actual, available = _fit_case()
     for identity in FITTED_IDENTITIES:  # the design parameters the replay stores, after the task features
         stored = override(config, [f"identity={identity}"])
-        assert residual.plane_slice(stored) == slice(task.TASK_FEATURES, learner.task_dim(stored))
+        assert part == slice(task.TASK_FEATURES, learner.task_dim(stored))
+        assert part.stop - part.start == task.design_parameters(jnp.zeros((10, 3)), stored.ranges).shape[-1]
     config = override(config, ["fit_prior=0.3"])
     got = np.asarray(residual.fit_plane(agent, obs, tried, actual, available, config))
     others = np.setdiff1d(np.arange(obs.shape[-1]), np.arange(part.start, part.stop))
