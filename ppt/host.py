@@ -130,7 +130,7 @@ def bank_of_throws(
     ``chunk`` throws at a time (``learner.simulated_histories``), as a ``learner.PracticeBank``."""
     per = max(1, chunk // throws)
     fly = jax.jit(functools.partial(learner.simulated_histories, config=config))  # a config is not hashable
-    trajectories, masks = [], []
+    trajectories, masks, actions = [], [], []
     for i, start in enumerate(range(0, fleet.num_designs, per)):
         design = jnp.arange(start, min(fleet.num_designs, start + per), dtype=jnp.int32)
         key = jax.random.fold_in(rng, i)
@@ -138,9 +138,11 @@ def bank_of_throws(
         trajectory, mask = fly(fleet, design, action, key)
         trajectories.append(np.asarray(trajectory))
         masks.append(np.asarray(mask))
+        actions.append(np.asarray(action))
     return learner.PracticeBank(
         trajectory=jnp.asarray(np.concatenate(trajectories)),
         mask=jnp.asarray(np.concatenate(masks)),
+        action=jnp.asarray(np.concatenate(actions)),
         target=task.design_parameters(fleet.vertices, config.ranges),
     )
 

@@ -70,6 +70,12 @@ def test_overrides_are_typed_and_nested():
         ),
         ("fit_steps=2", "fit_steps must be >= 0, and > 0 only with critic=miss, history > 0 and identity one of"),
         ("fit_prior=0", "fit_prior must be > 0"),
+        ("bank_share=1", "bank_share must be a fraction in [0, 1), got 1"),
+        ("bank_share=-0.5", "bank_share must be a fraction in [0, 1)"),
+        (
+            "bank_share=0.25",
+            "bank_share mixes the estimator's bank into one-step SAC batches: it needs setting=onestep",
+        ),
         ("fit_prior=-1", "fit_prior must be > 0"),
         ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
         ("reward_scale=0", "reward_scale must be > 0 metres"),
@@ -96,6 +102,16 @@ def test_an_estimate_needs_throws_to_estimate_from():
     for bad in ("estimator.source=memory", "estimator.histories=0", "estimator.throws=0", "estimator.designs=-1"):
         with pytest.raises(ConfigError):
             override(TrainConfig(), ["identity=estimate", bad])
+
+
+def test_banked_sac_rows_need_a_one_step_bank_estimator_with_throws_beyond_the_history():
+    banked = ["setting=onestep", "identity=estimate", "estimator.source=bank", "history=5", "bank_share=0.25"]
+    assert override(TrainConfig(), [*banked, "estimator.throws=6"]).bank_share == 0.25
+    with pytest.raises(ConfigError, match=r"bank_share needs estimator.throws \(5\) > history \(5\)"):
+        override(TrainConfig(), [*banked, "estimator.throws=5"])
+    for bad in (["estimator.source=simulated"], ["setting=multistep"]):
+        with pytest.raises(ConfigError, match="bank_share mixes the estimator's bank"):
+            override(TrainConfig(), [*banked, "estimator.throws=6", *bad])
 
 
 def test_the_planes_fit_needs_a_miss_critic_a_history_and_a_state_holding_the_plane():

@@ -81,6 +81,12 @@ class TrainConfig:
       learning reward of its length; ``ppt.learn.task.miss_vectors``, ``ppt.learn.sac``'s
       outcome critic). The miss is a cone in the launch, its kink where the best launch is; the
       vector is smooth there, so a critic can place that launch more precisely.
+    bank_share: the share of every SAC batch made of the estimator's bank of random launches
+      (``estimator.source=bank``, one-step; ``ppt.learn.learner.bank_transitions``), each aimed at
+      a target of the task's distribution with a uniform yaw, its state read from other throws of
+      its plane: the critics learn launches across the whole action box, not only the policy's,
+      so that a search on them (``refine_steps``, ``fit_steps``) meets fewer launches they never
+      saw. 0: none (the replay alone).
     refine_steps: with ``critic=miss``, evaluation's launches are the policy's mode moved by this
       many Gauss-Newton steps towards the critics' predicted hit (``ppt.learn.sac.refine_to_zero_outcome``:
       planning on the learned miss at decision time, no simulator); 0: the policy's mode.
@@ -129,6 +135,7 @@ class TrainConfig:
     reward_scale: float = 0.1
     action_frame: str = "world"
     critic: str = "reward"
+    bank_share: float = 0.0
     refine_steps: int = 0
     residual_width: float = 0.0
     fit_steps: int = 0
@@ -206,6 +213,20 @@ class TrainConfig:
             raise ConfigError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.critic not in CRITICS:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
+        if not (0.0 <= self.bank_share < 1.0):
+            raise ConfigError(f"bank_share must be a fraction in [0, 1), got {self.bank_share}")
+        if self.bank_share and not (
+            self.setting == "onestep" and self.identity == "estimate" and self.estimator.source == "bank"
+        ):
+            raise ConfigError(
+                "bank_share mixes the estimator's bank into one-step SAC batches: it needs setting=onestep,"
+                " identity=estimate and estimator.source=bank"
+            )
+        if self.bank_share and self.estimator.throws <= self.history:
+            raise ConfigError(
+                f"bank_share needs estimator.throws ({self.estimator.throws}) > history ({self.history}):"
+                " a banked transition is one throw of a plane and a history of n others"
+            )
         if self.refine_steps < 0 or (self.refine_steps and self.critic != "miss"):
             raise ConfigError(f"refine_steps must be >= 0, and > 0 only with critic=miss, got {self.refine_steps}")
         if not (np.isfinite(self.residual_width) and self.residual_width >= 0):

@@ -429,10 +429,12 @@ def practices_estimator(config: TrainConfig) -> bool:
 
 @struct.dataclass
 class PracticeBank:
-    """Throws of known planes simulated once for the estimator (``estimator.source=bank``)."""
+    """Throws of known planes simulated once with random launches (``estimator.source=bank``): the
+    estimator's practice and, with ``bank_share``, part of every SAC batch (``bank_transitions``)."""
 
     trajectory: jax.Array  # (P, K, T, F) K throws of each of P planes
     mask: jax.Array  # (P, K, T)
+    action: jax.Array  # (P, K, 3) the actions in [-1, 1] that launched them (their yaw's frame aside)
     target: jax.Array  # (P, Q) the planes' ``task.design_parameters``
 
     @property
@@ -440,9 +442,10 @@ class PracticeBank:
         return int(self.target.shape[0])
 
 
-def bank_histories(bank: PracticeBank, rng: jax.Array, histories: int, n: int):
-    """Trajectories (H, n, T, F), masks (H, n, T) and targets (H, Q) of H random planes of
-    ``bank``, each history n of the plane's K throws without repeats, in a random order."""
+def bank_histories(bank: PracticeBank, rng: jax.Array, histories: int, n: int) -> PracticeBank:
+    """H random planes of ``bank``, as a bank of H planes of n throws each (trajectories
+    (H, n, T, F), masks, actions, targets (H, Q)): n of the plane's K throws without repeats, in a
+    random order."""
     d_rng, o_rng = jax.random.split(rng)
     design = jax.random.randint(d_rng, (histories,), 0, bank.num_designs)
     order = jnp.argsort(jax.random.uniform(o_rng, (histories, bank.trajectory.shape[1])), axis=1)[:, :n]
@@ -450,7 +453,41 @@ def bank_histories(bank: PracticeBank, rng: jax.Array, histories: int, n: int):
     def pick(x):
         return jnp.take_along_axis(x[design], order.reshape(histories, n, *(1,) * (x.ndim - 2)), axis=1)
 
-    return pick(bank.trajectory), pick(bank.mask), bank.target[design]
+    return PracticeBank(pick(bank.trajectory), pick(bank.mask), pick(bank.action), bank.target[design])
+
+
+def bank_transitions(
+    bank: PracticeBank, estimator_state: estimator.EstimatorState, rng: jax.Array, count: int, config: TrainConfig
+) -> sac.Transitions:
+    """``count`` one-step transitions of the bank's random launches, for the critics to learn the
+    launches the policy never tries (``bank_share``). Each is a throw of a random plane of the bank
+    aimed at a target of the task's distribution, its yaw action uniform in [-1, 1] and its path
+    turned to that yaw's heading (a flight turned about the vertical through its launch flies the
+    same path turned: ``ppt.learn.residual``), scored as ``relabel`` scores a stored throw. Its
+    state reads k of n other throws of the plane, k uniform in 0..n (``held_prefix``), as the
+    estimator practises."""
+    n = config.history
+    d_rng, t_rng, y_rng, h_rng = jax.random.split(rng, 4)
+    picked = bank_histories(bank, d_rng, count, n + 1)
+    trajectory, mask = picked.trajectory[:, 0], picked.mask[:, 0]
+    launch = trajectory[:, 0, :3]  # above the origin, where every throw starts
+    target = task.sample_targets(t_rng, count, config.task)
+    yaw = jax.random.uniform(y_rng, (count,), minval=-1.0, maxval=1.0)
+    action = picked.action[:, 0].at[:, 1].set(yaw)
+    heading = jnp.deg2rad(task.world_action(action, launch, target, config.task.bounds, config.action_frame)[:, 1])
+    points = yaw_turn(trajectory[..., :3], (heading - launch_heading(trajectory))[:, None])
+    features = task.task_features(launch, target, config.action_frame)
+    held = held_prefix(h_rng, count, n)
+    obs = estimated_state(estimator_state, features, picked.trajectory[:, 1:], picked.mask[:, 1:], held, config)
+    outcome = None
+    if config.critic == "miss":
+        outcome = task.miss_vectors(points, mask, launch, target, config.action_frame)
+    reward = -task.path_distance(points, mask, target)
+    return sac.Transitions(
+        obs=obs, action=action, next_obs=obs,
+        reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
+        done=jnp.ones((count,), bool), weight=jnp.ones((count,), jnp.float32), outcome=outcome,
+    )  # fmt: skip
 
 
 def replayed_actions(replay: rb.Replay, rng: jax.Array, shape: tuple[int, ...]) -> jax.Array:
@@ -482,7 +519,8 @@ def estimator_practice(
     def one(reader, key):
         d_rng, a_rng, h_rng, s_rng = jax.random.split(key, 4)
         if isinstance(practice, PracticeBank):
-            trajectory, mask, target = bank_histories(practice, d_rng, H, n)
+            picked = bank_histories(practice, d_rng, H, n)
+            trajectory, mask, target = picked.trajectory, picked.mask, picked.target
         else:
             design = jax.random.randint(d_rng, (H,), 0, practice.num_designs)
             action = replayed_actions(replay, a_rng, (H, n))
@@ -504,14 +542,24 @@ def update_metrics(config: TrainConfig) -> tuple[str, ...]:
     )
 
 
-def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[TrainState, dict]:
+def bank_rows(config: TrainConfig) -> int:
+    """How many of each SAC batch's rows are the bank's random launches (``bank_share``)."""
+    return round(config.bank_share * config.sac.batch_size)
+
+
+def sac_updates(
+    state: TrainState, rng: jax.Array, config: TrainConfig, practice: Fleet | PracticeBank | None = None
+) -> tuple[TrainState, dict]:
     """The state after G SAC gradient steps on uniform replay samples, once ``learning_starts``
     throws are held; their histories' latents come from one ``latent_table`` where that encodes
     less. With ``identity=estimate`` each step's batch also gives the estimator an Adam step
     (``estimator_update``), after the agent's states were read with the estimator before it.
+    With ``bank_share``, ``bank_rows`` of each batch are transitions of the bank ``practice``
+    (``bank_transitions``) in place of replay samples.
 
     Metrics (``update_metrics``) are the means over the G steps, NaN when no step ran.
     """
+    banked = bank_rows(config)
 
     def run(learners):
         table = latent_table(state.vae, state.replay, config) if uses_latent_table(config) else None
@@ -519,9 +567,12 @@ def sac_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple
         def one(learners, key):
             agent, reader = learners
             s_rng, u_rng = jax.random.split(key)
-            ids = rb.sample(state.replay, s_rng, config.sac.batch_size)
+            ids = rb.sample(state.replay, s_rng, config.sac.batch_size - banked)
             # folded, not split: without relabelling every other draw stays what it was
             batch = sac_batch(state.vae, state.replay, ids, config, table, jax.random.fold_in(key, 2), reader)
+            if banked:
+                extra = bank_transitions(practice, reader, jax.random.fold_in(key, 3), banked, config)
+                batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch, extra)
             agent, m = sac.update(agent, batch, u_rng, config.sac, critic_value(config))
             if reader is not None and not practices_estimator(config):
                 reader, m["estimator_loss"] = estimator_update(reader, state.replay, ids, config)
@@ -715,7 +766,7 @@ def train_step(
             state.estimator, practice, state.replay, key, config.estimator.updates, config
         )
         state = state.replace(estimator=reader)
-    state, sac_metrics = sac_updates(state, sac_rng, config)
+    state, sac_metrics = sac_updates(state, sac_rng, config, practice)
     vae_state, vae_count, vae_metrics = vae_updates(state, vae_rng, config)
     state = state.replace(vae=vae_state, vae_updates=vae_count)
     return state, {**metrics, **sac_metrics, **vae_metrics}

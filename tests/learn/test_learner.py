@@ -1095,12 +1095,17 @@ def test_bank_histories_are_throws_of_one_plane_without_repeats():
     bank = learner.PracticeBank(
         trajectory=jnp.broadcast_to(jnp.asarray(ids)[:, :, None, None], (P, K, T, 2)),
         mask=jnp.ones((P, K, T), bool).at[:, :, -1].set(jnp.asarray(ids % 2 == 0)),
+        action=jnp.broadcast_to(jnp.asarray(ids)[:, :, None], (P, K, 3)),
         target=jnp.arange(P, dtype=jnp.float32)[:, None] * jnp.ones((1, 2)),
     )
-    trajectory, mask, target = (np.asarray(x) for x in learner.bank_histories(bank, jax.random.PRNGKey(0), 400, n))
+    picked = learner.bank_histories(bank, jax.random.PRNGKey(0), 400, n)
+    trajectory, mask, action, target = (
+        np.asarray(x) for x in (picked.trajectory, picked.mask, picked.action, picked.target)
+    )
     throws = trajectory[:, :, 0, 0].astype(int)  # (H, n)
     plane = throws // K
     assert np.all(plane == plane[:, :1]) and np.all(target == plane[:, :1])  # one plane, its target
+    np.testing.assert_array_equal(action[..., 2], throws)  # each throw's own action
     assert all(len(set(h)) == n for h in throws)  # no throw twice
     np.testing.assert_array_equal(mask[:, :, -1], throws % 2 == 0)  # each throw's own mask
     assert len(set(plane[:, 0])) == P and len({tuple(h) for h in throws}) > 100  # many planes, many orders
@@ -1132,13 +1137,72 @@ def test_the_estimator_practises_on_a_bank_of_throws():
         state.estimator, bank, state.replay, rng
     )
     d_rng, _, h_rng, _ = jax.random.split(jax.random.split(rng, 1)[0], 4)
-    trajectory, mask, target = learner.bank_histories(bank, d_rng, config.estimator.histories, config.history)
+    picked = learner.bank_histories(bank, d_rng, config.estimator.histories, config.history)
+    trajectory, mask, target = picked.trajectory, picked.mask, picked.target
     held = learner.held_prefix(h_rng, config.estimator.histories, config.history)
     weight = jnp.ones(config.estimator.histories)
     want, m = estimator.update(state.estimator, trajectory, mask, held, target, weight, config.estimator)
     np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-4)
     for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+BANK_SHARE = (*BANKED, "critic=miss", "action_frame=target", "bank_share=0.25")
+
+
+def test_bank_transitions_score_what_their_launch_flies_on_their_plane():
+    """``bank_transitions``: a banked throw turned to a uniform yaw and aimed at a new target is
+    scored as that launch, flown from that height at that target, really scores (to the record
+    interval's chord); its pitch and speed are the bank's, its state a history of 0 to n throws."""
+    from ppt.host import bank_of_throws
+
+    config = override(preset("tiny", "onestep"), [*BANK_SHARE, "flight.max_time=3.0", "flight.record_points=64"])
+    plane = build_fleets(config)[0].take(jnp.array([0]))  # one plane: every transition is of it
+    bank = bank_of_throws(plane, config.estimator.throws, jax.random.PRNGKey(1), config)
+    reader = estimator.init(
+        jax.random.PRNGKey(2), bank.trajectory[0], bank.mask[0], bank.target.shape[-1], config.estimator
+    )
+    N = 64
+    batch = jax.jit(functools.partial(learner.bank_transitions, count=N, config=config))(
+        bank, reader, jax.random.PRNGKey(3)
+    )
+    obs, action = np.asarray(batch.obs), np.asarray(batch.action)
+    h, th, d = obs[:, 0], obs[:, 1], obs[:, 2]
+    launch = np.stack([0 * h, 0 * h, h], -1)  # the target frame: any bearing reads alike; take +y
+    target = np.stack([0 * h, np.sqrt(d**2 - (th - h) ** 2), th], -1)
+    flight = learner.fly(plane, jnp.zeros(N, jnp.int32), batch.action, launch, target, config)
+    np.testing.assert_allclose(
+        -np.asarray(batch.reward), -np.asarray(task.reward(flight, task.task_features(launch, target))), atol=0.03
+    )
+    miss = task.miss_vectors(flight.trajectory[..., :3], flight.mask, launch, target, config.action_frame)
+    np.testing.assert_allclose(batch.outcome, miss, atol=0.03)
+    assert np.ptp(-np.asarray(batch.reward)) > 1.0  # targets of the task's distribution, not one
+    stored = {tuple(a) for a in np.asarray(bank.action[0][:, ::2]).round(5)}
+    assert all(tuple(a) in stored for a in action[:, ::2].round(5))
+    assert action[:, 1].min() < -0.5 and action[:, 1].max() > 0.5  # the yaw across the bounds
+    held = np.unique((obs[:, -1] * config.history).round(3))
+    np.testing.assert_array_equal(held, np.arange(config.history + 1))  # every history length
+    assert np.all(np.asarray(batch.done)) and np.all(np.asarray(batch.weight) == 1)
+
+
+def test_bank_share_makes_that_share_of_every_sac_batch_from_the_bank(monkeypatch):
+    """With ``bank_share`` each SAC step's batch is ``bank_rows`` bank transitions after the rest
+    of the replay's; the run trains."""
+    from ppt.host import practice_source
+
+    config = override(preset("tiny", "onestep"), list(BANK_SHARE))
+    fleets = build_fleets(config)
+    bank = practice_source(config, fleets[0])
+    seen = []
+    real_update, real_bank = sac.update, learner.bank_transitions
+    monkeypatch.setattr(sac, "update", lambda state, batch, *a: seen.append(batch) or real_update(state, batch, *a))
+    monkeypatch.setattr(learner, "bank_transitions", lambda *a: seen.append(a[3]) or real_bank(*a))
+    trainer = make_train(config, fleets[0], practice=bank)
+    state, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    count, batch = seen[0], seen[1]
+    assert count == learner.bank_rows(config) == 2 and batch.obs.shape[0] == config.sac.batch_size
+    assert np.all(np.isfinite(np.asarray(metrics["critic_loss"])[-1]))
+    assert int(optax.tree_utils.tree_get(state.sac.critic_opt, "count")) == config.gradient_steps
 
 
 def test_near_relabelling_aims_its_share_at_the_throws_own_paths():
