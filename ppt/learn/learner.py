@@ -543,8 +543,9 @@ def update_metrics(config: TrainConfig) -> tuple[str, ...]:
 
 
 def bank_rows(config: TrainConfig) -> int:
-    """How many of each SAC batch's rows are the bank's random launches (``bank_share``)."""
-    return round(config.bank_share * config.sac.batch_size)
+    """How many of each SAC batch's rows are the bank's random launches (``bank_share``): never
+    all of them."""
+    return min(round(config.bank_share * config.sac.batch_size), config.sac.batch_size - 1)
 
 
 def sac_updates(
@@ -560,6 +561,8 @@ def sac_updates(
     Metrics (``update_metrics``) are the means over the G steps, NaN when no step ran.
     """
     banked = bank_rows(config)
+    if banked and not isinstance(practice, PracticeBank):
+        raise ValueError("bank_share draws SAC rows from the estimator's bank: pass it as practice")
 
     def run(learners):
         table = latent_table(state.vae, state.replay, config) if uses_latent_table(config) else None

@@ -1185,6 +1185,38 @@ def test_bank_transitions_score_what_their_launch_flies_on_their_plane():
     assert np.all(np.asarray(batch.done)) and np.all(np.asarray(batch.weight) == 1)
 
 
+def test_a_bank_transitions_history_is_other_throws_of_its_plane(monkeypatch):
+    """The throw a banked transition scores and the throws its state reads are of one plane, the
+    scored one not among them, none twice: each throw's number rides in its height, which the turn
+    to a new heading leaves alone."""
+    P, K, T = 5, 8, 4
+    config = override(preset("tiny", "onestep"), [*BANK_SHARE, "history=3", "estimator.throws=8"])
+    ids = np.arange(P * K, dtype=np.float32).reshape(P, K)
+    trajectory = np.zeros((P, K, T, learner.TRAJECTORY_FEATURES), np.float32)
+    trajectory[..., 2], trajectory[..., 4] = ids[:, :, None], 1.0  # height: the throw's number; flying along +y
+    bank = learner.PracticeBank(
+        jnp.asarray(trajectory), jnp.ones((P, K, T), bool), jnp.zeros((P, K, 3)), jnp.zeros((P, 2))
+    )
+    reader = estimator.init(jax.random.PRNGKey(0), bank.trajectory[0], bank.mask[0], 2, config.estimator)
+    seen = {}
+    real_state, real_distance = learner.estimated_state, task.path_distance
+    monkeypatch.setattr(
+        learner,
+        "estimated_state",
+        lambda r, f, tr, *a: seen.setdefault("history", tr) is None or real_state(r, f, tr, *a),
+    )
+    monkeypatch.setattr(
+        task, "path_distance", lambda pts, *a: seen.setdefault("scored", pts) is None or real_distance(pts, *a)
+    )
+    learner.bank_transitions(bank, reader, jax.random.PRNGKey(1), 200, config)
+    history = np.asarray(seen["history"])[:, :, 0, 2].astype(int)  # (N, n)
+    scored = np.asarray(seen["scored"])[:, 0, 2].astype(int)  # (N,)
+    assert history.shape == (200, config.history)
+    assert np.all(history // K == (scored // K)[:, None])  # one plane
+    assert not np.any(history == scored[:, None]) and all(len(set(h)) == config.history for h in history)
+    assert len(set(scored // K)) == P
+
+
 def test_bank_share_makes_that_share_of_every_sac_batch_from_the_bank(monkeypatch):
     """With ``bank_share`` each SAC step's batch is ``bank_rows`` bank transitions after the rest
     of the replay's; the run trains."""
@@ -1203,6 +1235,8 @@ def test_bank_share_makes_that_share_of_every_sac_batch_from_the_bank(monkeypatc
     assert count == learner.bank_rows(config) == 2 and batch.obs.shape[0] == config.sac.batch_size
     assert np.all(np.isfinite(np.asarray(metrics["critic_loss"])[-1]))
     assert int(optax.tree_utils.tree_get(state.sac.critic_opt, "count")) == config.gradient_steps
+    with pytest.raises(ValueError, match="pass it as practice"):
+        learner.sac_updates(state, jax.random.PRNGKey(0), config)
 
 
 def test_near_relabelling_aims_its_share_at_the_throws_own_paths():
