@@ -39,7 +39,15 @@ from ppt.learn import replay as rb
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
 from ppt.sim.rotation import yaw_turn
-from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, Launch, launch_from_action, launch_heading, throw
+from ppt.sim.throw import (
+    TRAJECTORY_FEATURES,
+    Flight,
+    Launch,
+    headed_points,
+    launch_from_action,
+    launch_heading,
+    throw,
+)
 
 ACTION_DIM = 3
 LATENT_CHUNK = 1024  # replay slots per encoder call of latent_table
@@ -450,8 +458,8 @@ def bank_histories(bank: PracticeBank, rng: jax.Array, histories: int, n: int) -
     design = jax.random.randint(d_rng, (histories,), 0, bank.num_designs)
     order = jnp.argsort(jax.random.uniform(o_rng, (histories, bank.trajectory.shape[1])), axis=1)[:, :n]
 
-    def pick(x):
-        return jnp.take_along_axis(x[design], order.reshape(histories, n, *(1,) * (x.ndim - 2)), axis=1)
+    def pick(x):  # the n throws alone, not the plane's K
+        return x[design[:, None], order]
 
     return PracticeBank(pick(bank.trajectory), pick(bank.mask), pick(bank.action), bank.target[design])
 
@@ -475,7 +483,7 @@ def bank_transitions(
     yaw = jax.random.uniform(y_rng, (count,), minval=-1.0, maxval=1.0)
     action = picked.action[:, 0].at[:, 1].set(yaw)
     heading = jnp.deg2rad(task.world_action(action, launch, target, config.task.bounds, config.action_frame)[:, 1])
-    points = yaw_turn(trajectory[..., :3], (heading - launch_heading(trajectory))[:, None])
+    points = headed_points(trajectory, heading)
     features = task.task_features(launch, target, config.action_frame)
     held = held_prefix(h_rng, count, n)
     obs = estimated_state(estimator_state, features, picked.trajectory[:, 1:], picked.mask[:, 1:], held, config)

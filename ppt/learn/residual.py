@@ -30,8 +30,7 @@ import jax.numpy as jnp
 from ppt.learn import replay as rb
 from ppt.learn import sac, task
 from ppt.learn.config import TrainConfig
-from ppt.sim.rotation import yaw_turn
-from ppt.sim.throw import launch_heading
+from ppt.sim.throw import headed_points
 
 # The weight of a residual of zero beside the throws' own, in throws: a lone throw of another pitch
 # and speed corrects little, and with no previous throw there is no correction.
@@ -58,8 +57,7 @@ def previous_throws(replay: rb.Replay, history: jax.Array) -> Previous:
 def turned_misses(previous: Previous, heading: jax.Array, launch: jax.Array, target: jax.Array, frame: str):
     """(N, n, 3) the miss vectors (``task.miss_vectors``, in ``frame``) at targets (N, 3) from launch
     points (N, 3) of the previous throws' paths turned to world headings (N,) radians."""
-    angle = heading[:, None, None] - launch_heading(previous.trajectory)[..., None]  # (N, n, 1)
-    points = yaw_turn(previous.trajectory[..., :3], angle)
+    points = headed_points(previous.trajectory, heading[:, None])
     return task.miss_vectors(points, previous.mask, launch[:, None], target[:, None], frame)
 
 

@@ -241,6 +241,13 @@ def launch_heading(trajectory: jax.Array) -> jax.Array:
     return heading(trajectory[..., 0, 3:6])
 
 
+def headed_points(trajectory: jax.Array, toward: jax.Array) -> jax.Array:
+    """(..., T, 3) the positions of trajectories (..., T, 10) turned about the vertical through the
+    origin until their launch heads ``toward`` (..., radians): where a launch of that heading and
+    the same pitch and speed flies, from a launch point above the origin (``turned``)."""
+    return yaw_turn(trajectory[..., :3], (toward - launch_heading(trajectory))[..., None])
+
+
 def turned(trajectory: jax.Array, angle: jax.Array) -> jax.Array:
     """Trajectories (..., T, 10) turned about the vertical through the origin by ``angle`` (...,)
     radians, in the yaw's sense: positions, velocities and attitudes alike. Flights are the same
