@@ -81,6 +81,10 @@ class TrainConfig:
       learning reward of its length; ``ppt.learn.task.miss_vectors``, ``ppt.learn.sac``'s
       outcome critic). The miss is a cone in the launch, its kink where the best launch is; the
       vector is smooth there, so a critic can place that launch more precisely.
+    outcome_scale: with ``critic=miss``, the critics regress each number of the miss vector as
+      ``outcome_scale * asinh(miss / outcome_scale)`` (metres; ``ppt.learn.task.critic_outcome``):
+      the miss near a hit, its logarithm far from one, so the squared error of a wild launch's
+      metres does not outweigh the centimetres that place the best one. 0: the miss itself.
     bank_share: the share of every SAC batch made of the estimator's bank of random launches
       (``estimator.source=bank``, one-step; ``ppt.learn.learner.bank_transitions``), each aimed at
       a target of the task's distribution with a uniform yaw, its state read from other throws of
@@ -135,6 +139,7 @@ class TrainConfig:
     reward_scale: float = 0.1
     action_frame: str = "world"
     critic: str = "reward"
+    outcome_scale: float = 0.0
     bank_share: float = 0.0
     refine_steps: int = 0
     residual_width: float = 0.0
@@ -213,6 +218,10 @@ class TrainConfig:
             raise ConfigError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.critic not in CRITICS:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
+        if not (np.isfinite(self.outcome_scale) and self.outcome_scale >= 0):
+            raise ConfigError(f"outcome_scale must be >= 0 metres, got {self.outcome_scale}")
+        if self.outcome_scale and self.critic != "miss":
+            raise ConfigError("outcome_scale shapes the miss an outcome critic regresses: it needs critic=miss")
         if not (0.0 <= self.bank_share < 1.0):
             raise ConfigError(f"bank_share must be a fraction in [0, 1), got {self.bank_share}")
         if self.bank_share and not (

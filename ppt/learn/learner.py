@@ -385,7 +385,8 @@ def sac_batch(
     outcome = None
     if config.critic == "miss":
         points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
-        outcome = task.miss_vectors(points, mask, stored_launches(features), target, config.action_frame)
+        miss = task.miss_vectors(points, mask, stored_launches(features), target, config.action_frame)
+        outcome = task.critic_outcome(miss, config.outcome_scale)
     return sac.Transitions(
         obs=obs, action=action, next_obs=next_obs,
         reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
@@ -396,12 +397,14 @@ def sac_batch(
 
 
 def critic_value(config: TrainConfig) -> Callable[[jax.Array], jax.Array] | None:
-    """With ``critic=miss``, Q of a predicted miss vector (..., 3): what the learner maximizes for
-    a throw that misses by its length (``task.learning_reward``); None where the critics predict Q."""
+    """With ``critic=miss``, Q of a predicted outcome (..., 3) (``task.critic_outcome``): what the
+    learner maximizes for a throw that misses by its miss vector's length (``task.learning_reward``);
+    None where the critics predict Q."""
     if config.critic != "miss":
         return None
 
-    def value(miss: jax.Array) -> jax.Array:
+    def value(outcome: jax.Array) -> jax.Array:
+        miss = task.outcome_miss(outcome, config.outcome_scale)
         length = jnp.sqrt(jnp.maximum(jnp.sum(miss**2, axis=-1), 1e-12))  # finite gradients at a hit
         return task.learning_reward(-length, config.reward_shape, config.reward_scale)
 
@@ -489,7 +492,8 @@ def bank_transitions(
     obs = estimated_state(estimator_state, features, picked.trajectory[:, 1:], picked.mask[:, 1:], held, config)
     outcome = None
     if config.critic == "miss":
-        outcome = task.miss_vectors(points, mask, launch, target, config.action_frame)
+        miss = task.miss_vectors(points, mask, launch, target, config.action_frame)
+        outcome = task.critic_outcome(miss, config.outcome_scale)
     reward = -task.path_distance(points, mask, target)
     return sac.Transitions(
         obs=obs, action=action, next_obs=obs,
@@ -550,6 +554,13 @@ def update_metrics(config: TrainConfig) -> tuple[str, ...]:
     )
 
 
+def sac_settings(config: TrainConfig) -> sac.SACConfig:
+    """``config.sac`` with a falling rate's ``decay_updates`` set to the run's gradient steps."""
+    if config.sac.final_learning_rate is None:
+        return config.sac
+    return dataclasses.replace(config.sac, decay_updates=config.steps * config.gradient_steps)
+
+
 def bank_rows(config: TrainConfig) -> int:
     """How many of each SAC batch's rows are the bank's random launches (``bank_share``): never
     all of them."""
@@ -584,7 +595,7 @@ def sac_updates(
             if banked:
                 extra = bank_transitions(practice, reader, jax.random.fold_in(key, 3), banked, config)
                 batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch, extra)
-            agent, m = sac.update(agent, batch, u_rng, config.sac, critic_value(config))
+            agent, m = sac.update(agent, batch, u_rng, sac_settings(config), critic_value(config))
             if reader is not None and not practices_estimator(config):
                 reader, m["estimator_loss"] = estimator_update(reader, state.replay, ids, config)
             return (agent, reader), m
@@ -817,7 +828,9 @@ def init_state(
         key = jax.random.fold_in(rng, 2)
         reader, _ = estimator_practice(reader, practice, replay, key, config.estimator.pretrain, config)
     return TrainState(
-        sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac, MISS_DIM if config.critic == "miss" else None),
+        sac=sac.init(
+            sac_rng, obs_dim(config), ACTION_DIM, sac_settings(config), MISS_DIM if config.critic == "miss" else None
+        ),
         vae=vae_state,
         replay=replay,
         plane_store=jnp.full((config.designs, n), rb.MISSING, jnp.int32),

@@ -42,6 +42,11 @@ class SACConfig:
     hidden: tuple[int, ...] = (256, 256)
     initial_temperature: float = 1.0
     target_entropy: float | None = None  # None: -action_dim
+    # None keeps the rate; a rate falls to it along a cosine over ``decay_updates`` updates (the
+    # trainer sets those to its run's, ``ppt.learn.learner.sac_settings``): a regression settles
+    # where a constant rate keeps its weights moving.
+    final_learning_rate: float | None = None
+    decay_updates: int = 0
 
     def __post_init__(self):
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -56,6 +61,11 @@ class SACConfig:
             raise ValueError(f"hidden must be one or more positive widths, got {self.hidden}")
         if not (np.isfinite(self.initial_temperature) and self.initial_temperature > 0):
             raise ValueError(f"initial_temperature must be > 0, got {self.initial_temperature}")
+        final = self.final_learning_rate
+        if final is not None and not (np.isfinite(final) and 0 < final <= self.learning_rate):
+            raise ValueError(f"final_learning_rate must be in (0, learning_rate={self.learning_rate}], got {final}")
+        if self.decay_updates < 0:
+            raise ValueError(f"decay_updates must be >= 0, got {self.decay_updates}")
 
 
 @struct.dataclass
@@ -86,8 +96,19 @@ def _nets(config: SACConfig, action_dim: int, outcome_dim: int | None = None) ->
     return Actor(config.hidden, action_dim), Critics(config.hidden, outputs=outcome_dim)
 
 
+def learning_rate(config: SACConfig) -> optax.ScalarOrSchedule:
+    """The rate, or with ``final_learning_rate`` its cosine from ``learning_rate`` to that over
+    ``decay_updates`` updates (constant after)."""
+    if config.final_learning_rate is None:
+        return config.learning_rate
+    if config.decay_updates < 1:
+        raise ValueError("final_learning_rate needs decay_updates >= 1: the updates over which the rate falls")
+    ratio = config.final_learning_rate / config.learning_rate
+    return optax.cosine_decay_schedule(config.learning_rate, config.decay_updates, alpha=ratio)
+
+
 def _optimizer(config: SACConfig) -> optax.GradientTransformation:
-    return optax.adam(config.learning_rate)
+    return optax.adam(learning_rate(config))
 
 
 def init(rng: jax.Array, obs_dim: int, action_dim: int, config: SACConfig, outcome_dim: int | None = None) -> SACState:
