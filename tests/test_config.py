@@ -71,7 +71,7 @@ def test_overrides_are_typed_and_nested():
         ("fit_steps=2", "fit_steps must be >= 0, and > 0 only with critic=miss, history > 0 and identity one of"),
         ("fit_prior=0", "fit_prior must be > 0"),
         ("outcome_scale=-1", "outcome_scale must be >= 0 metres"),
-        ("outcome_scale=nan", "outcome_scale must be >= 0 metres"),
+        ("outcome_scale=nan", "outcome_scale must be a number"),
         ("outcome_scale=0.3", "outcome_scale shapes the miss an outcome critic regresses: it needs critic=miss"),
         ("bank_share=1", "bank_share must be a fraction in [0, 1), got 1"),
         ("bank_share=-0.5", "bank_share must be a fraction in [0, 1)"),
