@@ -33,7 +33,7 @@ import numpy as np
 import ppt
 from ppt import checkpoint
 from ppt.config import from_dict
-from ppt.host import build_fleets, run_keys, stage
+from ppt.host import build_fleets, practice_source, run_keys, stage
 from ppt.learn import learner
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.sim.model import Fleet, build_spec
@@ -407,7 +407,8 @@ def load_run(run_dir: Path) -> tuple[TrainConfig, learner.TrainState, Fleet]:
     if not found:
         raise ConfigError(f"{run_dir} has no checkpoint to film")
     train_fleet, unseen = build_fleets(config, progress=True)
-    like = jax.eval_shape(learner.make_train(config, train_fleet).init, jax.random.PRNGKey(0))
+    practice = practice_source(config, train_fleet, progress=True)  # the estimator's planes or bank, as trained
+    like = jax.eval_shape(learner.make_train(config, train_fleet, practice=practice).init, jax.random.PRNGKey(0))
     return config, checkpoint.load(found[-1][1], like), unseen
 
 

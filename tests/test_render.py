@@ -197,3 +197,18 @@ def test_without_a_gl_backend_rendering_fails_in_one_line_and_training_only_warn
     assert lines[0].startswith("warning: no clip of the throws: MuJoCo has no OpenGL backend (MUJOCO_GL=disable)")
     assert lines[1].startswith("error: MuJoCo has no OpenGL backend") and "apt-get install libegl1" in lines[1]
     assert not (tmp_path / "figures").exists()
+
+
+def test_a_bank_estimators_run_folder_loads_as_its_last_checkpoint(tmp_path):
+    """``load_run`` rebuilds a run's state as a resume does, the estimator's bank of throws included
+    (a bank run's trainer refuses to build without it)."""
+    from ppt import train
+
+    run = tmp_path / "run"
+    bank = ["identity=estimate", "estimator.source=bank", "estimator.histories=8", "estimator.throws=6"]
+    quiet = ["--no-progress", "--no-clip", "--no-best-launch"]
+    assert train.main(["--preset", "tiny", *quiet, "episodes=4", "--run-dir", str(run), *bank]) == 0
+    config, state, unseen = render.load_run(run)
+    step, _ = train.checkpoints(run)[-1]
+    assert config.estimator.source == "bank" and int(state.step) == step > 0
+    assert unseen.num_designs == config.eval_designs and state.estimator is not None
