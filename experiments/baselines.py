@@ -105,6 +105,10 @@ def check_config(config: TrainConfig) -> None:
         raise ConfigError(
             f"history={config.history}: SB3's MlpPolicy needs a flat state, the same for both learners: history=0"
         )
+    if config.sac.final_learning_rate is not None or config.critic != "reward":
+        raise ConfigError(
+            "the baselines train Q at a constant rate: leave critic=reward and sac.final_learning_rate unset"
+        )
     if config.identity == "privileged":
         raise ConfigError(
             "identity=privileged puts the design's parameters in ppt's state, which the environment lacks"

@@ -31,6 +31,8 @@ TINY = ["--preset", "tiny", "--search", "none"]
     [
         (["history=5"], "history=5"),
         (["identity=privileged"], "identity=privileged"),
+        (["critic=miss"], "leave critic=reward"),
+        (["sac.final_learning_rate=1e-4"], "at a constant rate"),
         (["setting=multistep"], "one-step"),
         (["--budget-seconds", "0"], "must be > 0"),
         (["--max-throws", "0"], "--max-throws"),

@@ -95,7 +95,7 @@ class TrainConfig:
       many Gauss-Newton steps towards the critics' predicted hit (``ppt.learn.sac.refine_to_zero_outcome``:
       planning on the learned miss at decision time, no simulator); 0: the policy's mode.
     residual_width: with ``refine_steps``, each refinement step corrects the critics' predicted
-      miss by what the plane's previous throws of the episode say of it (``ppt.learn.residual``:
+      outcome (the miss, or with ``outcome_scale`` its squeeze) by what the plane's previous throws of the episode say of it (``ppt.learn.residual``:
       their paths turned to the launch's heading and scored at the current target, against the
       critics' prediction for them), each weighted by a Gaussian of this width in pitch and speed
       (action units, of 2 across the bounds); 0: no correction.
@@ -104,8 +104,8 @@ class TrainConfig:
       this many Gauss-Newton steps so that the critics' predictions explain the episode's previous
       throws (``ppt.learn.residual.fit_plane``), then acts and refines on the fitted state; 0: none.
     fit_prior: the weight, per squared design half-width, of the plane's distance from where the
-      fit started, beside the throws' squared residuals (metres squared): how far a few throws may
-      move it.
+      fit started, beside the throws' squared residuals (metres squared, or squeezed ones with
+      ``outcome_scale``): how far a few throws may move it.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
@@ -219,9 +219,11 @@ class TrainConfig:
         if self.critic not in CRITICS:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
         if not (np.isfinite(self.outcome_scale) and self.outcome_scale >= 0):
-            raise ConfigError(f"outcome_scale must be >= 0 metres, got {self.outcome_scale}")
+            raise ConfigError(f"outcome_scale must be a finite number >= 0 metres, got {self.outcome_scale}")
         if self.outcome_scale and self.critic != "miss":
             raise ConfigError("outcome_scale shapes the miss an outcome critic regresses: it needs critic=miss")
+        if self.sac.decay_updates:
+            raise ConfigError("sac.decay_updates is the trainer's to set (the run's updates): leave it 0")
         if not (0.0 <= self.bank_share < 1.0):
             raise ConfigError(f"bank_share must be a fraction in [0, 1), got {self.bank_share}")
         if self.bank_share and not (

@@ -555,7 +555,8 @@ def update_metrics(config: TrainConfig) -> tuple[str, ...]:
 
 
 def sac_settings(config: TrainConfig) -> sac.SACConfig:
-    """``config.sac`` with a falling rate's ``decay_updates`` set to the run's gradient steps."""
+    """``config.sac`` with a falling rate's ``decay_updates`` set to the run's steps times its
+    gradient steps (a few more than it takes: none runs before ``learning_starts``)."""
     if config.sac.final_learning_rate is None:
         return config.sac
     return dataclasses.replace(config.sac, decay_updates=config.steps * config.gradient_steps)

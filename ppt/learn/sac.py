@@ -43,8 +43,8 @@ class SACConfig:
     initial_temperature: float = 1.0
     target_entropy: float | None = None  # None: -action_dim
     # None keeps the rate; a rate falls to it along a cosine over ``decay_updates`` updates (the
-    # trainer sets those to its run's, ``ppt.learn.learner.sac_settings``): a regression settles
-    # where a constant rate keeps its weights moving.
+    # trainer sets those to its run's, ``ppt.learn.learner.sac_settings``), the temperature's, the
+    # critics' and the actor's alike: a regression settles where a constant rate keeps it moving.
     final_learning_rate: float | None = None
     decay_updates: int = 0
 

@@ -1351,3 +1351,20 @@ def test_a_falling_rate_falls_over_the_runs_gradient_steps():
     assert dataclasses.replace(settings, decay_updates=0) == config.sac
     constant = preset("tiny", "onestep")
     assert learner.sac_settings(constant) is constant.sac
+
+
+def test_a_tiny_run_trains_on_squeezed_outcomes_at_a_falling_rate():
+    """``outcome_scale`` and ``sac.final_learning_rate`` through the trainer: the critics train, the
+    rate's schedule counts the updates as Adam does, and the agent acts."""
+    config = override(
+        preset("tiny", "onestep"),
+        ["critic=miss", "action_frame=target", "outcome_scale=0.3", "sac.final_learning_rate=1e-4"],
+    )
+    fleets = build_fleets(config)
+    trainer = make_train(config, fleets[0])
+    state, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    losses = np.asarray(metrics["critic_loss"])
+    updates = int(np.isfinite(losses).sum()) * config.gradient_steps
+    counts = [int(c) for _, c in optax.tree_utils.tree_get_all_with_path(state.sac.critic_opt, "count")]
+    assert updates > 0 and counts == [updates, updates]  # Adam's and the schedule's
+    assert np.all(np.isfinite(np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(1)))))
