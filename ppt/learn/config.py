@@ -95,10 +95,11 @@ class TrainConfig:
       many Gauss-Newton steps towards the critics' predicted hit (``ppt.learn.sac.refine_to_zero_outcome``:
       planning on the learned miss at decision time, no simulator); 0: the policy's mode.
     residual_width: with ``refine_steps``, each refinement step corrects the critics' predicted
-      outcome (the miss, or with ``outcome_scale`` its squeeze) by what the plane's previous throws of the episode say of it (``ppt.learn.residual``:
-      their paths turned to the launch's heading and scored at the current target, against the
-      critics' prediction for them), each weighted by a Gaussian of this width in pitch and speed
-      (action units, of 2 across the bounds); 0: no correction.
+      outcome (the miss, or with ``outcome_scale`` its squeeze) by what the plane's previous
+      throws of the episode say of it (``ppt.learn.residual``: their paths turned to the launch's
+      heading and scored at the current target, against the critics' prediction for them), each
+      weighted by a Gaussian of this width in pitch and speed (action units, of 2 across the
+      bounds); 0: no correction.
     fit_steps: with ``critic=miss``, ``history`` and a state that holds the plane's parameters
       (``identity`` ``estimate`` or ``privileged``), evaluation first moves those parameters by
       this many Gauss-Newton steps so that the critics' predictions explain the episode's previous
