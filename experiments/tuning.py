@@ -79,6 +79,9 @@ VARIANTS: dict[str, list[str]] = {
     "outcome_scale_0.3": ["outcome_scale=0.3"],
     # a rate that falls along a cosine to a tenth of the cpu preset's over the run
     "final_learning_rate_1e-4": ["sac.final_learning_rate=1e-4"],
+    # smooth critics for the searches on their Jacobian; more critics averaging out their errors
+    "activation_silu": ["sac.activation=silu"],
+    "critics_5": ["sac.critics=5"],
 }
 
 

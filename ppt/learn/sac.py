@@ -27,7 +27,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from ppt.learn.networks import Actor, Critics, deterministic_action, sample_tanh_gaussian
+from ppt.learn.networks import ACTIVATIONS, Actor, Critics, deterministic_action, sample_tanh_gaussian
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +40,12 @@ class SACConfig:
     tau: float = 0.005
     gamma: float = 0.99
     hidden: tuple[int, ...] = (256, 256)
+    # The actor's and the critics' nonlinearity (``ppt.learn.networks.ACTIVATIONS``).
+    activation: str = "relu"
+    # The critics in the ensemble: the Q target and the actor take their minimum (two: clipped
+    # double Q; more is more pessimistic), the outcome critics' prediction their mean (more average
+    # out more of each one's error).
+    critics: int = 2
     initial_temperature: float = 1.0
     target_entropy: float | None = None  # None: -action_dim
     # None keeps the rate; a rate falls to it along a cosine over ``decay_updates`` updates (the
@@ -59,6 +65,10 @@ class SACConfig:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more positive widths, got {self.hidden}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
+        if self.critics < 2:
+            raise ValueError(f"critics must be >= 2 (clipped double Q), got {self.critics}")
         if not (np.isfinite(self.initial_temperature) and self.initial_temperature > 0):
             raise ValueError(f"initial_temperature must be > 0, got {self.initial_temperature}")
         final = self.final_learning_rate
@@ -93,7 +103,9 @@ class SACState:
 
 
 def _nets(config: SACConfig, action_dim: int, outcome_dim: int | None = None) -> tuple[Actor, Critics]:
-    return Actor(config.hidden, action_dim), Critics(config.hidden, outputs=outcome_dim)
+    return Actor(config.hidden, action_dim, config.activation), Critics(
+        config.hidden, config.critics, outcome_dim, config.activation
+    )
 
 
 def learning_rate(config: SACConfig) -> optax.ScalarOrSchedule:

@@ -207,7 +207,7 @@ def test_defaults_are_stable_baselines3s():
     [{"tau": 0.0}, {"tau": 1.5}, {"gamma": 1.0}, {"gamma": -0.5}, {"batch_size": 0}, {"learning_rate": 0.0},
      {"learning_rate": float("nan")}, {"hidden": ()}, {"hidden": (8, 0)}, {"initial_temperature": 0.0},
      {"initial_temperature": float("inf")}, {"final_learning_rate": 0.0}, {"final_learning_rate": 1e-3},
-     {"final_learning_rate": float("nan")}, {"decay_updates": -1}],
+     {"final_learning_rate": float("nan")}, {"decay_updates": -1}, {"activation": "swish"}, {"critics": 1}],
 )  # fmt: skip
 def test_bad_sac_configs_are_rejected(kwargs):
     with pytest.raises(ValueError):
@@ -239,6 +239,34 @@ def test_a_falling_rate_moves_the_first_update_as_far_as_the_rate_and_the_last_a
     assert sac.learning_rate(CONFIG) == CONFIG.learning_rate
     with pytest.raises(ValueError, match="decay_updates"):
         sac.learning_rate(dataclasses.replace(CONFIG, final_learning_rate=1e-5))
+
+
+def test_an_ensemble_of_smooth_critics_is_the_configs_and_its_prediction_their_mean():
+    """``critics=3 activation=silu``: three critics, each silu(x W0 + b0) W1 + b1 written out by
+    hand on the concatenated state and action; the outcome prediction the mean of all three (a mean
+    of the first two, or a ReLU, would differ), the actor climbing the minimum of their values."""
+    config = sac.SACConfig(hidden=(8,), critics=3, activation="silu", initial_temperature=0.7)
+    state = init(jax.random.PRNGKey(0), 3, 3, config, 3)
+    batch = _bandit_batch(jax.random.PRNGKey(1), 16)
+    p = state.critic["VmapMLP_0"]
+    x = jnp.concatenate([batch.obs, batch.action], axis=-1)
+    by_hand = jnp.stack(
+        [jax.nn.silu(x @ p["Dense_0"]["kernel"][i] + p["Dense_0"]["bias"][i]) @ p["Dense_1"]["kernel"][i]
+         + p["Dense_1"]["bias"][i] for i in range(3)]
+    )  # fmt: skip
+    np.testing.assert_allclose(
+        sac.predicted_outcome(state, batch.obs, batch.action, config), by_hand.mean(axis=0), rtol=1e-5, atol=1e-6
+    )
+    rng = jax.random.PRNGKey(2)
+    batch = batch.replace(outcome=batch.action - batch.obs)
+    new, metrics = jax.jit(functools.partial(sac.update, value=_miss_value), static_argnums=3)(
+        state, batch, rng, config
+    )
+    action, log_prob = sample_tanh_gaussian(jax.random.split(rng)[0], *Actor(config.hidden, 3, "silu").apply(
+        {"params": state.actor}, batch.obs))  # fmt: skip
+    critics = Critics(config.hidden, 3, 3, "silu")
+    q_pi = _miss_value(critics.apply({"params": new.critic}, batch.obs, action)).min(axis=0)
+    np.testing.assert_allclose(metrics["actor_loss"], jnp.mean(0.7 * log_prob - q_pi), rtol=1e-5, atol=1e-6)
 
 
 def test_the_edges_of_the_valid_ranges_are_accepted():
