@@ -79,6 +79,40 @@ def test_results(tmp_path):
     assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
 
 
+def test_miss_anatomy(tmp_path):
+    out = tmp_path / "anatomy.json"
+    args = [*TINY, "--setting", "onestep", "history=2", "--eval-seeds", "1", "--search", "cheap",
+            "--out", str(tmp_path / "run"), "--json", str(out)]  # fmt: skip
+    assert script("miss_anatomy").main(args) == 0
+    result = _json(out)
+    assert result["episodes"] == sum(b["episodes"] for b in result["by_radius"]) > 0
+    assert _finite(result["agent_mean_miss"], result["best_launch_mean_miss"], result["per_set"][0]["agent_mean_miss"])
+    assert script("miss_anatomy").main([*TINY, "--setting", "multistep", "--json", str(out)]) == 2
+
+
+def test_the_anatomy_splits_the_excess_by_distance_and_tail_and_reads_launches_from_flights():
+    from ppt.sim.throw import launch_from_action
+
+    anatomy = script("miss_anatomy")
+    action = np.array([[30.0, 10.0, 8.0], [-12.0, -40.0, 4.5]], np.float32)  # pitch, yaw (deg), speed (m/s)
+    velocity = np.asarray(launch_from_action(action, np.zeros((2, 3), np.float32)).velocity)
+    trajectory = np.zeros((2, 4, 10))
+    trajectory[:, 0, 3:6] = velocity
+    np.testing.assert_allclose(anatomy.launch_pitch_speed(trajectory), action[:, ::2], rtol=1e-5)
+    # four episodes: two near targets hit as well as the best launch, two far ones missed by 0.4 and 0.2 m
+    agent, best = np.array([0.05, 0.05, 0.45, 0.25]), np.array([0.05, 0.05, 0.05, 0.05])
+    radius = np.array([4.0, 6.0, 9.5, 8.0])
+    launches = np.array([[10.0, 5.0], [10.0, 5.0], [0.0, 6.0], [2.0, 7.0]])
+    a = anatomy.anatomy(agent, best, radius, launches, launches + [20.0, 3.0])
+    assert [b["episodes"] for b in a["by_radius"]] == [1, 1, 1, 1]
+    assert [b["share_of_excess"] for b in a["by_radius"]] == pytest.approx([0, 0, 1 / 3, 2 / 3])
+    assert a["excess_share_of_worst"]["0.5"] == pytest.approx(1.0) and a["excess_share_of_worst"]["0.1"] == 0.0
+    missed = a["reachable_missed"]
+    assert missed["share"] == 0.5 and missed["share_of_excess"] == pytest.approx(1.0)
+    assert missed["agent_median_pitch_speed"] == pytest.approx([1.0, 6.5])
+    assert missed["best_launch_median_pitch_speed"] == pytest.approx([21.0, 9.5])
+
+
 def test_the_reach_split_averages_the_agent_and_the_best_launch_over_the_targets_a_launch_comes_close_to():
     results = script("results")
     best = np.array([[0.02, 0.5], [0.1, 0.3], [0.4, 0.05]])  # (E=3, T=2); 0.1 m counts as within
