@@ -45,6 +45,7 @@ VARIANTS: dict[str, list[str]] = {
     "gradient_steps_64": ["gradient_steps=64"],  # x4 the cpu preset's: one gradient step per throw
     "target_entropy_-6": ["sac.target_entropy=-6"],
     "target_entropy_-9": ["sac.target_entropy=-9"],
+    "target_entropy_0": ["sac.target_entropy=0"],  # a louder policy: three times the default's noise
     "learning_rate_3e-4": ["sac.learning_rate=3e-4"],
     "episodes_x2": ["episodes=61440"],
     "history_0": ["history=0"],
