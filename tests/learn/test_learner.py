@@ -1156,13 +1156,19 @@ def test_the_estimator_practises_on_a_bank_of_throws():
 BANK_SHARE = (*BANKED, "critic=miss", "action_frame=target", "bank_share=0.25")
 
 
-def test_bank_transitions_score_what_their_launch_flies_on_their_plane():
+@pytest.mark.parametrize("frame, critic", [("target", "miss"), ("world", "reward")])
+def test_bank_transitions_score_what_their_launch_flies_on_their_plane(frame, critic):
     """``bank_transitions``: a banked throw turned to a uniform yaw and aimed at a new target is
     scored as that launch, flown from that height at that target, really scores (to the record
-    interval's chord); its pitch and speed are the bank's, its state a history of 0 to n throws."""
+    interval's chord); its pitch and speed are the bank's, its state a history of 0 to n throws.
+    In the world frame the yaw is the world's and the state says the target's bearing; with the
+    critic of Q there is no outcome to regress."""
     from ppt.host import bank_of_throws
 
-    config = override(preset("tiny", "onestep"), [*BANK_SHARE, "flight.max_time=3.0", "flight.record_points=64"])
+    config = override(
+        preset("tiny", "onestep"),
+        [*BANK_SHARE, f"action_frame={frame}", f"critic={critic}", "flight.max_time=3.0", "flight.record_points=64"],
+    )
     plane = build_fleets(config)[0].take(jnp.array([0]))  # one plane: every transition is of it
     bank = bank_of_throws(plane, config.estimator.throws, jax.random.PRNGKey(1), config)
     reader = estimator.init(
@@ -1173,20 +1179,26 @@ def test_bank_transitions_score_what_their_launch_flies_on_their_plane():
         bank, reader, jax.random.PRNGKey(3)
     )
     obs, action = np.asarray(batch.obs), np.asarray(batch.action)
-    h, th, d = obs[:, 0], obs[:, 1], obs[:, 2]
-    launch = np.stack([0 * h, 0 * h, h], -1)  # the target frame: any bearing reads alike; take +y
-    target = np.stack([0 * h, np.sqrt(d**2 - (th - h) ** 2), th], -1)
+    h, d, direction = obs[:, 0], obs[:, 2], obs[:, 3:6]  # the target frame: any bearing reads alike, +y
+    launch = np.stack([0 * h, 0 * h, h], -1)
+    target = launch + direction * (d / np.linalg.norm(direction, axis=-1))[:, None]
+    np.testing.assert_allclose(target[:, 2], obs[:, 1], atol=1e-4)
     flight = learner.fly(plane, jnp.zeros(N, jnp.int32), batch.action, launch, target, config)
     np.testing.assert_allclose(
         -np.asarray(batch.reward), -np.asarray(task.reward(flight, task.task_features(launch, target))), atol=0.03
     )
-    miss = task.miss_vectors(flight.trajectory[..., :3], flight.mask, launch, target, config.action_frame)
-    np.testing.assert_allclose(batch.outcome, miss, atol=0.03)
-    scaled = override(config, ["outcome_scale=0.3"])
-    squeezed = jax.jit(functools.partial(learner.bank_transitions, count=N, config=scaled))(
-        bank, reader, jax.random.PRNGKey(3)
-    ).outcome
-    np.testing.assert_allclose(squeezed, task.critic_outcome(batch.outcome, 0.3), rtol=1e-5, atol=1e-6)
+    if frame == "world":
+        assert np.ptp(np.arctan2(target[:, 0], target[:, 1])) > 0.5  # the world's bearings, not one
+    if critic == "reward":
+        assert batch.outcome is None
+    else:
+        miss = task.miss_vectors(flight.trajectory[..., :3], flight.mask, launch, target, config.action_frame)
+        np.testing.assert_allclose(batch.outcome, miss, atol=0.03)
+        scaled = override(config, ["outcome_scale=0.3"])
+        squeezed = jax.jit(functools.partial(learner.bank_transitions, count=N, config=scaled))(
+            bank, reader, jax.random.PRNGKey(3)
+        ).outcome
+        np.testing.assert_allclose(squeezed, task.critic_outcome(batch.outcome, 0.3), rtol=1e-5, atol=1e-6)
     assert np.ptp(-np.asarray(batch.reward)) > 1.0  # targets of the task's distribution, not one
     stored = {tuple(a) for a in np.asarray(bank.action[0][:, ::2]).round(5)}
     assert all(tuple(a) in stored for a in action[:, ::2].round(5))
