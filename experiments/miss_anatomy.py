@@ -11,9 +11,10 @@ episodes, the throws with the full history. Pooled over the sets, it writes per 
 split the agent's and the best launch's mean miss: by the target's horizontal distance from the
 launch, the share of the excess (agent less best launch) the worst episodes hold, and the
 episodes the best launch brings within ``REACH`` that the agent misses by more than 1.5 times
-that, with both launches' pitch and speed (read from the flights' first velocity). A mean over
-many targets does not say whether an agent is a little off everywhere or far off somewhere;
-this does.
+that, with both launches' pitch and speed (the agent's read from its flights' first velocity,
+the best launch's from the search). A mean over many targets does not say whether an agent is a
+little off everywhere or far off somewhere; this does. Shares are of the net excess: where the
+agent beats the best launch on some targets, a split's share may pass 1.
 """
 
 from __future__ import annotations
@@ -129,6 +130,12 @@ def main(argv: list[str] | None = None) -> int:
         )  # fmt: skip
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    if (args.residual_width or args.fit_steps) and not args.refine_steps:
+        print(
+            "error: --residual-width and --fit-steps evaluate refined launches: they need --refine-steps",
+            file=sys.stderr,
+        )
         return 2
     if config.setting != "onestep":
         print("error: the anatomy reads one-step episodes' last throws (--setting onestep)", file=sys.stderr)

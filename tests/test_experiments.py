@@ -79,6 +79,7 @@ def test_results(tmp_path):
     assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
 
 
+@pytest.mark.smoke  # a tiny run, its evaluation and a search compiled cold: half a minute (make smoke)
 def test_miss_anatomy(tmp_path):
     out = tmp_path / "anatomy.json"
     args = [*TINY, "--setting", "onestep", "history=2", "--eval-seeds", "1", "--search", "cheap",
@@ -87,7 +88,13 @@ def test_miss_anatomy(tmp_path):
     result = _json(out)
     assert result["episodes"] == sum(b["episodes"] for b in result["by_radius"]) > 0
     assert _finite(result["agent_mean_miss"], result["best_launch_mean_miss"], result["per_set"][0]["agent_mean_miss"])
+
+
+def test_miss_anatomy_refuses_what_it_cannot_read(tmp_path):
+    out = tmp_path / "anatomy.json"
     assert script("miss_anatomy").main([*TINY, "--setting", "multistep", "--json", str(out)]) == 2
+    assert script("miss_anatomy").main([*TINY, "--setting", "onestep", "--fit-steps", "3", "--json", str(out)]) == 2
+    assert not out.exists()
 
 
 def test_the_anatomy_splits_the_excess_by_distance_and_tail_and_reads_launches_from_flights():

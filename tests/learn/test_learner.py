@@ -1179,7 +1179,7 @@ def test_bank_transitions_score_what_their_launch_flies_on_their_plane(frame, cr
         bank, reader, jax.random.PRNGKey(3)
     )
     obs, action = np.asarray(batch.obs), np.asarray(batch.action)
-    h, d, direction = obs[:, 0], obs[:, 2], obs[:, 3:6]  # the target frame: any bearing reads alike, +y
+    h, d, direction = obs[:, 0], obs[:, 2], obs[:, 3:6]  # L1-normalized: rescaled to the distance
     launch = np.stack([0 * h, 0 * h, h], -1)
     target = launch + direction * (d / np.linalg.norm(direction, axis=-1))[:, None]
     np.testing.assert_allclose(target[:, 2], obs[:, 1], atol=1e-4)
