@@ -5,8 +5,8 @@
         [--search medium] --json PATH
 
 Trains one seed (``experiments/sweep.py``'s program), evaluates it as ``experiments/tuning.py``
-does (with the refinement, the correction and the fit it is given) on each ``eval_seed``'s unseen
-planes, and searches the best launch (``ppt.oracle``) for exactly the last throws of those
+does (its most complete evaluation, ``evaluations_of``, of the refinement, correction and fit
+given) on each ``eval_seed``'s unseen planes, and searches the best launch (``ppt.oracle``) for exactly the last throws of those
 episodes, the throws with the full history. Pooled over the sets, it writes per episode-level
 split the agent's and the best launch's mean miss: by the target's horizontal distance from the
 launch, the share of the excess (agent less best launch) the worst episodes hold, and the
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import sys
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ import jax
 import numpy as np
 from results import REACH, SEARCHES
 from sweep import run_sweep
+from tuning import evaluations_of
 
 from ppt import oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
@@ -91,7 +93,7 @@ def last_throws(config, state, search: oracle.SearchConfig) -> dict:
     """The agent's and the best launch's last throws on ``config.eval_seed``'s unseen planes."""
     unseen = build_fleets(config)[1]
     tasks = learner.evaluation_tasks(config, unseen.num_designs, run_keys(config).evaluation)
-    rewards, flights, _ = jax.jit(lambda s: learner.evaluation_flights(s, unseen, tasks, config))(state)
+    rewards, flights, _ = jax.jit(functools.partial(learner.evaluation_flights, config=config))(state, unseen, tasks)
     last = jax.tree.map(lambda x: x[-1], (tasks.launch, tasks.target))
     found = jax.jit(oracle.best_launch, static_argnums=(4, 5, 6))(
         unseen, tasks.design, *last, config.task.bounds, config.flight, search, jax.random.PRNGKey(0)
@@ -124,18 +126,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(options)
     try:
         config = configure(args.preset, args.setting, args.overrides + overrides)
-        evaluated = dataclasses.replace(
-            config, refine_steps=args.refine_steps, residual_width=args.residual_width,
-            fit_steps=args.fit_steps, fit_prior=args.fit_prior,
-        )  # fmt: skip
+        evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
+        evaluated = dataclasses.replace(config, **(list(evaluations.values())[-1] if evaluations else {}))
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
-        return 2
-    if (args.residual_width or args.fit_steps) and not args.refine_steps:
-        print(
-            "error: --residual-width and --fit-steps evaluate refined launches: they need --refine-steps",
-            file=sys.stderr,
-        )
         return 2
     if config.setting != "onestep":
         print("error: the anatomy reads one-step episodes' last throws (--setting onestep)", file=sys.stderr)

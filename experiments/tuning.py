@@ -101,7 +101,10 @@ def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps
     changes it makes: ``refined`` (``TrainConfig.refine_steps``, ``critic=miss``), with
     ``residual_width`` also ``refined_residual`` (corrected by each episode's previous throws,
     ``TrainConfig.residual_width``), with ``fit_steps`` also ``fitted`` (the refined and corrected
-    launches of states whose plane was fitted to those throws, ``TrainConfig.fit_steps``)."""
+    launches of states whose plane was fitted to those throws, ``TrainConfig.fit_steps``); the last
+    is the most complete. A correction or fit without refinement is a ConfigError."""
+    if (residual_width or fit_steps) and not refine_steps:
+        raise ConfigError("--residual-width and --fit-steps evaluate refined launches: they need --refine-steps")
     if not refine_steps:
         return {}
     evaluations = {"refined": {"refine_steps": refine_steps}}
@@ -268,8 +271,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         configs = {n: configure(args.preset, args.setting, overrides + VARIANTS[n]) for n in args.variants}
         evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
-        if (args.residual_width or args.fit_steps) and not args.refine_steps:
-            raise ConfigError("--residual-width and --fit-steps evaluate refined launches: they need --refine-steps")
         for config in configs.values():  # refused now, not after the training
             for changes in evaluations.values():
                 dataclasses.replace(config, **changes)
