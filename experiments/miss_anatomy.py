@@ -28,9 +28,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from results import REACH, SEARCHES
+from results import REACH, SEARCHES, add_evaluation_options, evaluations_of
 from sweep import run_sweep
-from tuning import evaluations_of
 
 from ppt import oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
@@ -115,10 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", choices=("auto", *PRESETS), default="auto")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[1, 2, 3])
-    p.add_argument("--refine-steps", type=int, default=0)
-    p.add_argument("--residual-width", type=float, default=0.0)
-    p.add_argument("--fit-steps", type=int, default=0)
-    p.add_argument("--fit-prior", type=float, default=1.0)
+    add_evaluation_options(p)
     p.add_argument("--search", choices=[k for k, v in SEARCHES.items() if v is not None], default="medium")
     p.add_argument("--out", type=Path, help="the run's folder (default runs/anatomy-<time>)")
     p.add_argument("--json", type=Path, required=True)

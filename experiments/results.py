@@ -18,6 +18,9 @@ one number per evaluation set (the last throw, the one with the full history) fo
 one list per throw for multistep ones; with the seeds, search, devices, commit and the config's
 main choices. ``--from-json PATH --summary FILE`` merges an earlier run's ``--json`` the same way.
 ``--best-launch-cache DIR`` lets runs that differ only in their training search each set once.
+``--refine-steps``, ``--residual-width``, ``--fit-steps``, ``--fit-prior`` (``evaluations_of``) score
+the most complete of those evaluations as the agent's launches, the policy's mode beside them
+(``mode_sets``); the JSON is rewritten after every set, so a run cut short keeps the sets it finished.
 """
 
 from __future__ import annotations
@@ -88,6 +91,47 @@ def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | No
     }
 
 
+def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps: int = 0, fit_prior: float = 1.0):
+    """The evaluations of the same agents beside the policy's mode, by name, each the config
+    changes it makes: ``refined`` (``TrainConfig.refine_steps``, ``critic=miss``), with
+    ``residual_width`` also ``refined_residual`` (corrected by each episode's previous throws,
+    ``TrainConfig.residual_width``), with ``fit_steps`` also ``fitted`` (the refined and corrected
+    launches of states whose plane was fitted to those throws, ``TrainConfig.fit_steps``); the last
+    is the most complete. A correction or fit without refinement is a ConfigError."""
+    if (residual_width or fit_steps) and not refine_steps:
+        raise ConfigError("--residual-width and --fit-steps evaluate refined launches: they need --refine-steps")
+    if not refine_steps:
+        return {}
+    evaluations = {"refined": {"refine_steps": refine_steps}}
+    if residual_width:
+        evaluations["refined_residual"] = {"refine_steps": refine_steps, "residual_width": residual_width}
+    if fit_steps:
+        evaluations["fitted"] = {
+            "refine_steps": refine_steps, "residual_width": residual_width, "fit_steps": fit_steps, "fit_prior": fit_prior
+        }  # fmt: skip
+    return evaluations
+
+
+def add_evaluation_options(p: argparse.ArgumentParser) -> None:
+    """The options of ``evaluations_of``: which evaluations of the trained agents to run."""
+    p.add_argument(
+        "--refine-steps", type=int, default=0, help="critic=miss: also evaluate the agents with refined launches"
+    )
+    p.add_argument(
+        "--residual-width",
+        type=float,
+        default=0.0,
+        help="with --refine-steps: also evaluate the refinements corrected by each episode's previous throws",
+    )
+    p.add_argument(
+        "--fit-steps",
+        type=int,
+        default=0,
+        help="with --refine-steps: also evaluate them on states whose plane is fitted to the previous throws",
+    )
+    p.add_argument("--fit-prior", type=float, default=1.0, help="with --fit-steps: the fit's prior weight")  # fmt: skip
+
+
 def reach_split(miss: np.ndarray, best: np.ndarray, reach: float = REACH) -> dict:
     """Per throw, the agent's misses (seeds, E, T) and the best launch's (E, T) on the episodes
     whose best launch comes within ``reach`` metres (the targets its plane can be seen to reach)
@@ -124,6 +168,7 @@ def summary_entry(result: dict, source: Path | None) -> dict:
         "training_seeds": result["seeds"], "search": result["search"], "devices": result["devices"],
         "commit": result["versions"]["commit"],
         "config": {k: config.get(k) for k in ("setting", "history", "designs", "design_filter", "gradient_steps", "relabel")},
+        "evaluation": result.get("evaluation", {}),
     }  # fmt: skip
 
 
@@ -138,6 +183,24 @@ def merge_summary(path: Path, name: str, entry: dict) -> None:
         f.seek(0)
         f.truncate()
         f.write(json.dumps(summary, indent=2))
+
+
+def print_set(s: dict, mode: dict | None = None) -> None:
+    """One set's line: the agent's and the best launch's miss per throw (and the policy's mode's)."""
+    print(
+        f"eval_seed {s['eval_seed']}: agent {np.round(s['agent_mean_miss'], 3).tolist()} m, "
+        f"best launch {np.round(s.get('best_launch_mean_miss', []), 3).tolist()} m (per throw)"
+    )
+    if mode is not None:
+        print(f"  the policy's mode, unrefined: {np.round(mode['agent_mean_miss'], 3).tolist()} m")
+    if "reachable_share" in s:  # the last throw on the targets its best launch comes within REACH of
+        share, agent, best = (
+            s[k][-1] for k in ("reachable_share", "agent_mean_miss_reachable", "best_launch_mean_miss_reachable")
+        )
+        if share:
+            print(
+                f"  last throw, the {share:.0%} of targets within {REACH} m of a launch: agent {agent:.3f} m, best launch {best:.3f} m"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--summary", type=Path, help="merge the summary under --name into this JSON file")
     p.add_argument("--from-json", type=Path, help="train nothing: merge this earlier --json's summary (with --summary)")
+    add_evaluation_options(p)
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
     if args.from_json:
@@ -170,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         config = configure(args.preset, args.setting, args.overrides + overrides)
+        evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
+        evaluation = list(evaluations.values())[-1] if evaluations else {}  # the most complete
+        evaluated = dataclasses.replace(config, **evaluation)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -177,31 +244,25 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     states, _, train_seconds, mesh = run_sweep(config, args.seeds, out)
-    sets = []
+    result = {
+        "name": args.name, "seeds": args.seeds, "sets": [], "search": args.search, "evaluation": evaluation,
+        "train_seconds": train_seconds, "devices": [str(d) for d in mesh.devices.flat], "config": to_dict(config),
+        "versions": versions(),
+    }  # fmt: skip
+    if evaluation:  # the policy's own launches beside the evaluated ones, without a search of their own
+        result["mode_sets"] = []
     for eval_seed in args.eval_seeds:
         with stage(f"evaluating on the unseen planes of eval_seed={eval_seed}, with their best launches"):
-            set_config = dataclasses.replace(config, eval_seed=eval_seed)
-            sets.append(evaluation_set(set_config, states, SEARCHES[args.search], args.best_launch_cache))
-    for s in sets:
-        print(
-            f"eval_seed {s['eval_seed']}: agent {np.round(s['agent_mean_miss'], 3).tolist()} m, "
-            f"best launch {np.round(s.get('best_launch_mean_miss', []), 3).tolist()} m (per throw)"
-        )
-        if "reachable_share" in s:  # the last throw on the targets its best launch comes within REACH of
-            share, agent, best = (
-                s[k][-1] for k in ("reachable_share", "agent_mean_miss_reachable", "best_launch_mean_miss_reachable")
-            )
-            if share:
-                print(
-                    f"  last throw, the {share:.0%} of targets within {REACH} m of a launch: agent {agent:.3f} m, best launch {best:.3f} m"
-                )
-    result = {
-        "name": args.name, "seeds": args.seeds, "sets": sets, "search": args.search,
-        "train_seconds": train_seconds, "seconds": time.perf_counter() - started,
-        "devices": [str(d) for d in mesh.devices.flat], "config": to_dict(config), "versions": versions(),
-    }  # fmt: skip
-    if args.json:
-        write_json(args.json, result)
+            s = evaluation_set(dataclasses.replace(evaluated, eval_seed=eval_seed), states, SEARCHES[args.search],
+                               args.best_launch_cache)  # fmt: skip
+            result["sets"].append(s)
+            if evaluation:
+                mode = evaluation_set(dataclasses.replace(config, eval_seed=eval_seed), states, None)
+                result["mode_sets"].append(mode)
+        print_set(s, result["mode_sets"][-1] if evaluation else None)
+        result["seconds"] = time.perf_counter() - started
+        if args.json:  # after every set: a run cut short keeps the sets it finished
+            write_json(args.json, result)
     if args.summary and args.search != "none":
         merge_summary(args.summary, args.name, summary_entry(result, args.json))
     return 0

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from results import REACH, estimates_program, evaluation_set
+from results import REACH, add_evaluation_options, estimates_program, evaluation_set, evaluations_of
 from scipy import stats
 from sweep import run_sweep
 
@@ -94,27 +94,6 @@ def unseen_misses(sets: list[dict]) -> dict:
         "per_throw_unseen": [s["agent_mean_miss"] for s in sets],
         f"unseen_within_{REACH}": [s[f"agent_within_{REACH}"][-1] for s in sets],  # the share of last throws that close
     }
-
-
-def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps: int = 0, fit_prior: float = 1.0):
-    """The evaluations of the same agents beside the policy's mode, by name, each the config
-    changes it makes: ``refined`` (``TrainConfig.refine_steps``, ``critic=miss``), with
-    ``residual_width`` also ``refined_residual`` (corrected by each episode's previous throws,
-    ``TrainConfig.residual_width``), with ``fit_steps`` also ``fitted`` (the refined and corrected
-    launches of states whose plane was fitted to those throws, ``TrainConfig.fit_steps``); the last
-    is the most complete. A correction or fit without refinement is a ConfigError."""
-    if (residual_width or fit_steps) and not refine_steps:
-        raise ConfigError("--residual-width and --fit-steps evaluate refined launches: they need --refine-steps")
-    if not refine_steps:
-        return {}
-    evaluations = {"refined": {"refine_steps": refine_steps}}
-    if residual_width:
-        evaluations["refined_residual"] = {"refine_steps": refine_steps, "residual_width": residual_width}
-    if fit_steps:
-        evaluations["fitted"] = {
-            "refine_steps": refine_steps, "residual_width": residual_width, "fit_steps": fit_steps, "fit_prior": fit_prior
-        }  # fmt: skip
-    return evaluations
 
 
 def variant_result(
@@ -247,22 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="the sweeps' folder (default runs/tuning-<time>)")
     p.add_argument("--json", type=Path, help="write the results here (rewritten after every variant)")
     p.add_argument("--table", type=Path, nargs="+", help="print the table of these result files and stop")
-    p.add_argument(
-        "--refine-steps", type=int, default=0, help="critic=miss: also evaluate the agents with refined launches"
-    )
-    p.add_argument(
-        "--residual-width",
-        type=float,
-        default=0.0,
-        help="with --refine-steps: also evaluate the refinements corrected by each episode's previous throws",
-    )
-    p.add_argument(
-        "--fit-steps",
-        type=int,
-        default=0,
-        help="with --refine-steps: also evaluate them on states whose plane is fitted to the previous throws",
-    )
-    p.add_argument("--fit-prior", type=float, default=1.0, help="with --fit-steps: the fit's prior weight")
+    add_evaluation_options(p)
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
     if args.table:

@@ -120,6 +120,14 @@ def test_the_anatomy_splits_the_excess_by_distance_and_tail_and_reads_launches_f
     assert missed["best_launch_median_pitch_speed"] == pytest.approx([21.0, 9.5])
 
 
+def test_results_refuses_a_fit_without_refinement_before_training(tmp_path):
+    out = tmp_path / "results.json"
+    args = [*TINY, "--name", "x", "--setting", "onestep", "--fit-steps", "3", "--json", str(out)]
+    assert script("results").main(args) == 2
+    assert script("results").main([*args[:-4], "--refine-steps", "2", "--json", str(out)]) == 2  # critic=value
+    assert not out.exists()
+
+
 def test_the_reach_split_averages_the_agent_and_the_best_launch_over_the_targets_a_launch_comes_close_to():
     results = script("results")
     best = np.array([[0.02, 0.5], [0.1, 0.3], [0.4, 0.05]])  # (E=3, T=2); 0.1 m counts as within
@@ -140,7 +148,10 @@ def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp
     config = {"setting": "onestep", "history": 1, "designs": 10, "design_filter": 0.0, "gradient_steps": 4}
     run = {"seeds": [0, 1], "search": "cheap", "devices": ["cpu:0"], "versions": {"commit": "abc"}, "sets": sets}
     (tmp_path / "one.json").write_text(json.dumps({**run, "config": config}))
-    (tmp_path / "multi.json").write_text(json.dumps({**run, "config": {**config, "setting": "multistep"}}))
+    fitted = {"refine_steps": 10, "fit_steps": 3}
+    (tmp_path / "multi.json").write_text(
+        json.dumps({**run, "config": {**config, "setting": "multistep"}, "evaluation": fitted})
+    )
     summary = tmp_path / "summary.json"
     summary.write_text(json.dumps({"kept": {"eval_seeds": [9]}}))
     for name, source in (("one", "one.json"), ("multi", "multi.json")):
@@ -149,6 +160,7 @@ def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp
     assert got["kept"] == {"eval_seeds": [9]}
     assert got["one"]["agent_mean_miss"] == [1.25, 2.25] and got["one"]["best_launch_mean_miss"] == [0.05, 0.1]
     assert got["multi"]["agent_mean_miss"] == [[1.5, 1.25], [2.5, 2.25]]
+    assert got["multi"]["evaluation"] == fitted and got["one"]["evaluation"] == {}  # which launches were scored
     assert (
         got["one"]["eval_seeds"] == [1, 2] and got["one"]["commit"] == "abc" and got["one"]["config"]["relabel"] is None
     )
