@@ -16,7 +16,9 @@ launch brings within 0.10 m; the config, versions, device and wall times). ``--s
 ``{eval_seeds, agent_mean_miss, best_launch_mean_miss}`` under ``--name`` into a summary file:
 one number per evaluation set (the last throw, the one with the full history) for one-step runs,
 one list per throw for multistep ones; with the seeds, search, devices, commit and the config's
-main choices. ``--from-json PATH --summary FILE`` merges an earlier run's ``--json`` the same way.
+main choices. ``--from-json PATH --summary FILE`` merges an earlier run's ``--json`` the same way; with several
+paths (runs of one command on different ``--eval-seeds``, e.g. one cut short and one for the rest)
+it joins their sets first (``join_results``), and ``--json`` writes the joined result.
 ``--best-launch-cache DIR`` lets runs that differ only in their training search each set once.
 ``--refine-steps``, ``--residual-width``, ``--fit-steps``, ``--fit-prior`` (``evaluations_of``) score
 the most complete of those evaluations as the agent's launches, the policy's mode beside them
@@ -167,9 +169,32 @@ def summary_entry(result: dict, source: Path | None) -> dict:
         "source": str(source) if source else None,
         "training_seeds": result["seeds"], "search": result["search"], "devices": result["devices"],
         "commit": result["versions"]["commit"],
-        "config": {k: config.get(k) for k in ("setting", "history", "designs", "design_filter", "gradient_steps", "relabel")},
+        "config": {k: config.get(k) for k in ("setting", "history", "identity", "designs", "design_filter", "gradient_steps", "relabel", "critic", "action_frame", "bank_share")},
         "evaluation": result.get("evaluation", {}),
     }  # fmt: skip
+
+
+SAME_RUN = ("seeds", "search", "config", "evaluation")  # what runs joined into one result must share
+
+
+def join_results(results: list[dict]) -> dict:
+    """One result from runs of the same command on different ``--eval-seeds`` (the first run's
+    record, the sets of all, by evaluation seed): a run cut short completed by another. A set that
+    two runs both evaluated must agree to the last digit, so the runs trained the same agents."""
+    first, sets, modes = results[0], {}, {}
+    for r in results:
+        for key in SAME_RUN:
+            if r.get(key) != first.get(key):
+                raise ValueError(f"the runs differ in {key!r}: not one command")
+        for s, mode in zip(r["sets"], r.get("mode_sets") or [None] * len(r["sets"])):
+            seed = s["eval_seed"]
+            if seed in sets and sets[seed]["agent_mean_miss"] != s["agent_mean_miss"]:
+                raise ValueError(f"the runs disagree on eval_seed {seed}: they did not train the same agents")
+            sets[seed], modes[seed] = s, mode
+    joined = {**first, "sets": [sets[k] for k in sorted(sets)], "joined_from": len(results)}
+    if "mode_sets" in first:
+        joined["mode_sets"] = [modes[k] for k in sorted(modes)]
+    return joined
 
 
 def merge_summary(path: Path, name: str, entry: dict) -> None:
@@ -218,7 +243,12 @@ def main(argv: list[str] | None = None) -> int:
         "--best-launch-cache", type=Path, help="share the best-launch searches with other runs through this folder"
     )
     p.add_argument("--summary", type=Path, help="merge the summary under --name into this JSON file")
-    p.add_argument("--from-json", type=Path, help="train nothing: merge this earlier --json's summary (with --summary)")
+    p.add_argument(
+        "--from-json",
+        type=Path,
+        nargs="+",
+        help="train nothing: merge the summary of this earlier --json (several: runs of one command on other sets, joined) with --summary",
+    )
     add_evaluation_options(p)
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
@@ -226,10 +256,15 @@ def main(argv: list[str] | None = None) -> int:
         if not args.summary:
             p.error("--from-json needs --summary")
         try:
-            entry = summary_entry(json.loads(args.from_json.read_text()), args.from_json)
+            result = join_results([json.loads(path.read_text()) for path in args.from_json])
+            entry = summary_entry(result, args.from_json[0] if len(args.from_json) == 1 else args.json)
         except (OSError, ValueError, KeyError) as err:
-            print(f"error: {args.from_json} is not a results JSON ({err})", file=sys.stderr)
+            print(
+                f"error: {' '.join(map(str, args.from_json))} are not results JSONs of one run ({err})", file=sys.stderr
+            )
             return 2
+        if args.json:  # the joined result
+            write_json(args.json, result)
         merge_summary(args.summary, args.name, entry)
         return 0
     try:

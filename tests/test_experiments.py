@@ -120,6 +120,33 @@ def test_the_anatomy_splits_the_excess_by_distance_and_tail_and_reads_launches_f
     assert missed["best_launch_median_pitch_speed"] == pytest.approx([21.0, 9.5])
 
 
+def test_runs_of_one_command_on_other_sets_join_into_one_summary_and_must_agree_where_they_overlap(tmp_path):
+    results = script("results")
+
+    def run(eval_seeds, shift=0.0, **changes):
+        sets = [{"eval_seed": e, "agent_mean_miss": [e + shift], "best_launch_mean_miss": [e / 10]} for e in eval_seeds]
+        config = {"setting": "onestep", "history": 5, "designs": 10, "design_filter": 0.0, "gradient_steps": 4}
+        return {"seeds": [0, 1, 2], "search": "medium", "devices": ["cuda:0"], "versions": {"commit": "abc"},
+                "config": config, "evaluation": {"refine_steps": 10}, "sets": sets, **changes}  # fmt: skip
+
+    def join(*runs):
+        paths = []
+        for i, r in enumerate(runs):
+            paths.append(tmp_path / f"run{i}.json")
+            paths[-1].write_text(json.dumps(r))
+        args = ["--name", "n5", "--from-json", *map(str, paths), "--summary", str(tmp_path / "s.json")]
+        return results.main([*args, "--json", str(tmp_path / "joined.json")])
+
+    assert join(run([1, 2]), run([3, 1])) == 0  # the second run redid set 1: the same agents
+    got = _json(tmp_path / "s.json")["n5"]
+    assert got["eval_seeds"] == [1, 2, 3] and got["agent_mean_miss"] == [1, 2, 3]
+    assert got["best_launch_mean_miss"] == [0.1, 0.2, 0.3] and got["evaluation"] == {"refine_steps": 10}
+    assert _json(tmp_path / "joined.json")["joined_from"] == 2
+    assert join(run([1, 2]), run([3, 1], shift=0.01)) == 2  # set 1 differs: other agents
+    assert join(run([1, 2]), run([3], evaluation={})) == 2  # another evaluation
+    assert join(run([1, 2]), run([3], seeds=[0])) == 2  # other training seeds
+
+
 def test_results_refuses_a_fit_without_refinement_before_training(tmp_path):
     out = tmp_path / "results.json"
     args = [*TINY, "--name", "x", "--setting", "onestep", "--fit-steps", "3", "--json", str(out)]
