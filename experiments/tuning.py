@@ -63,6 +63,7 @@ VARIANTS: dict[str, list[str]] = {
     "designs_1000_gradient_steps_256_relabel_0.9": ["designs=1000", "gradient_steps=256", "relabel=0.9"],
     # what else might limit an agent that reads its history: the networks' width, the latent's size
     "hidden_512x2": ["sac.hidden=[512,512]"],
+    "hidden_256x3": ["sac.hidden=[256,256,256]"],  # a third layer: a more precise regression of the miss
     "vae_latent_16": ["vae.latent=16"],
     # what the critic is asked to fit: minus log(1 + miss / scale), precise near the target
     "reward_log": ["reward_shape=log"],
