@@ -131,7 +131,7 @@ def add_evaluation_options(p: argparse.ArgumentParser) -> None:
         default=0,
         help="with --refine-steps: also evaluate them on states whose plane is fitted to the previous throws",
     )
-    p.add_argument("--fit-prior", type=float, default=1.0, help="with --fit-steps: the fit's prior weight")  # fmt: skip
+    p.add_argument("--fit-prior", type=float, default=1.0, help="with --fit-steps: the fit's prior weight")
 
 
 def reach_split(miss: np.ndarray, best: np.ndarray, reach: float = REACH) -> dict:
@@ -155,7 +155,7 @@ def reach_split(miss: np.ndarray, best: np.ndarray, reach: float = REACH) -> dic
     }
 
 
-def summary_entry(result: dict, source: Path | None) -> dict:
+def summary_entry(result: dict, source: Path | str | None) -> dict:
     """A results JSON's summary: per evaluation set, the agent's and the best launch's mean miss
     (the last throw for one-step, every throw for multistep), with what produced them."""
     if result["search"] == "none":
@@ -257,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             p.error("--from-json needs --summary")
         try:
             result = join_results([json.loads(path.read_text()) for path in args.from_json])
-            entry = summary_entry(result, args.from_json[0] if len(args.from_json) == 1 else args.json)
+            sources = args.from_json if args.json is None else [args.json]
+            entry = summary_entry(result, " + ".join(map(str, sources)))
         except (OSError, ValueError, KeyError) as err:
             print(
                 f"error: {' '.join(map(str, args.from_json))} are not results JSONs of one run ({err})", file=sys.stderr
