@@ -75,18 +75,24 @@ class PlaneDesign:
         return self.vertices[..., vertex_index(name), :]
 
 
-def project_mass_points(vertices: jax.Array) -> jax.Array:
-    """Put M on the plane of the left wing and M' on the right wing's (z from x and y)."""
+def project_mass_points(vertices):
+    """Put M on the plane of the left wing and M' on the right wing's (z from x and y).
+
+    vertices: (..., 10, 3). A NumPy array stays NumPy (``plane_geometry`` builds thousands of
+    MuJoCo models one design at a time, where eager JAX operations, dispatched to an accelerator
+    one by one, cost more than the model's compile); a JAX array or tracer stays JAX."""
+    xp = jnp if isinstance(vertices, jax.Array) else np
+    rows, cols = xp.arange(len(VERTEX_NAMES))[:, None], xp.arange(3)[None, :]
     out = vertices
     for point, wing in (("M", "left_wing"), ("M'", "right_wing")):
         a, b, c = (vertices[..., vertex_index(v), :] for v in dict(PANELS)[wing])
-        normal = jnp.cross(b - a, c - a)
+        normal = xp.cross(b - a, c - a)
         p = vertices[..., vertex_index(point), :]
         z = (
             a[..., 2]
             - (normal[..., 0] * (p[..., 0] - a[..., 0]) + normal[..., 1] * (p[..., 1] - a[..., 1])) / normal[..., 2]
         )
-        out = out.at[..., vertex_index(point), 2].set(z)
+        out = xp.where((rows == vertex_index(point)) & (cols == 2), z[..., None, None], out)
     return out
 
 
@@ -255,8 +261,9 @@ def plane_geometry(design: PlaneDesign, paper: PaperSpec = PaperSpec()) -> Plane
         raise ValueError(f"plane_geometry takes one design, vertices (10, 3); got {vertices.shape}")
     if not np.all(np.isfinite(vertices)):
         raise ValueError("design has non-finite vertices")
-    with jax.enable_x64(True):  # float64 whatever the caller's mode: MuJoCo C's model must not depend on it
-        vertices = np.asarray(project_mass_points(jnp.asarray(vertices, jnp.float64)), np.float64)
+    vertices = project_mass_points(
+        vertices
+    )  # NumPy float64 whatever JAX's mode: MuJoCo C's model must not depend on it
     idx = {n: i for i, n in enumerate(VERTEX_NAMES)}
     tris = np.stack([vertices[[idx[c] for c in corners]] for _, corners in PANELS])  # (6, 3, 3)
     cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])

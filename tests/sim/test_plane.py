@@ -96,6 +96,18 @@ def test_mass_points_stay_on_their_wing():
     np.testing.assert_allclose(np.einsum("ij,ij->i", m - n, normal), 0, atol=1e-9)
 
 
+def test_mass_points_are_projected_alike_in_numpy_and_in_jax_and_nothing_else_moves():
+    # plane_geometry projects NumPy float64 designs one at a time, the samplers batched JAX ones
+    raw = np.random.default_rng(0).uniform(-0.1, 0.1, (5, len(VERTEX_NAMES), 3)) + np.asarray(base_design().vertices)
+    got = project_mass_points(raw)
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64
+    with jax.enable_x64(True):
+        want = np.asarray(project_mass_points(jnp.asarray(raw)))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+    moved = np.abs(got - raw) > 0
+    assert moved[:, [vertex_index("M"), vertex_index("M'")], 2].all() and moved.sum() == 2 * len(raw)
+
+
 def test_scale_zero_draws_the_midpoint_design_whose_winglets_sit_below_the_base():
     for mode in ("folded", "independent"):
         ranges = DesignRanges(scale=0.0, mode=mode)
