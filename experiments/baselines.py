@@ -64,7 +64,7 @@ import numpy as np
 
 from ppt import oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
-from ppt.host import best_launch_misses, build_fleets, run_keys, sample_plane_sets
+from ppt.host import best_launch_misses, run_keys, sample_plane_sets, unseen_fleet
 from ppt.learn import learner, task
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.report import write_json
@@ -412,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
             print("error: the sb3 learner needs stable-baselines3: pip install -e '.[baselines]'", file=sys.stderr)
             return 2
     started = time.perf_counter()
-    unseen = build_fleets(config)[1]
+    unseen = unseen_fleet(config)
     evaluation = Evaluation(config, unseen)
     result = {
         "config": to_dict(config), "preset": args.preset, "command": ["experiments/baselines.py", *(argv or sys.argv[1:])],

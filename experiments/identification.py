@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ppt.config import configure, override, split_overrides, to_dict
-from ppt.host import bank_of_throws, build_fleets, practice_fleet
+from ppt.host import bank_of_throws, practice_fleet, unseen_fleet
 from ppt.learn import estimator, learner
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
 from ppt.report import write_json
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
         return 2
     started = time.perf_counter()
     rng = jax.random.PRNGKey(args.seed)
-    unseen = {s: build_fleets(dataclasses.replace(config, eval_seed=s))[1] for s in args.eval_seeds}
+    unseen = {s: unseen_fleet(dataclasses.replace(config, eval_seed=s)) for s in args.eval_seeds}
     tests = {s: fresh_histories(f, args.repeats, jax.random.fold_in(rng, 100 + s), config) for s, f in unseen.items()}
     rows = []
     for pool_size in args.pools:

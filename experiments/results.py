@@ -42,10 +42,11 @@ from sweep import run_sweep
 
 from ppt import oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
-from ppt.host import best_launch_misses, build_fleets, run_keys, stage
+from ppt.host import best_launch_misses, run_keys, stage, unseen_fleet
 from ppt.learn import learner
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
 from ppt.report import write_json
+from ppt.sim.model import Fleet
 from ppt.versions import versions
 
 SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "thorough": oracle.THOROUGH, "none": None}
@@ -60,11 +61,18 @@ def estimates_program(config: TrainConfig):
 REACH = 0.1  # metres: a target the best launch comes this close to counts as reachable
 
 
-def evaluation_set(config: TrainConfig, states, search: oracle.SearchConfig | None, cache: Path | None = None) -> dict:
+def evaluation_set(
+    config: TrainConfig,
+    states,
+    search: oracle.SearchConfig | None,
+    cache: Path | None = None,
+    unseen: Fleet | None = None,
+) -> dict:
     """The agents' and the best launch's misses (metres) on the unseen planes of ``config.eval_seed``
     (without ``search``, the agents' alone: for quick comparisons of training settings), the search
-    shared through ``cache`` with other runs on the same episodes (``ppt.host.best_launch_misses``)."""
-    unseen = build_fleets(config)[1]
+    shared through ``cache`` with other runs on the same episodes (``ppt.host.best_launch_misses``);
+    ``unseen``: those planes' fleet, where the caller evaluates them more than once."""
+    unseen = unseen_fleet(config) if unseen is None else unseen
     rng = run_keys(config).evaluation
     if config.identity == "estimate":  # the misses and the estimate's errors from the same flights
         rewards, errors = estimates_program(config)(states, unseen, rng)
@@ -117,19 +125,22 @@ def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps
 def add_evaluation_options(p: argparse.ArgumentParser) -> None:
     """The options of ``evaluations_of``: which evaluations of the trained agents to run."""
     p.add_argument(
-        "--refine-steps", type=int, default=0, help="critic=miss: also evaluate the agents with refined launches"
+        "--refine-steps",
+        type=int,
+        default=0,
+        help="critic=miss: evaluate launches refined on the critics by this many steps",
     )
     p.add_argument(
         "--residual-width",
         type=float,
         default=0.0,
-        help="with --refine-steps: also evaluate the refinements corrected by each episode's previous throws",
+        help="with --refine-steps: the refinements corrected by each episode's previous throws, of this width",
     )
     p.add_argument(
         "--fit-steps",
         type=int,
         default=0,
-        help="with --refine-steps: also evaluate them on states whose plane is fitted to the previous throws",
+        help="with --refine-steps: those launches on states whose plane is fitted to the previous throws in this many steps",
     )
     p.add_argument("--fit-prior", type=float, default=1.0, help="with --fit-steps: the fit's prior weight")
 
@@ -155,7 +166,7 @@ def reach_split(miss: np.ndarray, best: np.ndarray, reach: float = REACH) -> dic
     }
 
 
-def summary_entry(result: dict, source: Path | str | None) -> dict:
+def summary_entry(result: dict, source: Path | None) -> dict:
     """A results JSON's summary: per evaluation set, the agent's and the best launch's mean miss
     (the last throw for one-step, every throw for multistep), with what produced them."""
     if result["search"] == "none":
@@ -174,24 +185,33 @@ def summary_entry(result: dict, source: Path | str | None) -> dict:
     }  # fmt: skip
 
 
-SAME_RUN = ("seeds", "search", "config", "evaluation")  # what runs joined into one result must share
+SAME_RUN = ("seeds", "search", "config", "devices")  # what runs joined into one result must share, beside
+
+
+def run_identity(result: dict) -> tuple:
+    """What makes runs one command's: ``SAME_RUN``, the evaluation, the commit, whether the mode was scored."""
+    same = {k: result.get(k) for k in SAME_RUN}
+    return same, result.get("evaluation") or {}, result["versions"]["commit"], "mode_sets" in result
 
 
 def join_results(results: list[dict]) -> dict:
-    """One result from runs of the same command on different ``--eval-seeds`` (the first run's
-    record, the sets of all, by evaluation seed): a run cut short completed by another. A set that
-    two runs both evaluated must agree to the last digit, so the runs trained the same agents."""
+    """One result from runs of the same command on different ``--eval-seeds``: a run cut short
+    completed by another. They must share ``run_identity``, and a set that two runs both evaluated must be the same to the last digit (so
+    they trained the same agents). The first run's record, every run's sets by evaluation seed,
+    and each run's name, sets and times under ``joined_runs``."""
     first, sets, modes = results[0], {}, {}
     for r in results:
-        for key in SAME_RUN:
-            if r.get(key) != first.get(key):
-                raise ValueError(f"the runs differ in {key!r}: not one command")
+        if run_identity(r) != run_identity(first):
+            raise ValueError("the runs differ in commit, config, seeds, search, evaluation or devices: not one command")
         for s, mode in zip(r["sets"], r.get("mode_sets") or [None] * len(r["sets"])):
             seed = s["eval_seed"]
-            if seed in sets and sets[seed]["agent_mean_miss"] != s["agent_mean_miss"]:
+            if seed in sets and (sets[seed], modes[seed]) != (s, mode):
                 raise ValueError(f"the runs disagree on eval_seed {seed}: they did not train the same agents")
             sets[seed], modes[seed] = s, mode
-    joined = {**first, "sets": [sets[k] for k in sorted(sets)], "joined_from": len(results)}
+    runs = [{"name": r.get("name"), "eval_seeds": [s["eval_seed"] for s in r["sets"]],
+             **{k: r.get(k) for k in ("train_seconds", "seconds")}} for r in results]  # fmt: skip
+    joined = {k: v for k, v in first.items() if k not in ("train_seconds", "seconds")}
+    joined.update(sets=[sets[k] for k in sorted(sets)], joined_runs=runs)
     if "mode_sets" in first:
         joined["mode_sets"] = [modes[k] for k in sorted(modes)]
     return joined
@@ -255,11 +275,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.from_json:
         if not args.summary:
             p.error("--from-json needs --summary")
+        if len(args.from_json) > 1 and not args.json:
+            p.error("--from-json with several runs needs --json for the joined result the summary names")
         try:
             result = join_results([json.loads(path.read_text()) for path in args.from_json])
-            sources = args.from_json if args.json is None else [args.json]
-            entry = summary_entry(result, " + ".join(map(str, sources)))
-        except (OSError, ValueError, KeyError) as err:
+            entry = summary_entry(result, args.json or args.from_json[0])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
             print(
                 f"error: {' '.join(map(str, args.from_json))} are not results JSONs of one run ({err})", file=sys.stderr
             )
@@ -289,11 +310,12 @@ def main(argv: list[str] | None = None) -> int:
         result["mode_sets"] = []
     for eval_seed in args.eval_seeds:
         with stage(f"evaluating on the unseen planes of eval_seed={eval_seed}, with their best launches"):
+            unseen = unseen_fleet(dataclasses.replace(config, eval_seed=eval_seed))
             s = evaluation_set(dataclasses.replace(evaluated, eval_seed=eval_seed), states, SEARCHES[args.search],
-                               args.best_launch_cache)  # fmt: skip
+                               args.best_launch_cache, unseen)  # fmt: skip
             result["sets"].append(s)
             if evaluation:
-                mode = evaluation_set(dataclasses.replace(config, eval_seed=eval_seed), states, None)
+                mode = evaluation_set(dataclasses.replace(config, eval_seed=eval_seed), states, None, unseen=unseen)
                 result["mode_sets"].append(mode)
         print_set(s, result["mode_sets"][-1] if evaluation else None)
         result["seconds"] = time.perf_counter() - started

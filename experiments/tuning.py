@@ -29,7 +29,7 @@ from scipy import stats
 from sweep import run_sweep
 
 from ppt.config import PRESETS, configure, split_overrides, to_dict
-from ppt.host import build_fleets, run_keys
+from ppt.host import build_fleets, run_keys, unseen_fleet
 from ppt.learn.config import SETTINGS, ConfigError
 from ppt.report import write_json
 from ppt.versions import versions
@@ -112,11 +112,16 @@ def variant_result(
     (``evaluations_of``): the same agents again under each, its results under its name."""
     started = time.perf_counter()
     states, evals, train_seconds, _ = run_sweep(config, seeds, out / name)
-    sets = [evaluation_set(dataclasses.replace(config, eval_seed=e), states, None) for e in eval_seeds]
+    unseen = {e: unseen_fleet(dataclasses.replace(config, eval_seed=e)) for e in eval_seeds}  # built once
+    sets = [
+        evaluation_set(dataclasses.replace(config, eval_seed=e), states, None, unseen=unseen[e]) for e in eval_seeds
+    ]
     refined = {}
     for key, changes in (evaluations or {}).items():
         again = dataclasses.replace(config, **changes)
-        runs = [evaluation_set(dataclasses.replace(again, eval_seed=e), states, None) for e in eval_seeds]
+        runs = [
+            evaluation_set(dataclasses.replace(again, eval_seed=e), states, None, unseen=unseen[e]) for e in eval_seeds
+        ]
         refined[key] = {**changes, **unseen_misses(runs)}
     train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
     estimates = {}

@@ -79,30 +79,31 @@ class Clock:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - started
 
 
+PLANE_SETS = {"train": ("train_designs", "designs"), "unseen": ("unseen_designs", "eval_designs")}
+
+
+def sample_plane_set(config: TrainConfig, name: str, progress: bool = False) -> tuple[PlaneDesign, dict]:
+    """The ``train`` designs (``design_seed``) or the ``unseen`` ones (``eval_seed``), through the
+    reachability filter when ``design_filter`` > 0, and the filter's record ({} without one)."""
+    key, count_field = PLANE_SETS[name]
+    rng, count = getattr(run_keys(config), key), getattr(config, count_field)
+    if config.design_filter <= 0:
+        return sample_designs(rng, count, config.ranges), {}
+    with stage(f"keeping {count} {name} designs that reach the targets within {config.design_filter} m", progress):
+        try:
+            designs, seen = oracle.usable_designs(
+                rng, count, config.ranges, config.physics, config.task, config.design_filter,
+                config.filter_grid, progress=progress,
+            )  # fmt: skip
+        except ValueError as err:
+            raise ConfigError(f"design_filter: {err}") from err
+    return designs, {k: v for k, v in seen.items() if k != "median_best_miss"}
+
+
 def sample_plane_sets(config: TrainConfig, progress: bool = False) -> tuple[PlaneDesign, PlaneDesign, dict]:
-    """The training designs (``design_seed``) and the unseen ones (``eval_seed``), same ranges,
-    both through the same reachability filter when ``design_filter`` > 0."""
-    keys = run_keys(config)
-    sets, info = [], {}
-    for name, rng, count in (
-        ("train", keys.train_designs, config.designs),
-        ("unseen", keys.unseen_designs, config.eval_designs),
-    ):
-        if config.design_filter > 0:
-            message = f"keeping {count} {name} designs that reach the targets within {config.design_filter} m"
-            with stage(message, progress):
-                try:
-                    designs, seen = oracle.usable_designs(
-                        rng, count, config.ranges, config.physics, config.task, config.design_filter,
-                        config.filter_grid, progress=progress,
-                    )  # fmt: skip
-                except ValueError as err:
-                    raise ConfigError(f"design_filter: {err}") from err
-            info[name] = {k: v for k, v in seen.items() if k != "median_best_miss"}
-        else:
-            designs = sample_designs(rng, count, config.ranges)
-        sets.append(designs)
-    return sets[0], sets[1], info
+    """The training and the unseen designs (``sample_plane_set``), and the filter's record of each."""
+    (train, train_info), (unseen, unseen_info) = (sample_plane_set(config, n, progress) for n in PLANE_SETS)
+    return train, unseen, {n: i for n, i in (("train", train_info), ("unseen", unseen_info)) if i}
 
 
 def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fleet]:
@@ -110,6 +111,14 @@ def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fl
     train, unseen, _ = sample_plane_sets(config, progress)
     with stage(f"building the MuJoCo models of {config.designs} + {config.eval_designs} planes", progress):
         return build_fleet(train, config.physics), build_fleet(unseen, config.physics)
+
+
+def unseen_fleet(config: TrainConfig, progress: bool = False) -> Fleet:
+    """The unseen planes of ``eval_seed`` alone (``build_fleets``' second): an evaluation needs
+    neither the training planes' models nor, with ``design_filter``, their filter's search."""
+    designs, _ = sample_plane_set(config, "unseen", progress)
+    with stage(f"building the MuJoCo models of {config.eval_designs} unseen planes", progress):
+        return build_fleet(designs, config.physics)
 
 
 def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:

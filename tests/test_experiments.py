@@ -141,10 +141,20 @@ def test_runs_of_one_command_on_other_sets_join_into_one_summary_and_must_agree_
     got = _json(tmp_path / "s.json")["n5"]
     assert got["eval_seeds"] == [1, 2, 3] and got["agent_mean_miss"] == [1, 2, 3]
     assert got["best_launch_mean_miss"] == [0.1, 0.2, 0.3] and got["evaluation"] == {"refine_steps": 10}
-    assert _json(tmp_path / "joined.json")["joined_from"] == 2
+    assert [r["eval_seeds"] for r in _json(tmp_path / "joined.json")["joined_runs"]] == [[1, 2], [3, 1]]
     assert join(run([1, 2]), run([3, 1], shift=0.01)) == 2  # set 1 differs: other agents
+    with pytest.raises(SystemExit):  # several runs and no --json: the summary would name no one file
+        results.main(["--name", "n5", "--from-json", *map(str, tmp_path.glob("run*.json")), "--summary", "s.json"])
     assert join(run([1, 2]), run([3], evaluation={})) == 2  # another evaluation
     assert join(run([1, 2]), run([3], seeds=[0])) == 2  # other training seeds
+    assert join(run([1, 2]), run([3], versions={"commit": "def"})) == 2  # another commit
+    assert join(run([1, 2]), run([3], devices=["cpu:0"])) == 2  # another device
+    best_differs = run([3, 1])
+    best_differs["sets"][1]["best_launch_mean_miss"] = [0.2]
+    assert join(run([1, 2]), best_differs) == 2  # the same agents' misses, another search's
+    with_mode = run([3], mode_sets=[{"eval_seed": 3, "agent_mean_miss": [9.0]}])
+    assert join(run([1, 2]), with_mode) == 2  # the mode scored in one run only
+    assert _json(tmp_path / "joined.json")["joined_runs"][1]["eval_seeds"] == [3, 1]  # refusals wrote nothing
 
 
 def test_results_refuses_a_fit_without_refinement_before_training(tmp_path):

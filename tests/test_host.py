@@ -1,4 +1,4 @@
-"""ppt.host's best-launch cache: runs that evaluate on the same episodes share one search."""
+"""ppt.host: the unseen planes alone, and the best-launch cache (runs that evaluate on the same episodes share one search)."""
 
 import dataclasses
 import types
@@ -68,3 +68,10 @@ def test_another_kind_of_device_does_not_read_this_ones_search(setup, monkeypatc
     key = host.best_launch_key(config, fleet, rng, SEARCH)
     monkeypatch.setattr(host.jax, "devices", lambda: [types.SimpleNamespace(device_kind="NVIDIA H200")])
     assert host.best_launch_key(config, fleet, rng, SEARCH) != key
+
+
+def test_the_unseen_planes_alone_are_the_second_of_both_fleets(setup):
+    config, fleet = setup  # build_fleets(config)[1]
+    np.testing.assert_array_equal(np.asarray(host.unseen_fleet(config).vertices), np.asarray(fleet.vertices))
+    other = host.unseen_fleet(override(config, ["eval_seed=9"]))
+    assert not np.array_equal(np.asarray(other.vertices), np.asarray(fleet.vertices))
