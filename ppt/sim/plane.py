@@ -261,9 +261,10 @@ def plane_geometry(design: PlaneDesign, paper: PaperSpec = PaperSpec()) -> Plane
         raise ValueError(f"plane_geometry takes one design, vertices (10, 3); got {vertices.shape}")
     if not np.all(np.isfinite(vertices)):
         raise ValueError("design has non-finite vertices")
-    vertices = project_mass_points(
-        vertices
-    )  # NumPy float64 whatever JAX's mode: MuJoCo C's model must not depend on it
+    # NumPy float64 whatever JAX's mode: MuJoCo C's model must not depend on it. A wing seen
+    # edge-on divides by zero here; its panel is refused as degenerate below.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vertices = project_mass_points(vertices)
     idx = {n: i for i, n in enumerate(VERTEX_NAMES)}
     tris = np.stack([vertices[[idx[c] for c in corners]] for _, corners in PANELS])  # (6, 3, 3)
     cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
