@@ -4,8 +4,8 @@
         [--eval-seeds 1 2 3] [--refine-steps 10 --residual-width 0.25 --fit-steps 3 --fit-prior 10] \
         [--search medium] --json PATH
 
-Trains one seed (``experiments/sweep.py``'s program), evaluates it as ``experiments/tuning.py``
-does (its most complete evaluation, ``evaluations_of``, of the refinement, correction and fit
+Trains one seed (``experiments/sweep.py``'s program), evaluates it as ``experiments/results.py``
+does (the most complete of ``results.evaluations_of``: the refinement, correction and fit
 given) on each ``eval_seed``'s unseen planes, and searches the best launch (``ppt.oracle``) for exactly the last throws of those
 episodes, the throws with the full history. Pooled over the sets, it writes per episode-level
 split the agent's and the best launch's mean miss: by the target's horizontal distance from the

@@ -185,7 +185,7 @@ def summary_entry(result: dict, source: Path | None) -> dict:
     }  # fmt: skip
 
 
-SAME_RUN = ("seeds", "search", "config", "devices")  # what runs joined into one result must share, beside
+SAME_RUN = ("seeds", "search", "config", "devices")  # fields that runs joined into one result must share
 
 
 def run_identity(result: dict) -> tuple:
@@ -196,9 +196,10 @@ def run_identity(result: dict) -> tuple:
 
 def join_results(results: list[dict]) -> dict:
     """One result from runs of the same command on different ``--eval-seeds``: a run cut short
-    completed by another. They must share ``run_identity``, and a set that two runs both evaluated must be the same to the last digit (so
-    they trained the same agents). The first run's record, every run's sets by evaluation seed,
-    and each run's name, sets and times under ``joined_runs``."""
+    completed by another. They must share ``run_identity``, and a set that two runs both
+    evaluated must be the same to the last digit (so they trained the same agents). The first
+    run's record, every run's sets by evaluation seed, and each run's name, sets and times under
+    ``joined_runs``."""
     first, sets, modes = results[0], {}, {}
     for r in results:
         if run_identity(r) != run_identity(first):

@@ -102,8 +102,8 @@ def sample_plane_set(config: TrainConfig, name: str, progress: bool = False) -> 
 
 def sample_plane_sets(config: TrainConfig, progress: bool = False) -> tuple[PlaneDesign, PlaneDesign, dict]:
     """The training and the unseen designs (``sample_plane_set``), and the filter's record of each."""
-    (train, train_info), (unseen, unseen_info) = (sample_plane_set(config, n, progress) for n in PLANE_SETS)
-    return train, unseen, {n: i for n, i in (("train", train_info), ("unseen", unseen_info)) if i}
+    sets = {name: sample_plane_set(config, name, progress) for name in PLANE_SETS}
+    return sets["train"][0], sets["unseen"][0], {name: info for name, (_, info) in sets.items() if info}
 
 
 def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fleet]:
