@@ -124,6 +124,29 @@ def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(target
     np.testing.assert_allclose(metrics["temperature"], alpha, rtol=1e-6)  # the step uses the temperature before it
 
 
+@pytest.mark.parametrize(("target_entropy", "direction"), [(-10.0, -1.0), (10.0, 1.0)])
+def test_the_temperature_falls_while_the_entropy_is_above_its_target_and_rises_below_it(target_entropy, direction):
+    """The temperature's gradient step goes the way of the entropy's gap: Adam's first step moves
+    log alpha by the learning rate against the sign of the gradient of -log alpha (log pi +
+    target), down where the policy's entropy exceeds the target (too random: less bonus), up
+    where it falls short. The reported loss does not tell the direction; the new state does."""
+    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7, target_entropy=target_entropy, learning_rate=1e-3)
+    state = init(jax.random.PRNGKey(0), 3, 3, config)
+    batch = _bandit_batch(jax.random.PRNGKey(1), 16)
+    rng = jax.random.PRNGKey(2)
+    new, metrics = update(state, batch, rng, config)
+    pi_rng, _ = jax.random.split(rng)
+    _, log_prob = sample_tanh_gaussian(pi_rng, *Actor(config.hidden, 3).apply({"params": state.actor}, batch.obs))
+    entropy = -float(jnp.mean(log_prob))
+    assert np.sign(target_entropy - entropy) == direction  # the case is as its name says
+    moved = float(new.log_temperature) - float(state.log_temperature)
+    np.testing.assert_allclose(moved, direction * config.learning_rate, rtol=1e-3)
+    # The next update acts with the moved temperature.
+    _, after = update(new, batch, jax.random.PRNGKey(3), config)
+    np.testing.assert_allclose(after["temperature"], 0.7 * np.exp(direction * config.learning_rate), rtol=1e-5)
+    assert (float(after["temperature"]) - float(metrics["temperature"])) * direction > 0
+
+
 def _miss_value(miss):
     return -jnp.linalg.norm(miss, axis=-1)
 

@@ -1,5 +1,6 @@
 import dataclasses
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -194,3 +195,35 @@ def test_all_parts_see_every_feature():
     state = vae.init(jax.random.PRNGKey(6), x, mask, CONFIG)
     moved = x.at[..., 3:].add(1.0)  # velocity and orientation only
     assert np.abs(np.asarray(vae.encode(state, moved, mask)[0] - vae.encode(state, x, mask)[0])).max() > 1e-3
+
+
+def test_sampled_latents_spread_as_the_encoders_variance():
+    """z = mu + exp(log_var / 2) * eps: over many draws the latents the decoder receives have the
+    encoder's mean and standard deviation exp(log_var / 2), per latent (std = exp(log_var), the
+    variance's square root forgotten, would spread them e^-1 and e^1.5 times as far here)."""
+    params, normalizer, x, mask = _tiny_case()
+    # The encoder's log-variance pinned to -2 and 3 whatever the trajectory: kernel 0, bias the values.
+    head = params["encoder"]["log_var"]
+    log_var = jnp.array([-2.0, 3.0])
+    params = {
+        **params,
+        "encoder": {**params["encoder"], "log_var": {"kernel": jnp.zeros_like(head["kernel"]), "bias": log_var}},
+    }
+    draws = 4000  # copies of the first trajectory, each with its own noise
+    xs, masks = jnp.repeat(normalizer(x)[:1], draws, axis=0), jnp.repeat(mask[:1], draws, axis=0)
+    seen = []
+
+    def decoder_input(next_fun, args, kwargs, context):
+        if isinstance(context.module, vae.Decoder) and context.method_name == "__call__":
+            seen.append(args[0])
+        return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(decoder_input):
+        _, _, mu, encoded_log_var = vae.TrajectoryVAE(TINY).apply({"params": params}, xs, masks, jax.random.PRNGKey(25))
+    (z,) = seen
+    np.testing.assert_allclose(encoded_log_var, np.broadcast_to(log_var, (draws, 2)), rtol=1e-6)
+    z, mu = np.asarray(z, np.float64), np.asarray(mu, np.float64)
+    std = np.exp(0.5 * np.asarray(log_var, np.float64))
+    np.testing.assert_allclose(mu, np.broadcast_to(mu[0], mu.shape), rtol=1e-5, atol=1e-6)  # one trajectory
+    np.testing.assert_allclose(z.std(0), std, rtol=0.05)  # a draw's spread: 1 / sqrt(2 * 4000) = 1.1% per latent
+    assert np.all(np.abs(z.mean(0) - mu[0]) < 4 * std / np.sqrt(draws)), (z.mean(0), mu[0], std)
