@@ -8,6 +8,8 @@ environments share compiled programs between tests wherever their sizes agree.
 from __future__ import annotations
 
 import functools
+import subprocess
+import sys
 import warnings
 
 import gymnasium as gym
@@ -261,3 +263,23 @@ def test_brax_sac_trains_on_the_brax_env():
     obs = env.reset(jax.random.PRNGKey(1)).obs
     action, _ = make_policy(params, deterministic=True)(obs, jax.random.PRNGKey(2))
     assert action.shape == (3,) and np.all(np.abs(action) <= 1)
+
+
+def test_a_program_that_imports_only_gymnasium_makes_ppts_environments():
+    """Gymnasium 1.x loads no plugins: a bare id needs ``import ppt.envs`` first, and the id that names
+    the module (``ppt.envs:ppt/...``) makes the environment in a fresh process that imported only Gymnasium."""
+    program = """
+import sys
+import gymnasium as gym
+try:
+    gym.make("ppt/Multistep-v0")
+    raise SystemExit("a bare ppt id was found without importing ppt.envs: the docs say it needs the import")
+except gym.error.NamespaceNotFound:
+    pass
+assert "ppt" not in sys.modules
+env = gym.make("ppt.envs:ppt/Multistep-v0", designs=1, history=0)
+print(env.spec.id, type(env.unwrapped).__module__, type(env.unwrapped).__name__, env.observation_space.shape)
+"""
+    out = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == ["ppt/Multistep-v0", "ppt.envs.gymnasium_env", "MultistepEnv", "(6,)"]

@@ -3,6 +3,11 @@
 ``gymnasium.make("ppt/OneStep-v0")`` / ``gymnasium.make("ppt/Multistep-v0")`` and their vector forms
 (``gymnasium.make_vec(..., num_envs=N)``): ``ppt.envs.gymnasium_env``. ``ppt.envs.brax_env.BraxEnv``:
 the same task as a ``brax.envs.base.Env`` (imported on demand: Brax is slow to import).
+
+The ids exist once this module is imported. Gymnasium 1.x loads no third-party plugins (its
+``gymnasium.envs`` entry-point group went with 1.0), so a program that imports only Gymnasium
+names the module in the id instead: ``gymnasium.make("ppt.envs:ppt/OneStep-v0")`` imports it, then
+makes the environment (``make_vec`` too).
 """
 
 from gymnasium.envs.registration import register, registry
