@@ -115,6 +115,66 @@ def test_gradient_steps_approach_a_planted_target(fleet, planted):
     assert np.all(np.asarray(miss) < 0.5 * np.asarray(start_miss)), (start_miss, miss)
 
 
+def _thrown_actions(monkeypatch):
+    """Every action (B, 3) the search scores from here on, as thrown (before the launch's own clip)."""
+    thrown, score = [], oracle.launch_miss
+
+    def spy(fleet, design, launch, target, action, *args):  # traced: the search is jitted
+        jax.debug.callback(lambda a: thrown.append(np.asarray(a)), action)
+        return score(fleet, design, launch, target, action, *args)
+
+    monkeypatch.setattr(oracle, "launch_miss", spy)
+    return thrown
+
+
+def _in_bounds(action, bounds):
+    action = np.asarray(action).reshape(-1, 3)
+    return bool(np.all((action >= bounds.low - 1e-4) & (action <= bounds.high + 1e-4)))
+
+
+@PLANTED
+def test_cems_samples_and_every_returned_action_stay_in_the_bounds(fleet, planted, monkeypatch):
+    """The first planted target needs 14 m/s, beyond the default bounds' 12: CEM's distribution
+    presses against that edge, and without its clip half of its samples (and with them its mean
+    and the action it returns) would leave the box, while the misses, flown from launches
+    clipped to the bounds, would stay the same."""
+    bounds = ActionBounds()
+    assert float(TRUE[0, 2]) > bounds.speed[1]
+    thrown = _thrown_actions(monkeypatch)
+    config = SearchConfig(grid=(4, 5, 4), population=16, elites=4, iterations=6)
+    found = jax.jit(best_launch, static_argnums=(4, 5, 6))(
+        fleet, DESIGN, LAUNCH, planted, bounds, FLIGHT, config, jax.random.PRNGKey(0)
+    )
+    samples = np.concatenate(thrown[1:])  # after the grid's launch, scored once
+    assert len(thrown) == 1 + config.iterations and samples.shape == (config.iterations * 2 * 16, 3)
+    assert _in_bounds(np.concatenate(thrown), bounds)
+    first_pair = samples.reshape(config.iterations, 2, 16, 3)[:, 0]
+    assert np.isclose(first_pair[..., 2], bounds.speed[1]).sum() >= 5  # its samples press against the edge
+    assert _in_bounds(found.action, bounds)
+    np.testing.assert_allclose(
+        launch_miss(fleet, DESIGN, LAUNCH, planted, found.action, bounds, FLIGHT), found.miss, atol=1e-4
+    )
+
+
+@PLANTED
+def test_gradient_steps_stay_in_the_bounds(fleet, planted, monkeypatch):
+    """From just inside the speed bound, towards a target that needs more speed than it allows:
+    the steps press against the bound and every launch they score, and the one they return, stays in it."""
+    bounds = ActionBounds()
+    start = jnp.stack([TRUE[0].at[2].set(11.9), TRUE[1]])
+    start_miss = launch_miss(fleet, DESIGN, LAUNCH, planted, start, bounds, FLIGHT)
+    thrown = _thrown_actions(monkeypatch)
+    steps = SearchConfig(gradient_steps=8, learning_rate=0.01)
+    action, miss = jax.jit(gradient_descent, static_argnums=(6, 7, 8))(
+        fleet, DESIGN, LAUNCH, planted, start, start_miss, bounds, FLIGHT, steps
+    )
+    assert len(thrown) == steps.gradient_steps
+    pressed = np.stack(thrown)[:, 0]  # the first pair's launch at each step
+    assert _in_bounds(np.stack(thrown), bounds) and _in_bounds(action, bounds)
+    assert float(pressed[-1, 2]) > 11.95  # it did move towards the edge
+    assert np.all(np.asarray(miss) <= np.asarray(start_miss))
+
+
 def test_usable_designs_scores_each_design_on_its_own_targets(monkeypatch):
     seen = []
 
