@@ -74,7 +74,7 @@ def evaluation_set(
     ``unseen``: those planes' fleet, where the caller evaluates them more than once."""
     unseen = unseen_fleet(config) if unseen is None else unseen
     rng = run_keys(config).evaluation
-    if config.identity == "estimate":  # the misses and the estimate's errors from the same flights
+    if config.estimates:  # the misses and the estimate's errors from the same flights
         rewards, errors = estimates_program(config)(states, unseen, rng)
     else:
         rewards = jax.jit(jax.vmap(functools.partial(learner.evaluate, config=config), in_axes=(0, None, None)))(
@@ -88,7 +88,7 @@ def evaluation_set(
         "agent_std": miss.reshape(-1, miss.shape[-1]).std(axis=0).tolist(),
         f"agent_within_{REACH}": (miss <= REACH).mean(axis=(0, 1)).tolist(),
     }
-    if config.identity == "estimate":
+    if config.estimates:
         agent["estimate_error"] = np.asarray(errors).mean(axis=(0, 1)).tolist()  # per throw, pooled
     if search is None:
         return agent

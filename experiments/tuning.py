@@ -125,7 +125,7 @@ def variant_result(
         refined[key] = {**changes, **unseen_misses(runs)}
     train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
     estimates = {}
-    if config.identity == "estimate":  # how well the history tells unseen planes, and the training planes
+    if config.estimates:  # how well the history tells unseen planes, and the training planes
         _, train_errors = estimates_program(config)(states, build_fleets(config)[0], run_keys(config).evaluation)
         estimates = {
             "estimate_error_unseen": [s["estimate_error"] for s in sets],

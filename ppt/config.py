@@ -38,35 +38,55 @@ def _tiny() -> dict:
 # steps start cooler and learn faster.
 QUICK_SAC = {"initial_temperature": 0.1, "learning_rate": 1e-3}
 
-# The parameter-range search (experiments/range_search.py, docs/results.md): about a third of the
-# report's designs cannot get near most targets, and no single parameter separates them, so the
-# GPU presets keep the designs that a fine grid of launches can bring within 0.3 m (median).
-# On a CPU that search would take minutes, so the cpu preset trains on the report's ranges as drawn.
+# The parameter-range search (experiments/range_search.py): about a third of the report's designs
+# cannot get near most targets, and no single parameter separates them, so the paper preset keeps
+# the designs that a fine grid of launches can bring within 0.3 m (median).
 REACHABLE = {"design_filter": 0.3, "filter_grid": (14, 19, 13)}
+
+# The default learner, both settings (docs/method.md): the VAE's latents of the previous throws and
+# an estimate of the design read from the same throws; an estimator practised on a bank of random
+# throws of planes of its own; hindsight targets; launches in the target's frame; critics of the
+# miss vector, a quarter of every batch the bank's random launches; and at decision time the
+# launch refined on the critics, corrected by the plane's previous throws, on a state whose plane
+# is first fitted to them.
+LEARNER = {
+    "identity": "vae+estimate", "designs": 1000, "relabel": 0.9, "action_frame": "target", "critic": "miss",
+    "bank_share": 0.25, "refine_steps": 10, "residual_width": 0.25, "fit_steps": 3, "fit_prior": 10.0,
+    "estimator": {
+        "source": "bank", "designs": 4096, "throws": 10, "histories": 256, "updates": 8, "pretrain": 3000,
+    },
+}  # fmt: skip
+
+# The paper's stack: the VAE's latents alone, the critics of Q, the world's frame, no planning.
+PAPER_LEARNER = {
+    "identity": "vae", "designs": 10, "relabel": 0.0, "action_frame": "world", "critic": "reward",
+    "bank_share": 0.0, "refine_steps": 0, "residual_width": 0.0, "fit_steps": 0,
+}  # fmt: skip
 
 PRESETS: dict[str, dict] = {
     # stable-baselines3's defaults and the paper's sizes: one plane per step, one gradient step per throw.
     "paper": {
         "envs": 1, "episodes": 15000, "gradient_steps": 1, "learning_starts": 100, "vae_update_every": 6,
-        "log_every": 300, "eval_every": 5, "checkpoint_every": 5, **REACHABLE,
+        "log_every": 300, "eval_every": 5, "checkpoint_every": 5, **REACHABLE, **PAPER_LEARNER,
     },
-    # A GPU throws a thousand planes at once; more gradient steps per step keep the agent learning.
+    # A GPU throws hundreds of planes at once; many gradient steps per step keep the agent learning.
     "fast": {
-        "envs": 1024, "episodes": 15000, "gradient_steps": 128, "learning_starts": 1024, "vae_update_every": 256,
-        "log_every": 6, "eval_every": 3, "checkpoint_every": 3, **REACHABLE,
-        "sac": QUICK_SAC,
+        "envs": 256, "episodes": 5120, "gradient_steps": 256, "learning_starts": 1024, "vae_update_every": 256,
+        "log_every": 6, "eval_every": 5, "checkpoint_every": 5, **LEARNER, "sac": QUICK_SAC,
     },
-    # The embedded default without a GPU: minutes on two cores, long enough to learn visibly. An
-    # evaluation flies 2 x 300 episodes (about 20 s there): three per run (a curve of 3 points)
-    # rather than six keeps the run within 10 minutes.
-    "cpu": {"eval_every": 8, "sac": QUICK_SAC},
-    # For tests: tiny networks, short flights, seconds to compile.
+    # The embedded default without a GPU: minutes on two cores. An evaluation flies 2 x 300
+    # episodes: three per run (a curve of 3 points) keeps the run within 10 minutes.
+    "cpu": {
+        "episodes": 2048, "gradient_steps": 64, "eval_every": 8, **LEARNER, "sac": QUICK_SAC,
+        "estimator": {**LEARNER["estimator"], "designs": 1024, "pretrain": 1500},
+    },
+    # For tests: tiny networks, short flights, seconds to compile; the paper's learner.
     "tiny": _tiny(),
 }  # fmt: skip
 
-# One-step episodes are single throws: more of them, fewer in parallel.
+# One-step episodes are single throws: more of them.
 ONESTEP = {
-    "fast": {"envs": 256, "episodes": 30720},
+    "fast": {"episodes": 30720},
     "cpu": {"episodes": 12288},
 }
 

@@ -125,7 +125,7 @@ def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
     """The ``estimator.designs`` planes the estimator alone practises on, drawn from the ranges
     (no reachability filter: it learns to read planes, not to throw them), or None where there are
     none (``ppt.learn.learner.make_train``'s ``practice``)."""
-    count = config.estimator.designs if config.identity == "estimate" else 0
+    count = config.estimator.designs if config.estimates else 0
     if not count:
         return None
     with stage(f"building the MuJoCo models of {count} planes for the estimator to practise on", progress):
@@ -161,7 +161,7 @@ def practice_source(config: TrainConfig, train_fleet: Fleet, progress: bool = Fa
     (``practice_fleet``) or none, or with ``estimator.source=bank`` a bank of ``estimator.throws``
     throws of each of them (of the training planes where it has none of its own)."""
     fleet = practice_fleet(config, progress)
-    if config.identity != "estimate" or config.estimator.source != "bank":
+    if not config.estimates or config.estimator.source != "bank":
         return fleet
     planes = train_fleet if fleet is None else fleet
     message = f"simulating {config.estimator.throws} throws of each of {planes.num_designs} planes for the estimator"

@@ -49,7 +49,7 @@ def test_overrides_are_typed_and_nested():
         ("sac=3", "sac is a group of settings"),
         ("envs", "must look like key=value"),
         ("learning_starts=10000000", "nothing is learned"),
-        ("identity=latent", "identity must be one of ('vae', 'summary', 'privileged', 'estimate', 'none')"),
+        ("identity=latent", "identity must be one of ('vae+estimate', 'vae', 'summary', 'privileged', 'estimate', 'none')"),
         ("vae.parts=wings", "parts must be one of ('all', 'position', 'velocity', 'orientation')"),
         ("relabel=1.5", "relabel must be a fraction in [0, 1], got 1.5"),
         ("relabel=-0.1", "relabel must be a fraction in [0, 1]"),
@@ -59,7 +59,6 @@ def test_overrides_are_typed_and_nested():
         ("relabel_spread=-1", "relabel_spread must be >= 0 metres"),
         ("action_frame=plane", "action_frame must be one of ('world', 'target')"),
         ("critic=q", "critic must be one of ('reward', 'miss')"),
-        ("critic=miss", "critic=miss needs setting=onestep"),
         (
             "refine_steps=3",
             "refine_steps must be >= 0, and > 0 only with critic=miss",
@@ -69,7 +68,7 @@ def test_overrides_are_typed_and_nested():
             "residual_width=0.2",
             "residual_width corrects the refined launches by previous throws: it needs refine_steps",
         ),
-        ("fit_steps=2", "fit_steps must be >= 0, and > 0 only with critic=miss, history > 0 and identity one of"),
+        ("fit_steps=2", "fit_steps must be >= 0, and > 0 only with critic=miss and identity one of"),
         ("fit_prior=0", "fit_prior must be > 0"),
         ("outcome_scale=-1", "outcome_scale must be a finite number >= 0 metres"),
         ("outcome_scale=nan", "outcome_scale must be a number"),
@@ -79,7 +78,7 @@ def test_overrides_are_typed_and_nested():
         ("bank_share=-0.5", "bank_share must be a fraction in [0, 1)"),
         (
             "bank_share=0.25",
-            "bank_share mixes the estimator's bank into one-step SAC batches: it needs setting=onestep",
+            "bank_share mixes the estimator's bank into SAC batches: it needs identity one of",
         ),
         ("fit_prior=-1", "fit_prior must be > 0"),
         ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
@@ -94,10 +93,12 @@ def test_bad_overrides_give_one_clear_error(assignment, message):
     assert message in str(err.value) and "\n" not in str(err.value)
 
 
-def test_an_estimate_needs_throws_to_estimate_from():
-    assert override(TrainConfig(), ["identity=estimate", "history=1"]).identity == "estimate"
-    with pytest.raises(ConfigError, match="identity=estimate needs history >= 1"):
-        override(TrainConfig(), ["identity=estimate", "history=0"])
+def test_an_estimate_reads_the_throws_held_and_with_none_is_the_prior():
+    for identity in ("estimate", "vae+estimate"):
+        assert override(TrainConfig(), [f"identity={identity}", "history=1"]).identity == identity
+        assert (
+            override(TrainConfig(), [f"identity={identity}", "history=0"]).history == 0
+        )  # n = 0: the prior's estimate
     banked = ["identity=estimate", "estimator.source=bank", "history=5"]
     assert override(TrainConfig(), [*banked, "estimator.throws=5"]).estimator.throws == 5
     with pytest.raises(ConfigError, match=r"estimator.throws \(4\) must be at least history \(5\)"):
@@ -114,16 +115,23 @@ def test_banked_sac_rows_need_a_one_step_bank_estimator_with_throws_beyond_the_h
     assert override(TrainConfig(), [*banked, "estimator.throws=6"]).bank_share == 0.25
     with pytest.raises(ConfigError, match=r"bank_share needs estimator.throws \(5\) > history \(5\)"):
         override(TrainConfig(), [*banked, "estimator.throws=5"])
-    for bad in (["estimator.source=simulated"], ["setting=multistep"]):
-        with pytest.raises(ConfigError, match="bank_share mixes the estimator's bank"):
-            override(TrainConfig(), [*banked, "estimator.throws=6", *bad])
+    with pytest.raises(ConfigError, match="bank_share mixes the estimator's bank"):
+        override(TrainConfig(), [*banked, "estimator.throws=6", "estimator.source=simulated"])
+    # multistep: each banked throw is scored by its own miss, so only beside a miss critic
+    with pytest.raises(ConfigError, match="bank_share with a multistep critic of Q"):
+        override(TrainConfig(), [*banked, "estimator.throws=6", "setting=multistep"])
+    multistep = override(TrainConfig(), [*banked, "estimator.throws=6", "setting=multistep", "critic=miss"])
+    assert multistep.bank_share == 0.25
 
 
 def test_the_planes_fit_needs_a_miss_critic_a_history_and_a_state_holding_the_plane():
     fitted = ["setting=onestep", "critic=miss", "fit_steps=3"]
     for identity in ("estimate", "privileged"):
         assert override(TrainConfig(), [*fitted, f"identity={identity}"]).fit_steps == 3
-    for bad in (["identity=vae"], ["identity=privileged", "history=0"], ["identity=summary"]):
+    assert (
+        override(TrainConfig(), [*fitted, "identity=privileged", "history=0"]).fit_steps == 3
+    )  # nothing to fit: a no-op
+    for bad in (["identity=vae"], ["identity=summary"]):
         with pytest.raises(ConfigError, match="fit_steps must be >= 0, and > 0 only with critic=miss"):
             override(TrainConfig(), [*fitted, *bad])
 

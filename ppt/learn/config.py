@@ -24,8 +24,9 @@ from ppt.sim.throw import FlightConfig
 
 SETTINGS = ("onestep", "multistep")
 DESIGN_DRAWS = ("store", "fresh")
-IDENTITIES = ("vae", "summary", "privileged", "estimate", "none")
-FITTED_IDENTITIES = ("estimate", "privileged")  # the states that hold the plane's design parameters
+IDENTITIES = ("vae+estimate", "vae", "summary", "privileged", "estimate", "none")
+ESTIMATED_IDENTITIES = ("vae+estimate", "estimate")  # the states that hold the estimator's reading of the plane
+FITTED_IDENTITIES = (*ESTIMATED_IDENTITIES, "privileged")  # the states that hold the plane's design parameters
 REWARD_SHAPES = ("linear", "log")
 ACTION_FRAMES = ("world", "target")
 CRITICS = ("reward", "miss")
@@ -43,7 +44,9 @@ class TrainConfig:
       its previous throws across episodes) or ``multistep`` (episodes of ``history + 1`` throws of
       one plane, the history empty at the start of each episode).
     history: n, the number of previous throws whose latents the agent sees.
-    identity: what the agent's state tells of its plane besides the task features: ``vae`` (the
+    identity: what the agent's state tells of its plane besides the task features: ``vae+estimate``
+      (the default: the VAE latents of the n previous throws and the estimate of ``estimate`` from
+      the same throws, which the test-time fit moves), ``vae`` (the
       paper: the VAE latents of the n previous throws), ``summary`` (per previous throw its launch
       velocity, its last valid point's x and y and its flight time, from the stored trajectory), ``privileged`` (the
       plane's true design parameters, ``ppt.learn.task.design_parameters``; the history goes
@@ -76,17 +79,19 @@ class TrainConfig:
       ``ppt.learn.task.task_features``). A throw turned about the vertical through its launch
       flies the same path turned (no wind, flat ground, launches above the origin), so in the
       target frame one map from distance and heights to a launch serves every bearing.
-    critic: what SAC's critics regress: ``reward`` (the paper: Q) or ``miss`` (one-step: the vector
-      from the target to the nearest point of the throw's path, in ``action_frame``, with Q the
-      learning reward of its length; ``ppt.learn.task.miss_vectors``, ``ppt.learn.sac``'s
-      outcome critic). The miss is a cone in the launch, its kink where the best launch is; the
-      vector is smooth there, so a critic can place that launch more precisely.
+    critic: what SAC's critics regress: ``reward`` (the paper: Q) or ``miss`` (the vector from the
+      target to the nearest point of the throw's path, in ``action_frame``, with Q the learning
+      reward of its length; ``ppt.learn.task.miss_vectors``, ``ppt.learn.sac``'s outcome critic).
+      The miss is a cone in the launch, its kink where the best launch is; the vector is smooth
+      there, so a critic can place that launch more precisely. In a multistep episode it scores
+      each throw by its own miss: the agent aims every throw as well as its history allows,
+      rather than valuing what a throw will tell the ones after it.
     outcome_scale: with ``critic=miss``, the critics regress each number of the miss vector as
       ``outcome_scale * asinh(miss / outcome_scale)`` (metres; ``ppt.learn.task.critic_outcome``):
       the miss near a hit, its logarithm far from one, so the squared error of a wild launch's
       metres does not outweigh the centimetres that place the best one. 0: the miss itself.
     bank_share: the share of every SAC batch made of the estimator's bank of random launches
-      (``estimator.source=bank``, one-step; ``ppt.learn.learner.bank_transitions``), each aimed at
+      (``estimator.source=bank``; ``ppt.learn.learner.bank_transitions``; in multistep with ``critic=miss``), each aimed at
       a target of the task's distribution with a uniform yaw, its state read from other throws of
       its plane: the critics learn launches across the whole action box, not only the policy's,
       so that a search on them (``refine_steps``, ``fit_steps``) meets fewer launches they never
@@ -101,7 +106,7 @@ class TrainConfig:
       weighted by a Gaussian of this width in pitch and speed (action units, of 2 across the
       bounds); 0: no correction.
     fit_steps: with ``critic=miss``, ``history`` and a state that holds the plane's parameters
-      (``identity`` ``estimate`` or ``privileged``), evaluation first moves those parameters by
+      (``identity`` ``vae+estimate``, ``estimate`` or ``privileged``), evaluation first moves those parameters by
       this many Gauss-Newton steps so that the critics' predictions explain the episode's previous
       throws (``ppt.learn.residual.fit_plane``), then acts and refines on the fitted state; 0: none.
     fit_prior: the weight, per squared design half-width, of the plane's distance from where the
@@ -173,13 +178,11 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.identity not in IDENTITIES:
             raise ConfigError(f"identity must be one of {IDENTITIES}, got {self.identity!r}")
-        if self.identity == "estimate" and self.history == 0:
-            raise ConfigError("identity=estimate needs history >= 1: it estimates the plane from its previous throws")
-        if self.identity == "estimate" and self.estimator.source == "replay" and self.estimator.designs:
+        if self.estimates and self.estimator.source == "replay" and self.estimator.designs:
             raise ConfigError(
                 "estimator.designs needs estimator.source=simulated or bank: the replay holds only the training planes"
             )
-        if self.identity == "estimate" and self.estimator.source == "bank" and self.estimator.throws < self.history:
+        if self.estimates and self.estimator.source == "bank" and self.estimator.throws < self.history:
             raise ConfigError(
                 f"estimator.throws ({self.estimator.throws}) must be at least history ({self.history}):"
                 " a banked history is n throws of one plane"
@@ -227,12 +230,14 @@ class TrainConfig:
             raise ConfigError("sac.decay_updates is the trainer's to set (the run's updates): leave it 0")
         if not (0.0 <= self.bank_share < 1.0):
             raise ConfigError(f"bank_share must be a fraction in [0, 1), got {self.bank_share}")
-        if self.bank_share and not (
-            self.setting == "onestep" and self.identity == "estimate" and self.estimator.source == "bank"
-        ):
+        if self.bank_share and not (self.estimates and self.estimator.source == "bank"):
             raise ConfigError(
-                "bank_share mixes the estimator's bank into one-step SAC batches: it needs setting=onestep,"
-                " identity=estimate and estimator.source=bank"
+                "bank_share mixes the estimator's bank into SAC batches: it needs identity one of"
+                f" {ESTIMATED_IDENTITIES} and estimator.source=bank"
+            )
+        if self.bank_share and self.critic != "miss" and self.setting != "onestep":
+            raise ConfigError(
+                "bank_share with a multistep critic of Q: a banked throw has no next throw to bootstrap; use critic=miss"
             )
         if self.bank_share and self.estimator.throws <= self.history:
             raise ConfigError(
@@ -243,21 +248,15 @@ class TrainConfig:
             raise ConfigError(f"refine_steps must be >= 0, and > 0 only with critic=miss, got {self.refine_steps}")
         if not (np.isfinite(self.residual_width) and self.residual_width >= 0):
             raise ConfigError(f"residual_width must be >= 0 (action units), got {self.residual_width}")
-        if self.residual_width and not (self.refine_steps and self.history):
+        if self.residual_width and not self.refine_steps:
+            raise ConfigError("residual_width corrects the refined launches by previous throws: it needs refine_steps > 0")
+        if self.fit_steps < 0 or (self.fit_steps and not (self.critic == "miss" and self.identity in FITTED_IDENTITIES)):
             raise ConfigError(
-                "residual_width corrects the refined launches by previous throws: it needs refine_steps > 0 and history > 0"
-            )
-        if self.fit_steps < 0 or (
-            self.fit_steps and not (self.critic == "miss" and self.history and self.identity in FITTED_IDENTITIES)
-        ):
-            raise ConfigError(
-                f"fit_steps must be >= 0, and > 0 only with critic=miss, history > 0 and identity one of "
+                f"fit_steps must be >= 0, and > 0 only with critic=miss and identity one of "
                 f"{FITTED_IDENTITIES} (a state that holds the plane's parameters), got {self.fit_steps}"
             )
         if not (np.isfinite(self.fit_prior) and self.fit_prior > 0):
             raise ConfigError(f"fit_prior must be > 0, got {self.fit_prior}")
-        if self.critic == "miss" and self.setting != "onestep":
-            raise ConfigError("critic=miss needs setting=onestep: a multistep Q holds the throws to come, not one miss")
         if self.reward_shape not in REWARD_SHAPES:
             raise ConfigError(f"reward_shape must be one of {REWARD_SHAPES}, got {self.reward_shape!r}")
         if not (np.isfinite(self.reward_scale) and self.reward_scale > 0):
@@ -274,6 +273,11 @@ class TrainConfig:
             raise ConfigError(
                 f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"
             )
+
+    @property
+    def estimates(self) -> bool:
+        """Whether the state holds the estimator's reading of the plane (``ppt.learn.estimator``)."""
+        return self.identity in ESTIMATED_IDENTITIES
 
     @property
     def episode_throws(self) -> int:

@@ -100,19 +100,21 @@ class Trainer(NamedTuple):
 
 def throw_dim(config: TrainConfig) -> int:
     """Numbers per previous throw in the agent's state: a latent, a summary, or none."""
-    return {"vae": config.vae.latent, "summary": task.SUMMARY_FEATURES}.get(config.identity, 0)
+    return {"vae": config.vae.latent, "vae+estimate": config.vae.latent, "summary": task.SUMMARY_FEATURES}.get(
+        config.identity, 0
+    )
 
 
 def reads_history(config: TrainConfig) -> bool:
     """Whether a state's numbers come from the throws it refers to (so a replay that overwrote one
     of them no longer holds that state)."""
-    return config.history > 0 and (throw_dim(config) > 0 or config.identity == "estimate")
+    return config.history > 0 and (throw_dim(config) > 0 or config.estimates)
 
 
 def stores_design(config: TrainConfig) -> bool:
     """Whether the replay keeps each state's design parameters: as the state (privileged) or as
     the estimator's regression target (estimate)."""
-    return config.identity in ("privileged", "estimate")
+    return config.identity == "privileged" or config.estimates
 
 
 def task_dim(config: TrainConfig) -> int:
@@ -121,11 +123,10 @@ def task_dim(config: TrainConfig) -> int:
 
 
 def obs_dim(config: TrainConfig) -> int:
-    """Numbers in the agent's state; with ``identity=estimate`` the estimate replaces the stored
-    parameters and one number, the fraction of the history held, follows."""
-    if config.identity == "estimate":
-        return task_dim(config) + 1
-    return task_dim(config) + config.history * throw_dim(config)
+    """Numbers in the agent's state; where it ``estimates`` the estimate replaces the stored
+    parameters and one number, the fraction of the history held, follows (then the latents of
+    ``vae+estimate``)."""
+    return task_dim(config) + config.estimates + config.history * throw_dim(config)
 
 
 # --- the agent's view of previous throws ---------------------------------------------------------
@@ -145,7 +146,7 @@ def encode_available(vae_state: vae.VAEState, trajectory, mask, available, confi
 def throw_features(vae_state: vae.VAEState, trajectory, mask, available, config: TrainConfig) -> jax.Array:
     """(..., ``throw_dim``) what the state holds of each trajectory (..., T, F): its VAE mean or its
     summary, zero where ``available`` is False; nothing for the identities without a history."""
-    if config.identity == "vae":
+    if config.identity in ("vae", "vae+estimate"):
         return encode_available(vae_state, trajectory, mask, available, config)
     if config.identity == "summary":
         interval = config.flight.record_every(config.physics.timestep) * config.physics.timestep
@@ -158,7 +159,8 @@ def estimated_state(
 ) -> jax.Array:
     """(N, ``obs_dim``) an ``identity=estimate`` state: the task features of ``features`` (N, task_dim),
     the design estimated from the n throws (N, n, T, F) of its history, held where ``available``
-    (N, n), and the fraction held. The agent does not train the estimator: no gradient flows back."""
+    (N, n), and the fraction held. The agent does not train the estimator: no gradient flows back.
+    With ``vae+estimate`` the state's latents (``throw_features``) come after these."""
     guess = jax.lax.stop_gradient(estimator.estimate(estimator_state, trajectory, mask, available, config.estimator))
     held = jnp.mean(available.astype(jnp.float32), axis=-1, keepdims=True)
     return jnp.concatenate([features[..., : task.TASK_FEATURES], guess, held], axis=-1)
@@ -167,9 +169,17 @@ def estimated_state(
 def observe(vae_state, estimator_state, features, trajectory, mask, available, config: TrainConfig) -> jax.Array:
     """(N, ``obs_dim``) the agent's state from what the replay stores of it, ``features`` (N, task_dim),
     and the n throws (N, n, T, F) of its history (``rb.lookup``), as ``config.identity`` says."""
-    if config.identity == "estimate":
-        return estimated_state(estimator_state, features, trajectory, mask, available, config)
-    return task.observation(features, throw_features(vae_state, trajectory, mask, available, config))
+    latents = throw_features(vae_state, trajectory, mask, available, config)
+    return state_of(estimator_state, features, trajectory, mask, available, latents, config)
+
+
+def state_of(estimator_state, features, trajectory, mask, available, latents, config: TrainConfig) -> jax.Array:
+    """(N, ``obs_dim``) a state from its stored ``features`` (N, task_dim), its history's throws
+    (N, n, T, F) held where ``available`` (N, n), and their ``throw_features`` ``latents`` (N, n, D),
+    however these were computed (encoded, or read from ``latent_table``)."""
+    if config.estimates:
+        features = estimated_state(estimator_state, features, trajectory, mask, available, config)
+    return task.observation(features, latents)
 
 
 def state_task(fleet: Fleet, design: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig):
@@ -257,9 +267,7 @@ def uses_latent_table(config: TrainConfig) -> bool:
     capacity) rather than encode each sampled history (G x batch x throws per transition)."""
     per_transition = config.history + (config.setting == "multistep")
     return (
-        config.identity == "vae"
-        and config.history > 0
-        and config.replay_capacity <= config.gradient_steps * config.sac.batch_size * per_transition
+        trains_vae(config) and config.replay_capacity <= config.gradient_steps * config.sac.batch_size * per_transition
     )
 
 
@@ -364,20 +372,15 @@ def sac_batch(
     # One encoder call for both states: multistep's next state shares n - 1 throws with the state.
     wanted = obs_ids if config.setting == "onestep" else jnp.concatenate([obs_ids, next_ids[:, -1:]], axis=1)
     trajectory, mask, available = rb.lookup(replay, wanted)
-    if config.identity == "estimate":
-
-        def state(stored, part):  # the throws of columns ``part`` of ``wanted``
-            return estimated_state(
-                estimator_state, stored, trajectory[:, part], mask[:, part], available[:, part], config
-            )
+    if table is None:
+        z = throw_features(vae_state, trajectory, mask, available, config)
     else:
-        if table is None:
-            z = throw_features(vae_state, trajectory, mask, available, config)
-        else:
-            z = jnp.where(available[..., None], table[rb.slots_of(replay, wanted)], 0.0)
+        z = jnp.where(available[..., None], table[rb.slots_of(replay, wanted)], 0.0)
 
-        def state(stored, part):
-            return task.observation(stored, z[:, part])
+    def state(stored, part):  # the throws of columns ``part`` of ``wanted``
+        return state_of(
+            estimator_state, stored, trajectory[:, part], mask[:, part], available[:, part], z[:, part], config
+        )
 
     features, action, reward, target = relabel(replay, slots, rng, config)
     obs = state(features, slice(0, n))
@@ -435,7 +438,7 @@ def estimator_update(
 def practices_estimator(config: TrainConfig) -> bool:
     """Whether the estimator learns from throws simulated for it (``estimator_practice``) rather
     than from the SAC batches' stored histories (``estimator_update``)."""
-    return config.identity == "estimate" and config.estimator.source != "replay"
+    return config.estimates and config.estimator.source != "replay"
 
 
 @struct.dataclass
@@ -468,15 +471,20 @@ def bank_histories(bank: PracticeBank, rng: jax.Array, histories: int, n: int) -
 
 
 def bank_transitions(
-    bank: PracticeBank, estimator_state: estimator.EstimatorState, rng: jax.Array, count: int, config: TrainConfig
+    bank: PracticeBank,
+    estimator_state: estimator.EstimatorState,
+    rng: jax.Array,
+    count: int,
+    config: TrainConfig,
+    vae_state: vae.VAEState | None = None,
 ) -> sac.Transitions:
     """``count`` one-step transitions of the bank's random launches, for the critics to learn the
     launches the policy never tries (``bank_share``). Each is a throw of a random plane of the bank
     aimed at a target of the task's distribution, its yaw action uniform in [-1, 1] and its path
     turned to that yaw's heading (a flight turned about the vertical through its launch flies the
     same path turned: ``ppt.learn.residual``), scored as ``relabel`` scores a stored throw. Its
-    state reads k of n other throws of the plane, k uniform in 0..n (``held_prefix``), as the
-    estimator practises."""
+    state reads k of n other throws of the plane, k uniform in 0..n, held in the history's last k
+    slots as the replay's histories fill (``held_prefix`` reversed), as the estimator practises."""
     n = config.history
     d_rng, t_rng, y_rng, h_rng = jax.random.split(rng, 4)
     picked = bank_histories(bank, d_rng, count, n + 1)
@@ -488,8 +496,8 @@ def bank_transitions(
     heading = jnp.deg2rad(task.world_action(action, launch, target, config.task.bounds, config.action_frame)[:, 1])
     points = headed_points(trajectory, heading)
     features = task.task_features(launch, target, config.action_frame)
-    held = held_prefix(h_rng, count, n)
-    obs = estimated_state(estimator_state, features, picked.trajectory[:, 1:], picked.mask[:, 1:], held, config)
+    held = held_prefix(h_rng, count, n)[:, ::-1]
+    obs = observe(vae_state, estimator_state, features, picked.trajectory[:, 1:], picked.mask[:, 1:], held, config)
     outcome = None
     if config.critic == "miss":
         miss = task.miss_vectors(points, mask, launch, target, config.action_frame)
@@ -549,9 +557,7 @@ def estimator_practice(
 
 def update_metrics(config: TrainConfig) -> tuple[str, ...]:
     """What ``sac_updates`` reports: SAC's metrics, and the estimator's loss where it learns there."""
-    return SAC_METRICS + (
-        ("estimator_loss",) if config.identity == "estimate" and not practices_estimator(config) else ()
-    )
+    return SAC_METRICS + (("estimator_loss",) if config.estimates and not practices_estimator(config) else ())
 
 
 def sac_settings(config: TrainConfig) -> sac.SACConfig:
@@ -594,7 +600,7 @@ def sac_updates(
             # folded, not split: without relabelling every other draw stays what it was
             batch = sac_batch(state.vae, state.replay, ids, config, table, jax.random.fold_in(key, 2), reader)
             if banked:
-                extra = bank_transitions(practice, reader, jax.random.fold_in(key, 3), banked, config)
+                extra = bank_transitions(practice, reader, jax.random.fold_in(key, 3), banked, config, state.vae)
                 batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch, extra)
             agent, m = sac.update(agent, batch, u_rng, sac_settings(config), critic_value(config))
             if reader is not None and not practices_estimator(config):
@@ -630,9 +636,9 @@ def vae_update_ids(count: jax.Array, envs: int, every: int) -> tuple[jax.Array, 
 
 
 def trains_vae(config: TrainConfig) -> bool:
-    """Whether the agent's states read the VAE (``identity=vae`` with a history). When they do not,
+    """Whether the agent's states read the VAE (``identity=vae`` or ``vae+estimate``, with a history). When they do not,
     the VAE is never updated: under ``vmap`` its ``cond`` would run the update every step for nothing."""
-    return config.identity == "vae" and config.history > 0
+    return config.identity in ("vae", "vae+estimate") and config.history > 0
 
 
 def vae_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[vae.VAEState, jax.Array, dict]:
@@ -813,7 +819,7 @@ def init_state(
     batch of random throws of the training designs; so is the estimator's (``identity=estimate``),
     which then takes ``estimator.pretrain`` practice steps on ``practice``."""
     sac_rng, vae_rng, env_rng, probe_rng, action_rng, state_rng = jax.random.split(rng, 6)
-    estimates = config.identity == "estimate"
+    estimates = config.estimates
     if vae_init is None or estimates:
         probe = new_envs(probe_rng, config)
         action = jax.random.uniform(action_rng, (config.envs, ACTION_DIM), minval=-1.0, maxval=1.0)
@@ -918,7 +924,7 @@ def evaluate_estimates(
     of the design estimate in each throw's state against the design (E, n + 1), with
     ``identity=estimate``. On unseen planes against training planes, it says whether the
     estimator learned to tell planes or to recognize its own."""
-    if config.identity != "estimate":
+    if not config.estimates:
         raise ValueError(f"identity={config.identity} holds no estimate of the design")
     tasks = evaluation_tasks(config, fleet.num_designs, rng)
     rewards, _, obs = evaluation_flights(state, fleet, tasks, config)
@@ -952,7 +958,7 @@ def make_train(
     """
     if fleet.num_designs != config.designs:
         raise ValueError(f"the fleet has {fleet.num_designs} designs, the config {config.designs}")
-    estimates, banked = config.identity == "estimate", config.estimator.source == "bank"
+    estimates, banked = config.estimates, config.estimator.source == "bank"
     wanted = (config.estimator.designs or (config.designs if banked else 0)) if estimates else 0
     have = practice.num_designs if practice is not None else 0
     if have != wanted or (wanted and isinstance(practice, PracticeBank) != banked):

@@ -1380,3 +1380,120 @@ def test_a_tiny_run_trains_on_squeezed_outcomes_at_a_falling_rate():
     counts = [int(c) for _, c in optax.tree_utils.tree_get_all_with_path(state.sac.critic_opt, "count")]
     assert updates > 0 and counts == [updates, updates]  # Adam's and the schedule's
     assert np.all(np.isfinite(np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(1)))))
+
+
+# --- the default learner: latents and an estimate, the bank, planning on the previous throws ----
+
+# ppt.config.LEARNER at tiny sizes
+LEARNER = (
+    "identity=vae+estimate", "estimator.source=bank", "estimator.histories=8", "estimator.throws=6",
+    "critic=miss", "action_frame=target", "bank_share=0.25", "relabel=0.9",
+    "refine_steps=2", "residual_width=0.25", "fit_steps=2", "fit_prior=10",
+)  # fmt: skip
+
+
+@functools.cache
+def trained_learner(setting: str):
+    from ppt.host import practice_source
+
+    config = override(preset("tiny", setting), list(LEARNER))
+    fleets = build_fleets(config)
+    bank = practice_source(config, fleets[0])
+    trainer = make_train(config, fleets[0], practice=bank)
+    state, metrics = run(trainer, config)
+    return config, fleets, trainer, bank, state, metrics
+
+
+def _reference_planned_evaluation(state, fleet, config, rng):
+    """Plain loop over the episode: throw t's state and its fitted, refined and corrected launch
+    read throws 1..t-1 of the episode alone, kept in Python lists, newest in the history's last slot."""
+    from ppt.learn import residual
+
+    tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
+    E, n = tasks.design.shape[0], config.history
+    kept = [[] for _ in range(E)]  # (trajectory, mask, action) of each episode's throws so far
+    fly = jax.jit(lambda a, launch, target: learner.fly(fleet, tasks.design, a, launch, target, config))
+    T, F = config.flight.record_points, 10
+    rewards = []
+    for t in range(n + 1):
+        launch, target = tasks.launch[t], tasks.target[t]
+        trajectory = np.zeros((E, n, T, F), np.float32)
+        mask = np.zeros((E, n, T), bool)
+        action_of = np.zeros((E, n, 3), np.float32)
+        available = np.zeros((E, n), bool)
+        for e in range(E):
+            for slot, (traj, m, a) in enumerate(kept[e][::-1][:n]):
+                trajectory[e, n - 1 - slot], mask[e, n - 1 - slot] = traj, m
+                action_of[e, n - 1 - slot], available[e, n - 1 - slot] = a, True
+        previous = residual.Previous(*(jnp.asarray(x) for x in (trajectory, mask, available, action_of)))
+        features = task.task_features(launch, target, config.action_frame)
+        obs = learner.observe(state.vae, state.estimator, features, *previous[:3], config)
+        action = sac.act(state.sac, obs, None, config.sac)
+        obs = residual.fitted_states(state.sac, obs, previous, launch, target, action, config)
+        action = sac.act(state.sac, obs, None, config.sac)
+        correct = residual.correction(state.sac, obs, previous, launch, target, config)
+        action = sac.refine_to_zero_outcome(state.sac, obs, action, config.sac, config.refine_steps, correction=correct)
+        flight = fly(action, launch, target)
+        for e in range(E):
+            kept[e].append((np.asarray(flight.trajectory[e]), np.asarray(flight.mask[e]), np.asarray(action[e])))
+        rewards.append(np.asarray(task.reward(flight, task.task_features(launch, target))))
+    return np.stack(rewards, axis=1)
+
+
+@pytest.mark.xdist_group("tiny_learner_multistep")
+def test_the_default_learners_planned_throw_reads_only_the_episodes_earlier_throws():
+    """Multistep evaluation of the default learner: throw k's fit, refinement and correction read
+    throws 1..k-1 of its episode (a planning step that saw throw k's own outcome, or a throw of
+    another episode, is caught), through the same replay as training."""
+    config, fleets, trainer, _, state, _ = trained_learner("multistep")
+    rng = jax.random.PRNGKey(5)
+    got = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], rng))
+    want = _reference_planned_evaluation(state, fleets[1], config, rng)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    assert np.all(np.isfinite(got)) and got.shape == (config.eval_episodes, config.history + 1)
+
+
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_the_default_learners_state_holds_the_estimate_and_the_latents(setting):
+    """``vae+estimate``: the task features, the estimator's reading of the history, the share held,
+    then the VAE's latent of each previous throw; the VAE learns, the critics regress miss vectors
+    on batches a quarter of which are the bank's."""
+    config, fleets, trainer, bank, state, metrics = trained_learner(setting)
+    n, L = config.history, config.vae.latent
+    assert learner.obs_dim(config) == task.design_slice(config.ranges).stop + 1 + n * L
+    assert state.vae_updates > 0 and np.isfinite(metrics["critic_loss"][-1])
+    ids = jnp.arange(8, dtype=jnp.int32) + state.replay.count - 8
+    batch = learner.sac_batch(state.vae, state.replay, ids, config, estimator_state=state.estimator)
+    history = state.replay.history[ids % state.replay.capacity]
+    trajectory, mask, available = rb.lookup(state.replay, history)
+    guess = estimator.estimate(state.estimator, trajectory, mask, available, config.estimator)
+    z = jnp.where(available[..., None], vae.encode(state.vae, trajectory, mask, config.vae)[0], 0.0)
+    part = task.design_slice(config.ranges)
+    np.testing.assert_allclose(batch.obs[:, part], guess, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(batch.obs[:, part.stop], available.mean(-1), rtol=1e-6)
+    np.testing.assert_allclose(batch.obs[:, part.stop + 1 :], z.reshape(8, n * L), rtol=1e-5, atol=1e-6)
+    assert batch.outcome.shape == (8, 3)
+    # a banked transition's latents are its plane's other throws, held in the history's last slots
+    banked = learner.bank_transitions(bank, state.estimator, jax.random.PRNGKey(1), 64, config, state.vae)
+    held = np.asarray(banked.obs[:, part.stop]) * n
+    latents = np.asarray(banked.obs[:, part.stop + 1 :]).reshape(64, n, L)
+    for k, row in zip(np.round(held).astype(int), latents):
+        assert np.all(row[: n - k] == 0) and np.all(np.any(row[n - k :] != 0, axis=-1))
+    assert len(set(np.round(held).astype(int))) > 1
+
+
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_the_presets_users_run_are_the_default_learner_and_paper_the_papers(setting):
+    from ppt.config import LEARNER as DEFAULT
+
+    for name in ("cpu", "fast"):
+        config = preset(name, setting)
+        for key, value in DEFAULT.items():
+            if key != "estimator":
+                assert getattr(config, key) == value, (name, key)
+        assert config.estimates and learner.trains_vae(config) and config.estimator.source == "bank"
+    paper = preset("paper", setting)
+    assert (paper.identity, paper.critic, paper.action_frame, paper.relabel, paper.bank_share) == (
+        "vae", "reward", "world", 0.0, 0.0
+    )  # fmt: skip
+    assert not (paper.refine_steps or paper.residual_width or paper.fit_steps)
