@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from ppt import render
-from ppt.config import override, preset
-from ppt.host import run_keys
+from ppt import train as train_module
+from ppt.config import from_dict, override, preset
+from ppt.host import SPLITS, run_keys, sample_plane_sets, unseen_fleet
 from ppt.learn.config import ConfigError
 from ppt.train import checkpoints, main
 
@@ -44,10 +45,49 @@ def _run(args):
 
 
 @pytest.fixture(scope="module")
-def straight(tmp_path_factory):
+def straight_run(tmp_path_factory):
+    """The straight tiny run, and the planes (their designs' vertices) it trained on, evaluated on
+    per split, searched the best launch on and filmed, as handed to the compiled programs."""
     run = tmp_path_factory.mktemp("straight") / "run"
-    _run([*TINY, "--run-dir", str(run)])
-    return run
+    flown = {"train": [], "unseen": [], "trained": [], "best_launch": [], "clip": []}
+    compile_, make_train = train_module.Runner.compile, train_module.make_train
+    best_launch_misses, clip = train_module.best_launch_misses, render.clip_after_training
+
+    def note(name, fleet):
+        flown[name].append(np.asarray(fleet.vertices))
+
+    def compiled(self, state):
+        state, programs = compile_(self, state)
+
+        def recorded(split, program):
+            def call(state, fleet, rng):
+                note(split, fleet)
+                return program(state, fleet, rng)
+
+            return call
+
+        return state, {k: recorded(k, p) if k in SPLITS else p for k, p in programs.items()}
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(train_module.Runner, "compile", compiled)
+        patch.setattr(
+            train_module, "make_train", lambda c, fleet, *a: (note("trained", fleet), make_train(c, fleet, *a))[1]
+        )
+        patch.setattr(
+            train_module,
+            "best_launch_misses",
+            lambda c, fleet, *a: (note("best_launch", fleet), best_launch_misses(c, fleet, *a))[1],
+        )
+        patch.setattr(
+            render, "clip_after_training", lambda c, s, fleet, *a: (note("clip", fleet), clip(c, s, fleet, *a))[1]
+        )
+        _run([*TINY, "--run-dir", str(run)])
+    return run, flown
+
+
+@pytest.fixture(scope="module")
+def straight(straight_run):
+    return straight_run[0]
 
 
 @STRAIGHT
@@ -62,6 +102,25 @@ def test_run_folder_has_everything(straight):
     assert {"planes", "compile", "train", "evaluate", "checkpoint", "best_launch", "clip"} <= set(phases)
     assert (straight / "figures" / "throws.gif").exists() or render.gl_problem()  # the end-of-run clip
     assert all(v >= 0 for v in phases.values()) and sum(v for k, v in phases.items() if k != "total") <= phases["total"]
+
+
+@STRAIGHT
+def test_the_run_evaluates_searches_and_films_the_unseen_planes_and_trains_on_the_others(straight_run):
+    """By their designs: every evaluation of the unseen split, the best-launch search and the clip
+    fly ``host.unseen_fleet``'s planes (``eval_seed``), the training split the planes the agent
+    trains on (``design_seed``), and the two sets differ."""
+    run, flown = straight_run
+    config = from_dict(json.loads((run / "config.json").read_text()))
+    unseen = np.asarray(unseen_fleet(config).vertices)
+    training = np.asarray(sample_plane_sets(config)[0].vertices)
+    assert unseen.shape[0] == config.eval_designs and training.shape[0] == config.designs
+    assert unseen.shape != training.shape or not np.array_equal(unseen, training)
+    assert len(flown["unseen"]) == len(flown["train"]) == 9  # eval_every = 1: after each of the 9 chunks
+    assert [len(flown[k]) for k in ("trained", "best_launch", "clip")] == [1, 1, 1]
+    for name, planes in (("unseen", unseen), ("best_launch", unseen), ("clip", unseen), ("train", training),
+                         ("trained", training)):  # fmt: skip
+        for vertices in flown[name]:
+            np.testing.assert_array_equal(vertices, planes, err_msg=name)
 
 
 def _scalar_steps(folder: Path) -> list[tuple[str, int]]:
