@@ -3,10 +3,20 @@
 A load compares the checkpoint's metadata (names, shapes, dtypes) with the expected tree before it
 reads any array: a mismatch is then named leaf by leaf, and orbax never starts the reads that, when
 one fails, leave its other reads to die noisily with the event loop.
+
+Orbax writes and reads from threads of its own. Ctrl-C in the middle of a save used to raise
+KeyboardInterrupt in the main thread alone: the save's threads then died at exit with 80 to 300
+lines of tracebacks (``cannot schedule new futures after interpreter shutdown``) and left a
+``*.orbax-checkpoint-tmp`` folder. Every save and load therefore runs ``uninterrupted``: a Ctrl-C
+that comes during one takes effect as soon as it has finished.
 """
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +39,40 @@ class MismatchError(CheckpointError):
         self.stored = stored
 
 
+TEMPORARY = ".orbax-checkpoint-tmp"  # orbax writes into ``<path>.orbax-checkpoint-tmp[-...]``, then renames it
+_holding = threading.local()
+
+
+@contextlib.contextmanager
+def uninterrupted() -> Iterator[None]:
+    """Hold back SIGINT (Ctrl-C) until the block ends, then deliver it to the handler it would have
+    met (Python's: KeyboardInterrupt, raised where the block ends). Outside the main thread, or
+    where SIGINT is ignored or left to the operating system, nothing changes; nested blocks deliver
+    at the outermost one's end."""
+    if threading.current_thread() is not threading.main_thread() or getattr(_holding, "on", False):
+        yield
+        return
+    previous = signal.getsignal(signal.SIGINT)
+    if not callable(previous):  # SIG_IGN (a background job) or SIG_DFL: nothing to hold back
+        yield
+        return
+    held: list[tuple[int, Any]] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: held.append((signum, frame)))
+    _holding.on = True
+    try:
+        yield
+    finally:
+        _holding.on = False
+        signal.signal(signal.SIGINT, previous)
+        if held:  # even where the block failed: the user asked to stop
+            previous(*held[0])
+
+
+def unfinished(folder: str | Path) -> list[Path]:
+    """The folders of saves into ``folder`` that were cut off (SIGKILL, a crash) before orbax renamed them."""
+    return sorted(p for p in Path(folder).glob(f"*{TEMPORARY}*") if p.is_dir())
+
+
 def _stored(tree: Any) -> Any:
     """``tree`` without its zero-size leaves (None there), which orbax cannot write; their shape
     and dtype alone say what they hold, and ``load`` takes them from its ``like``."""
@@ -36,11 +80,12 @@ def _stored(tree: Any) -> Any:
 
 
 def save(path: str | Path, tree: Any) -> Path:
-    """Write ``tree`` to the directory ``path`` (absolute or not); refuses to overwrite."""
+    """Write ``tree`` to the directory ``path`` (absolute or not); refuses to overwrite. A Ctrl-C
+    meanwhile stops the program once the checkpoint is whole (``uninterrupted``)."""
     path = Path(path).resolve()
     if path.exists():
         raise FileExistsError(f"checkpoint {path} exists; choose a new path")
-    with ocp.StandardCheckpointer() as checkpointer:
+    with uninterrupted(), ocp.StandardCheckpointer() as checkpointer:
         checkpointer.save(path, _stored(tree))
     return path
 
@@ -48,7 +93,7 @@ def save(path: str | Path, tree: Any) -> Path:
 def stored_arrays(path: str | Path) -> Arrays:
     """The arrays a checkpoint holds, from its metadata alone."""
     try:
-        with ocp.StandardCheckpointer() as checkpointer:
+        with uninterrupted(), ocp.StandardCheckpointer() as checkpointer:
             tree = checkpointer.metadata(Path(path).resolve()).item_metadata.tree
     except Exception as err:  # orbax raises several types for unreadable metadata
         raise CheckpointError(f"checkpoint {path} is corrupt: its metadata cannot be read") from err
@@ -90,7 +135,7 @@ def load(path: str | Path, like: Any) -> Any:
         raise MismatchError(f"checkpoint {path} does not match the expected structure: {found[0]}{more}", stored)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _stored(like))
     try:
-        with ocp.StandardCheckpointer() as checkpointer:
+        with uninterrupted(), ocp.StandardCheckpointer() as checkpointer:
             restored = iter(jax.tree.leaves(checkpointer.restore(path, abstract)))
     except Exception as err:  # orbax raises several types for corrupt files
         raise CheckpointError(f"checkpoint {path} is corrupt: its arrays cannot be read") from err

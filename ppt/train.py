@@ -17,9 +17,11 @@ after it, and continues; on CPU the result is identical to an uninterrupted run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import re
+import shlex
 import shutil
 import sys
 import time
@@ -74,20 +76,26 @@ class Runner:
         self.clock = Clock()
 
     def save(self, state: TrainState, step: int) -> None:
+        """Checkpoint ``step`` and drop those beyond ``keep_checkpoints``; a Ctrl-C meanwhile stops
+        the run after both (``checkpoint.uninterrupted``)."""
         folder = self.run_dir / "checkpoints"
-        folder.mkdir(exist_ok=True)
-        checkpoint.save(folder / f"step_{step:08d}", state)
-        for _, old in checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
-            shutil.rmtree(old)
+        with checkpoint.uninterrupted():
+            folder.mkdir(exist_ok=True)
+            checkpoint.save(folder / f"step_{step:08d}", state)
+            for _, old in checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
+                shutil.rmtree(old)
 
     def restore(self, from_step: int | None = None) -> tuple[TrainState | None, int]:
         """The checkpointed state to continue from and its step; (None, 0) where the run stopped
         before its first checkpoint. Later checkpoints and log rows are dropped."""
         found = checkpoints(self.run_dir)
         if from_step is not None:
+            if from_step not in (steps := [s for s, _ in found]):
+                held = f"its checkpoints are of steps {', '.join(map(str, steps))}" if steps else "it holds none"
+                raise ConfigError(
+                    f"--from-step {from_step}: no checkpoint of that step in {self.run_dir / 'checkpoints'}; {held}"
+                )
             found = [c for c in found if c[0] == from_step]
-            if not found:
-                raise ConfigError(f"no checkpoint of step {from_step} in {self.run_dir / 'checkpoints'}")
         if not found:
             print(f"no checkpoint in {self.run_dir}: starting again from step 0", flush=True)
             state, step = None, 0
@@ -99,6 +107,9 @@ class Runner:
                 earlier = [s for s, _ in checkpoints(self.run_dir) if s < step]
                 hint = f"; earlier checkpoints: steps {earlier}, resume one with --from-step" if earlier else ""
                 raise ConfigError(f"{err}{hint}") from err
+        for cut in checkpoint.unfinished(self.run_dir / "checkpoints"):  # a save that SIGKILL or a crash cut off
+            print(f"removing {cut.name}, a checkpoint cut off while it was written", flush=True)
+            shutil.rmtree(cut)
         later = [(s, p) for s, p in checkpoints(self.run_dir) if s > step]
         if later:  # the resumed run rewrites them (a corrupt one among them)
             names = ", ".join(f"step {s}" for s, _ in later)
@@ -221,7 +232,17 @@ def interrupted(run_dir: Path | None) -> str:
         return "interrupted before the run folder was written; nothing to resume"
     done = checkpoints(run_dir)
     where = f"from step {done[-1][0]}" if done else "from step 0 (no checkpoint yet)"
-    return f"interrupted; continue {where} with: python -m ppt.train --resume {run_dir}"
+    return f"interrupted; continue {where} with: {resume_command(run_dir)}"
+
+
+def resume_command(run_dir: Path) -> str:
+    """The command that resumes ``run_dir``, with the interpreter that runs this one (a bare
+    ``python`` may be another, outside the virtual environment, without ppt's packages)."""
+    python = Path(sys.executable)
+    with contextlib.suppress(ValueError):
+        if python.is_absolute() and len(python.relative_to(Path.cwd()).parts) > 1:  # .venv/bin/python
+            python = python.relative_to(Path.cwd())
+    return f"{shlex.quote(str(python))} -m ppt.train --resume {shlex.quote(str(run_dir))}"
 
 
 def write_timing(run_dir: Path, clock: Clock, planes_seconds: float, total_seconds: float) -> None:
