@@ -133,11 +133,53 @@ def build_mj_model(design: PlaneDesign, physics: PhysicsConfig = PhysicsConfig()
     return build_spec(design, physics).compile()
 
 
+def _exact(values) -> str:
+    """Numbers as MJCF writes them, each at full precision: ``repr`` of a float64 parses back to itself."""
+    return " ".join(repr(float(v)) for v in np.atleast_1d(np.asarray(values, np.float64)))
+
+
+# MJCF attribute -> MjSpec attribute of the numbers the flight reads, on bodies and geoms.
+_EXACT_ATTRIBUTES = {"pos": "pos", "quat": "quat", "size": "size", "mass": "mass", "fluidcoef": "fluid_coefs"}
+
+
 def to_mjcf(design: PlaneDesign, physics: PhysicsConfig = PhysicsConfig()) -> str:
-    """MJCF XML of one design that plain MuJoCo loads (``mujoco.MjModel.from_xml_string``)."""
+    """MJCF XML of one design that plain MuJoCo loads (``mujoco.MjModel.from_xml_string``) into the
+    model ``build_mj_model`` compiles, to the last bit.
+
+    MuJoCo's writer (``MjSpec.to_xml``) keeps 6 significant digits and writes the body's inertia as
+    compiled (principal moments and axes); a throw replayed from that XML lands millimetres away.
+    Its XML is kept as the layout, and every number the flight reads is written again from the spec
+    at full precision: the option's air, gravity and step, and each body's and geom's pose, size, mass
+    and fluid coefficients, the inertia as the spec's ``fullinertia``.
+    """
+    import xml.etree.ElementTree as ET
+
     spec = build_spec(design, physics)
     spec.compile()
-    return spec.to_xml()
+    root = ET.fromstring(spec.to_xml())
+    option, opt = root.find("option"), spec.option
+    for name in ("timestep", "density", "viscosity", "wind", "gravity"):
+        option.set(name, _exact(getattr(opt, name)))
+    for element in root.iter("body"):
+        body = spec.body(element.get("name"))
+        element.set("pos", _exact(body.pos))
+        inertial = element.find("inertial")
+        if inertial is not None:
+            inertial.attrib = {
+                "pos": _exact(body.ipos),
+                "mass": _exact(body.mass),
+                "fullinertia": _exact(body.fullinertia),
+            }
+    for element in root.iter("geom"):
+        geom = spec.geom(element.get("name"))
+        for attribute, field in _EXACT_ATTRIBUTES.items():
+            if attribute in element.attrib:
+                value = np.atleast_1d(getattr(geom, field))
+                # the writer leaves out trailing values that are MuJoCo's defaults (a sphere's unused sizes)
+                count = len(value) if attribute == "fluidcoef" else len(element.get(attribute).split())
+                element.set(attribute, _exact(value[:count]))
+    ET.indent(root)
+    return ET.tostring(root, encoding="unicode") + "\n"
 
 
 @struct.dataclass

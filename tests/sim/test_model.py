@@ -10,16 +10,48 @@ from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model, to_mjcf
 from ppt.sim.plane import sample_designs
 
 
-def test_mjcf_export_loads_in_plain_mujoco_and_is_the_same_model():
-    design = sample_designs(jax.random.PRNGKey(3), 1)[0]
-    ref = build_mj_model(design)
-    loaded = mujoco.MjModel.from_xml_string(to_mjcf(design))
-    for field in ("body_mass", "body_inertia", "geom_size", "geom_pos", "geom_fluid"):
-        np.testing.assert_allclose(
-            getattr(loaded, field), getattr(ref, field), rtol=1e-5, atol=1e-9, err_msg=field
-        )  # XML keeps 6 digits
-    assert loaded.opt.density == pytest.approx(1.204)
-    assert loaded.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+def _float_fields(model) -> dict[str, np.ndarray]:
+    """Every floating-point array of an ``MjModel`` and of its ``opt``, by name."""
+    fields = {}
+    for owner, prefix in ((model, ""), (model.opt, "opt.")):
+        for name in dir(owner):
+            value = getattr(owner, name) if not name.startswith("_") else None
+            if isinstance(value, np.ndarray | float) and np.asarray(value).dtype.kind == "f":
+                fields[prefix + name] = np.asarray(value)
+    return fields
+
+
+@pytest.mark.parametrize(
+    "physics", [PhysicsConfig(), PhysicsConfig(integrator="euler", wind=(0.3, -1.1, 0.05), gravity=9.7)]
+)
+def test_mjcf_export_loads_in_plain_mujoco_as_the_same_model_and_flies_the_same(physics):
+    """The XML round trip is the compiled model: every number of it (masses, inertias, poses, geom sizes,
+    fluid coefficients, air, gravity, step) to ~1e-12 relative, and a throw that MuJoCo C flies from each
+    lands on the same point (6 significant digits, the writer's own, moved landings by up to 6.9 mm)."""
+    designs = sample_designs(jax.random.PRNGKey(3), 3)
+    for design in (designs[i] for i in range(3)):  # indexed: a PlaneDesign has no end to iterate to
+        ref = build_mj_model(design, physics)
+        loaded = mujoco.MjModel.from_xml_string(to_mjcf(design, physics))
+        want, got = _float_fields(ref), _float_fields(loaded)
+        assert {"body_mass", "body_inertia", "body_iquat", "geom_size", "geom_pos", "geom_fluid", "opt.wind"} <= set(
+            want
+        )
+        assert set(got) == set(want)
+        for name, value in want.items():
+            np.testing.assert_allclose(got[name], value, rtol=1e-12, atol=1e-300, err_msg=name)
+        assert loaded.opt.integrator == ref.opt.integrator
+        assert loaded.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+        qpos, qvel = [], []
+        for model in (ref, loaded):
+            data = mujoco.MjData(model)
+            data.qpos[:] = [0.0, 0.0, 1.8, np.cos(0.1), np.sin(0.1), 0.0, 0.0]
+            data.qvel[:] = [0.2, 6.0, 1.0, 0.5, -0.3, 0.2]
+            for _ in range(300):  # 1.2 s of flight at 4 ms steps: climb, stall, glide
+                mujoco.mj_step(model, data)
+            qpos.append(data.qpos.copy())
+            qvel.append(data.qvel.copy())
+        np.testing.assert_allclose(qpos[1], qpos[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(qvel[1], qvel[0], rtol=0, atol=1e-12)
 
 
 def test_fleet_batches_exactly_the_fields_that_differ_between_designs():
