@@ -68,19 +68,18 @@ def straight_run(tmp_path_factory):
 
         return state, {k: recorded(k, p) if k in SPLITS else p for k, p in programs.items()}
 
+    def noting(name, function, at):  # ``function``, noting its positional argument ``at`` (a fleet) first
+        def call(*args, **kwargs):
+            note(name, args[at])
+            return function(*args, **kwargs)
+
+        return call
+
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(train_module.Runner, "compile", compiled)
-        patch.setattr(
-            train_module, "make_train", lambda c, fleet, *a: (note("trained", fleet), make_train(c, fleet, *a))[1]
-        )
-        patch.setattr(
-            train_module,
-            "best_launch_misses",
-            lambda c, fleet, *a: (note("best_launch", fleet), best_launch_misses(c, fleet, *a))[1],
-        )
-        patch.setattr(
-            render, "clip_after_training", lambda c, s, fleet, *a: (note("clip", fleet), clip(c, s, fleet, *a))[1]
-        )
+        patch.setattr(train_module, "make_train", noting("trained", make_train, 1))
+        patch.setattr(train_module, "best_launch_misses", noting("best_launch", best_launch_misses, 1))
+        patch.setattr(render, "clip_after_training", noting("clip", clip, 2))
         _run([*TINY, "--run-dir", str(run)])
     return run, flown
 
