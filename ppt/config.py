@@ -12,10 +12,12 @@ from __future__ import annotations
 import ast
 import dataclasses
 import difflib
+import json
 import re
 import types
 import typing
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -179,6 +181,48 @@ def to_dict(config: Any) -> dict:
 
 def from_dict(values: Mapping) -> TrainConfig:
     return _build(TrainConfig, values)
+
+
+def _missing(cls: type, values: Mapping, prefix: str = "") -> list[str]:
+    """The dotted keys of ``cls``'s fields (a dataclass's fields' too) that ``values`` lacks."""
+    hints, out = typing.get_type_hints(cls), []
+    for field in (f for f in dataclasses.fields(cls) if f.init):
+        key = f"{prefix}{field.name}"
+        if field.name not in values:
+            out.append(key)
+        elif _is_dataclass_type(hints[field.name]) and isinstance(values[field.name], Mapping):
+            out += _missing(hints[field.name], values[field.name], f"{key}.")
+    return out
+
+
+def read_config(path: str | Path) -> TrainConfig:
+    """A run folder's ``config.json``: the whole config it recorded (``to_dict``), or a one-line
+    ``ConfigError`` naming the file where it cannot be read, is not JSON (a write cut off), lacks
+    settings (defaults would stand in for the run's own) or holds a value the config refuses."""
+    path = Path(path)
+    try:
+        values = json.loads(path.read_text())
+    except OSError as err:
+        raise ConfigError(f"{path} cannot be read: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path} is not text, so not a run's config") from None
+    except json.JSONDecodeError as err:
+        raise ConfigError(
+            f"{path} is not valid JSON ({err.msg} at line {err.lineno}, column {err.colno}): cut off or edited?"
+        ) from None
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{path} holds a JSON {type(values).__name__}, not a run's config (an object of settings)")
+    missing = _missing(TrainConfig, values)
+    if missing:
+        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        raise ConfigError(
+            f"{path} lacks the settings {', '.join(missing[:3])}{more}: a run writes them all, so this is not "
+            "a run's config (or one of another version of ppt)"
+        )
+    try:
+        return from_dict(values)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
 
 
 def config_keys(config: Any = None) -> dict[str, Any]:

@@ -296,12 +296,37 @@ class CSVLog:
             writer.writerows(rows)
 
 
-def truncate_csv(path: Path, last_step: int) -> None:
-    """Keep the header and the rows of steps <= last_step (rows written after a checkpoint)."""
+def read_log(path: Path) -> list[list[str]] | None:
+    """A run's CSV log (header first), None where there is none. A last row cut off by a kill is
+    left out; a file that is no such log is a one-line ``ConfigError`` that names it."""
     if not path.exists():
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+        return None
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ConfigError(f"{path} is not a CSV log ({err}); move it aside to resume without it") from None
+    if not rows:
+        return rows
+    if "step" not in rows[0]:
+        raise ConfigError(f"{path} has no step column, so it is not this run's log; move it aside to resume")
+    step = rows[0].index("step")
+
+    def whole(row: list[str]) -> bool:
+        return len(row) == len(rows[0]) and row[step].isdigit()
+
+    if rows[1:] and not whole(rows[-1]):
+        rows.pop()  # a write cut off
+    broken = next((i for i, row in enumerate(rows[1:], 2) if not whole(row)), None)
+    if broken is not None:
+        raise ConfigError(f"{path}: line {broken} is not a row of this log; mend or move the file to resume")
+    return rows
+
+
+def truncate_csv(path: Path, last_step: int) -> None:
+    """Keep the header and the rows of steps <= last_step (rows written after a checkpoint), and
+    drop a last row cut off (``read_log``, whose errors leave the file as it is)."""
+    rows = read_log(path)
     if not rows:
         return
     step = rows[0].index("step")

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import functools
-import json
 import re
 import shlex
 import shutil
@@ -31,7 +31,7 @@ import jax
 import numpy as np
 
 from ppt import checkpoint, render, report
-from ppt.config import PRESETS, configure, default_preset, from_dict, keys_help, split_overrides, to_dict
+from ppt.config import PRESETS, configure, default_preset, keys_help, read_config, split_overrides, to_dict
 from ppt.host import (
     SPLITS,
     Clock,
@@ -42,6 +42,7 @@ from ppt.host import (
     default_search,
     load_vae,
     practice_source,
+    read_log,
     run_chunks,
     run_keys,
     sample_plane_sets,
@@ -67,6 +68,35 @@ def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def check_step(run_dir: Path, step: int) -> None:
+    """A ``ConfigError`` that lists the checkpoints ``run_dir`` holds, unless one is of ``step``."""
+    steps = [s for s, _ in checkpoints(run_dir)]
+    if step not in steps:
+        held = f"its checkpoints are of steps {', '.join(map(str, steps))}" if steps else "it holds none yet"
+        raise ConfigError(f"--from-step {step}: no checkpoint of that step in {Path(run_dir) / 'checkpoints'}; {held}")
+
+
+def start_folder(run_dir: Path, config: TrainConfig) -> None:
+    """A new run's folder with its ``config.json`` and ``versions.json``, or a one-line ``ConfigError``
+    that says why ``run_dir`` cannot be one (a file, under a file, not writable)."""
+    try:
+        report.write_json(run_dir / "config.json", to_dict(config))
+        report.write_json(run_dir / "versions.json", versions())
+    except OSError as err:
+        raise ConfigError(f"--run-dir {run_dir} cannot hold a run: {folder_problem(run_dir, err)}") from None
+
+
+def folder_problem(path: Path, err: OSError) -> str:
+    """What an ``OSError`` met while writing under ``path`` says, in words: the file in the way, or the error's own."""
+    for folder in (path, *path.parents):
+        if folder.exists() and not folder.is_dir():
+            return f"{folder} is a file, not a folder"
+        if folder.is_dir() and err.errno == errno.ENOENT:  # /proc: a folder that makes no new ones
+            return f"{folder} takes no new folders ({err.strerror})"
+    where = f" ({err.filename})" if err.filename and Path(err.filename) != path else ""
+    return f"{err.strerror or type(err).__name__}{where}"
+
+
 class Runner:
     """One run folder and the compiled programs that advance it."""
 
@@ -90,12 +120,10 @@ class Runner:
         before its first checkpoint. Later checkpoints and log rows are dropped."""
         found = checkpoints(self.run_dir)
         if from_step is not None:
-            if from_step not in (steps := [s for s, _ in found]):
-                held = f"its checkpoints are of steps {', '.join(map(str, steps))}" if steps else "it holds none"
-                raise ConfigError(
-                    f"--from-step {from_step}: no checkpoint of that step in {self.run_dir / 'checkpoints'}; {held}"
-                )
+            check_step(self.run_dir, from_step)
             found = [c for c in found if c[0] == from_step]
+        for name in LOGS:  # each log readable before anything is deleted
+            read_log(self.run_dir / name)
         if not found:
             print(f"no checkpoint in {self.run_dir}: starting again from step 0", flush=True)
             state, step = None, 0
@@ -218,7 +246,12 @@ def resolve(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
         config_path = args.resume / "config.json"
         if not config_path.exists():
             raise ConfigError(f"{args.resume} is not a run folder (no config.json)")
-        return from_dict(json.loads(config_path.read_text())), args.resume
+        config = read_config(config_path)
+        if args.from_step is not None:
+            check_step(args.resume, args.from_step)
+        for name in LOGS:  # before anything is built or deleted
+            read_log(args.resume / name)
+        return config, args.resume
     config = configure(args.preset, args.setting, args.overrides)
     run_dir = args.run_dir or Path("runs") / f"{config.setting}-{time.strftime('%Y%m%d-%H%M%S')}"
     if (run_dir / "config.json").exists():
@@ -256,8 +289,7 @@ def write_timing(run_dir: Path, clock: Clock, planes_seconds: float, total_secon
 def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     vae_state = load_vae(config)
     if not args.resume:
-        report.write_json(run_dir / "config.json", to_dict(config))
-        report.write_json(run_dir / "versions.json", versions())
+        start_folder(run_dir, config)
     print(f"run folder: {run_dir}  ({config.setting}, {config.throws} throws, {jax.default_backend()})", flush=True)
     started = time.perf_counter()
     fleets = build_fleets(config, progress=True)
@@ -291,8 +323,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config, run_dir = resolve(args)
         return train(config, run_dir, args)
-    except (ConfigError, checkpoint.CheckpointError, FileNotFoundError) as err:
+    except (ConfigError, checkpoint.CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a run folder's file that cannot be read or written: its name and why
+        print(f"error: {err.filename}: {err.strerror}" if err.filename else f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"\n{interrupted(run_dir)}", file=sys.stderr)
