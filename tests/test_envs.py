@@ -243,6 +243,34 @@ def test_brax_env_under_jit_vmap_and_brax_autoreset(setting):
         np.testing.assert_array_equal(state.obs["mask"].any(axis=-1), np.broadcast_to(want, (count, N)))
 
 
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_brax_env_keeps_a_nan_throw_out_of_every_later_observation(setting):
+    """A NaN action (environment 0's first) gets a finite reward and never reaches the history: every
+    later observation and stored throw is finite, in later one-step episodes of the same plane too, and
+    a throw's masked points are stored as zeros."""
+    from brax.envs.wrappers.training import wrap
+
+    low = task.TaskConfig(launch_height=(1.0, 1.0))  # from 1 m a slow, nose-down throw lands within the 1 s
+    env, count, throws = brax_env(setting, designs=1, task=low), 4, 1 if setting == "onestep" else N + 1
+    wrapped = wrap(env, episode_length=throws)
+    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), count))
+    step = jax.jit(wrapped.step)
+    zeros = jnp.zeros((count, env.action_size))
+    state = step(state, zeros.at[0, 1].set(jnp.nan))
+    assert np.all(np.isfinite(state.reward))
+    held = state.obs["mask"].any(axis=-1).sum(axis=-1)
+    assert held[0] == 0 and np.all(held[1:] == 1)
+    masked_points, down = 0, zeros - 1.0
+    for _ in range(2 * (N + 1)):
+        state = step(state, down)
+        for leaf in [*jax.tree.leaves(state.obs), *jax.tree.leaves(state.pipeline_state)]:
+            assert np.all(np.isfinite(leaf)) if leaf.dtype.kind == "f" else True
+        trajectory, mask = np.asarray(state.obs["trajectory"]), np.asarray(state.obs["mask"])
+        assert np.all(trajectory[~mask] == 0)
+        masked_points += int(np.sum(~mask & mask.any(axis=-1, keepdims=True)))  # past a held throw's landing
+    assert masked_points > 0  # the zeros above were of real throws' masked points, not only of empty slots
+
+
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_brax_sac_trains_on_the_brax_env():
     from brax.training.agents.sac import networks as sac_networks

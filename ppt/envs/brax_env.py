@@ -6,7 +6,8 @@ on a batch of one, which Brax's ``VmapWrapper`` batches further. Observations ar
 Gymnasium environments: the paper's flat state with a VAE (or n = 0), else a dict of the task
 features and the raw previous throws (Brax's SAC needs the flat one). Actions in [-1, 1] (3,) are
 clipped and scaled as the learner scales them; a non-finite one flies as ppt flies it, diverged,
-with the reward of a throw that never left.
+with the reward of a throw that never left, and stays out of the history, so every later
+observation is finite (the Gymnasium environments refuse it instead).
 
 An episode that ends begins the next one in the same ``step`` (``done`` = 1 on the state that
 already holds it), keeping the plane store (one-step); a fresh ``reset`` empties it. Brax's

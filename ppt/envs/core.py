@@ -142,7 +142,8 @@ class EnvState:
       seeded reset (``design_draw=fresh`` takes the designs in turn).
     key: (B, 2) uint32 each environment's JAX key.
     trajectory, mask, available: (B, S, n, T, 10), (B, S, n, T), (B, S, n) each slot's previous
-      throws, oldest first, zero (mask and availability False) where there is none.
+      throws, oldest first, zero (mask and availability False) where there is none; a throw's
+      masked points are zero too.
     """
 
     design: jax.Array
@@ -234,12 +235,19 @@ def observe(spec: Spec, state: EnvState, vae: vae_lib.VAEState | None) -> jax.Ar
     return ppt_task.observation(features, latents)
 
 
+def stored_trajectory(flight: Flight) -> jax.Array:
+    """(B, T, 10) the flight's trajectory as a history keeps it: zero where masked, so no value of a
+    point that is not one (a diverged or never-launched throw's NaN) reaches a later observation."""
+    return jnp.where(flight.mask[..., None], flight.trajectory, 0.0)
+
+
 def step(
     spec: Spec, fleet: Fleet, state: EnvState, action: jax.Array, active: jax.Array, restart: bool = False
 ) -> tuple[EnvState, Flight, jax.Array, jax.Array]:
     """Throw the environments' planes with policy actions in [-1, 1] (B, 3), in one batched call of
     the simulator; environments not ``active`` (B,) keep their state. The throw joins its slot's
-    history and the next throw's targets are drawn, as the learner draws them. With ``restart`` an
+    history (its masked points zero; a non-finite action's throw, which never left, stays out of it)
+    and the next throw's targets are drawn, as the learner draws them. With ``restart`` an
     episode that ends begins the next one at once, its plane from that draw (the learner's
     ``advance_envs``). Returns the state, the flight, the reward (B,) (``ppt.learn.task.reward``) and
     whether the episode ended (B,)."""
@@ -255,10 +263,13 @@ def step(
         def shift(buf, new):  # the oldest throw drops out, the newest goes last (as ppt.learn.replay.shift_in)
             return buf.at[rows, slot].set(jnp.concatenate([buf[rows, slot, 1:], new[:, None]], axis=1))
 
-        stepped = stepped.replace(
-            trajectory=shift(state.trajectory, flight.trajectory), mask=shift(state.mask, flight.mask),
+        kept = stepped.replace(
+            trajectory=shift(state.trajectory, stored_trajectory(flight)), mask=shift(state.mask, flight.mask),
             available=shift(state.available, jnp.ones_like(active)),
         )  # fmt: skip
+        stepped = _select(
+            jnp.all(jnp.isfinite(action), axis=-1), kept, stepped
+        )  # a non-finite action threw nothing: no history
     done = stepped.throw >= spec.episode_throws
     if restart:
         begun = stepped.replace(design=fresh.design, throw=jnp.zeros_like(state.throw), episode=state.episode + 1)
@@ -280,7 +291,7 @@ def step_program(spec: Spec, fleet: Fleet, state: EnvState, action, active, vae)
     state, flight, reward, done = step(spec, fleet, state, action, active)
     shown = {
         "design": before.design, "launch": before.launch, "target": before.target, "throw": state.throw,
-        "trajectory": flight.trajectory, "mask": flight.mask, "landed": flight.landed,
+        "trajectory": stored_trajectory(flight), "mask": flight.mask, "landed": flight.landed,
         "diverged": flight.diverged, "landing_position": flight.landing_position,
     }  # fmt: skip
     return state, observe(spec, state, vae), reward, done, shown
