@@ -50,6 +50,53 @@ from ppt.sim.model import Fleet
 from ppt.versions import versions
 
 SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "thorough": oracle.THOROUGH, "none": None}
+# Rough rates (throws per second, the seeds together) for the plan printed before a run starts: a
+# 2-core CPU's training (docs/results/cpu_onestep: 36,864 throws in 471 to 1,053 s) and best-launch
+# search (ppt.oracle.CHEAP: about 12,500 throws in 115 to 171 s); one H200's training
+# (docs/results/gpu_h200_d1000: 270,000 multistep throws in 123 to 185 s) and search (a medium
+# search's 126,000 throws per set in about a minute).
+RATES = {"cpu": {"train": (35, 80), "search": (70, 110)}, "gpu": {"train": (1500, 2200), "search": (2000, 2000)}}
+
+
+def search_throws(config: TrainConfig, search: oracle.SearchConfig | None) -> int:
+    """About how many throws ``search`` simulates for one evaluation set: its grid on every unseen
+    plane, its CEM samples for every pair of an episode's throw and target, and a forward-mode
+    gradient step as about three throws."""
+    if search is None:
+        return 0
+    pairs = config.eval_episodes * config.episode_throws
+    grid = search.grid[0] * search.grid[1] * search.grid[2]
+    return config.eval_designs * grid + pairs * (search.population * search.iterations + 3 * search.gradient_steps)
+
+
+def _span(count: int, rates: tuple[float, float]) -> str:
+    """``count`` throws at ``rates`` (slow, fast) as a span of time in one unit: "8 to 18 min"."""
+    low, high = count / rates[1], count / rates[0]
+    unit, size = ("s", 1) if high < 90 else ("min", 60) if high < 5400 else ("h", 3600)
+    digits = 1 if unit == "h" else 0
+    low_text, high_text = f"{low / size:.{digits}f}", f"{high / size:.{digits}f}"
+    return f"{high_text} {unit}" if low_text == high_text else f"{low_text} to {high_text} {unit}"
+
+
+def plan(config: TrainConfig, seeds: list[int], eval_seeds: list[int], search: str, backend: str) -> str:
+    """What a run of this script will do, and roughly how long it takes on ``backend`` (``RATES``)."""
+    train, searched = len(seeds) * config.throws, len(eval_seeds) * search_throws(config, SEARCHES[search])
+    rates = RATES.get(backend, RATES["cpu"])
+    text = (
+        f"results: training {len(seeds)} seeds x {config.throws:,} throws ({train:,}; {config.setting}) on {backend}, "
+        f"then on each of {len(eval_seeds)} sets of {config.eval_designs} unseen planes the agents' evaluation"
+    )
+    if searched:
+        text += f" and a {search} best-launch search (about {searched // len(eval_seeds):,} throws a set)"
+    text += f"; roughly {_span(train, rates['train'])} of training"
+    if searched:
+        text += f" and {_span(searched, rates['search'])} of searching"
+    machine = "a 2-core CPU" if backend == "cpu" else "one H200"
+    text += f" at the rates of {machine} (results.py's RATES)"
+    if backend == "cpu" and search in ("medium", "thorough"):
+        cheap = len(eval_seeds) * search_throws(config, SEARCHES["cheap"])
+        text += f"; --search cheap searches in about {_span(cheap, rates['search'])}"
+    return text
 
 
 def estimates_program(config: TrainConfig):
@@ -298,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    print(plan(config, args.seeds, args.eval_seeds, args.search, jax.default_backend()), flush=True)
     out = args.out or Path("runs") / f"results-{args.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()

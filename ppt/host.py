@@ -13,6 +13,8 @@ import fcntl
 import functools
 import hashlib
 import re
+import sys
+import threading
 import time
 import typing
 from collections.abc import Callable, Iterator
@@ -52,15 +54,68 @@ def run_keys(config: TrainConfig) -> RunKeys:
     )
 
 
+# A wait longer than this says so again while it lasts, on a terminal every second, in a log or pipe
+# every HEARTBEAT seconds, so that a still screen always means a stopped program.
+HEARTBEAT = 30.0
+TICK = 1.0  # on a terminal or a progress bar
+QUIET_WAIT = 5.0  # without a progress bar, an evaluation says nothing for this long
+_ticking: list[object] = []  # the waits that tick, innermost last: only the innermost shows
+
+
 @contextlib.contextmanager
-def stage(message: str, show: bool = True) -> Iterator[None]:
-    """Say what a slow step does before it starts and how long it took after."""
+def ticking(show: Callable[[float], None], every: float, after: float | None = None) -> Iterator[None]:
+    """Call ``show(seconds since the start)`` from a thread after ``after`` (default ``every``)
+    seconds and then every ``every`` seconds until the block ends; a tick of a wait nested inside
+    another shows only the inner one's."""
+    token, done = object(), threading.Event()
+    started = time.perf_counter()
+
+    def tick():
+        wait = every if after is None else after
+        while not done.wait(wait):
+            if _ticking and _ticking[-1] is token:
+                show(time.perf_counter() - started)
+            wait = every
+
+    _ticking.append(token)
+    thread = threading.Thread(target=tick, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
+        _ticking.remove(token)
+
+
+@contextlib.contextmanager
+def stage(message: str, show: bool = True, tick: bool = True) -> Iterator[None]:
+    """Say what a slow step does before it starts, that it goes on while it lasts (a running count
+    of seconds on a terminal, a line every ``HEARTBEAT`` seconds elsewhere) and how long it took
+    after. ``tick=False`` where the step prints its own progress."""
     if show:
         print(f"{message}...", flush=True)
-    started = time.perf_counter()
-    yield
+    started, terminal = time.perf_counter(), show and sys.stdout.isatty()
+    ticked = []
+
+    def again(seconds: float) -> None:
+        ticked.append(seconds)
+        if terminal:
+            sys.stdout.write(f"\r  {seconds:.0f} s")
+            sys.stdout.flush()
+        else:
+            print(f"  still {message[0].lower()}{message[1:]}: {seconds:.0f} s so far", flush=True)
+
+    ticks = ticking(again, TICK if terminal else HEARTBEAT) if show and tick else contextlib.nullcontext()
+    try:
+        with ticks:
+            yield
+    except BaseException:
+        if terminal and ticked:
+            print(flush=True)  # the error's line after the count, not on it
+        raise
     if show:
-        print(f"  done in {time.perf_counter() - started:.1f} s", flush=True)
+        print(f"{chr(13) if terminal and ticked else ''}  done in {time.perf_counter() - started:.1f} s", flush=True)
 
 
 class Clock:
@@ -89,7 +144,8 @@ def sample_plane_set(config: TrainConfig, name: str, progress: bool = False) -> 
     rng, count = getattr(run_keys(config), key), getattr(config, count_field)
     if config.design_filter <= 0:
         return sample_designs(rng, count, config.ranges), {}
-    with stage(f"keeping {count} {name} designs that reach the targets within {config.design_filter} m", progress):
+    message = f"keeping {count} {name} designs that reach the targets within {config.design_filter} m"
+    with stage(message, progress, tick=False):  # the filter prints a line per batch
         try:
             designs, seen = oracle.usable_designs(
                 rng, count, config.ranges, config.physics, config.task, config.design_filter,
@@ -394,6 +450,16 @@ def checkpoint_due(config: TrainConfig, index: int, since_save: float, chunk_sec
     return (index + 1) % config.checkpoint_every == 0 or index + 1 == config.chunks or timed
 
 
+def evaluating(bar, step: int) -> contextlib.AbstractContextManager:
+    """An evaluation's wait said while it lasts (tens of seconds on a CPU): on the progress bar
+    ``bar`` a count of seconds every second, without one (None) a line after ``QUIET_WAIT`` seconds
+    and then every ``HEARTBEAT``."""
+    what = f"evaluating at step {step} on the training and unseen planes"
+    if bar is not None:
+        return ticking(lambda seconds: bar.set_postfix_str(f"{what}: {seconds:.0f} s"), TICK)
+    return ticking(lambda seconds: print(f"  {what}: {seconds:.0f} s so far", flush=True), HEARTBEAT, after=QUIET_WAIT)
+
+
 def run_chunks(
     config: TrainConfig,
     chunk: Callable,
@@ -436,7 +502,7 @@ def run_chunks(
             if timing is not None:
                 timing.write([{"step": step, "seconds": repr(elapsed), "throws_per_s": repr(per_chunk / elapsed)}])
             if (index + 1) % c.eval_every == 0 or index + 1 == c.chunks:
-                with clock.phase("evaluate"):
+                with clock.phase("evaluate"), evaluating(bar if progress else None, step):
                     rewards = evaluate(state)
                 for i, log in enumerate(logs):
                     log.evaluation(split(rewards, i), step)

@@ -302,7 +302,8 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     state, programs = runner.compile(state)
     state, rewards = runner.run(state, step, programs, resumed=bool(args.resume), progress=not args.no_progress)
     if rewards is None:  # a finished run resumed: its final evaluation again
-        rewards = runner.evaluate(programs, state)
+        with stage("evaluating the finished run on the training and unseen planes"):
+            rewards = runner.evaluate(programs, state)
     summary = runner.finish(rewards, best_launch=not args.no_best_launch)
     if not args.no_clip:
         with runner.clock.phase("clip"):
