@@ -3,7 +3,10 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
+# Compiled programs are cached where `import ppt` puts them for every entry point, tests included
+# (ppt/__init__.py): JAX_COMPILATION_CACHE_DIR if set, else $XDG_CACHE_HOME/ppt/jax (~/.cache/ppt/jax),
+# which make clean removes (a folder of the user's own choosing it leaves alone).
+PPT_CACHE := $(or $(XDG_CACHE_HOME),$(HOME)/.cache)/ppt/jax
 export PYTHONUNBUFFERED := 1
 # glibc's malloc settings for XLA's CPU runtime are applied by `import ppt` itself (ppt/allocator.py).
 
@@ -76,4 +79,5 @@ mutation: venv
 	$(BIN)/python tools/mutation.py $(ARGS)
 
 clean:
-	rm -rf $(VENV) .cache .pytest_cache .ruff_cache
+	rm -rf $(VENV) .cache .pytest_cache .ruff_cache "$(PPT_CACHE)"
+	$(if $(JAX_COMPILATION_CACHE_DIR),@echo "left JAX_COMPILATION_CACHE_DIR=$(JAX_COMPILATION_CACHE_DIR) as it is")

@@ -1,5 +1,5 @@
-"""CPU-only test settings: a persistent compilation cache, so each program compiles once; XLA's
-CPU backend at optimization level 0 and with its older loop emitters in place of the fusion
+"""CPU-only test settings: ppt's persistent compilation cache (every entry point's one), so each
+program compiles once; XLA's CPU backend at optimization level 0 and with its older loop emitters in place of the fusion
 emitters, because the tests' programs are tiny and compiling them is most of the suite's time
 (level 0: a quarter less on the learner's and the throw's tests; the older emitters then another
 two fifths of the whole suite, cold cache, 2 cores: docs/testing.md); every check passes either
@@ -20,7 +20,10 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 from absl import logging  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", os.environ.get("JAX_COMPILATION_CACHE_DIR", ".cache/jax"))
+import ppt  # noqa: E402, F401  (the one compilation cache of every entry point: ppt/__init__.py)
+
+if jax.config.jax_compilation_cache_dir:  # the processes the tests start use it too
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(jax.config.jax_compilation_cache_dir)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 logging.set_verbosity(logging.ERROR)
 
