@@ -104,7 +104,8 @@ def digest(trajectory: jax.Array, mask: jax.Array, normalizer: Normalizer, point
     index = jnp.minimum(jnp.asarray(digest_indices(T, points)), jnp.maximum(valid - 1, 0)[..., None])
     picked = normalizer(jnp.take_along_axis(trajectory, index[..., None], axis=-2))
     flown = (valid / T)[..., None].astype(trajectory.dtype)
-    return jnp.concatenate([picked.reshape(*picked.shape[:-2], -1), flown], axis=-1)
+    width = picked.shape[-2] * picked.shape[-1]  # not -1: a history of no throw has no elements to infer it from
+    return jnp.concatenate([picked.reshape(*picked.shape[:-2], width), flown], axis=-1)
 
 
 class Estimator(nn.Module):

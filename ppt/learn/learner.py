@@ -162,7 +162,7 @@ def estimated_state(
     (N, n), and the fraction held. The agent does not train the estimator: no gradient flows back.
     With ``vae+estimate`` the state's latents (``throw_features``) come after these."""
     guess = jax.lax.stop_gradient(estimator.estimate(estimator_state, trajectory, mask, available, config.estimator))
-    held = jnp.mean(available.astype(jnp.float32), axis=-1, keepdims=True)
+    held = jnp.sum(available.astype(jnp.float32), axis=-1, keepdims=True) / max(available.shape[-1], 1)  # n = 0: 0
     return jnp.concatenate([features[..., : task.TASK_FEATURES], guess, held], axis=-1)
 
 

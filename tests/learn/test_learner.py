@@ -1497,3 +1497,17 @@ def test_the_presets_users_run_are_the_default_learner_and_paper_the_papers(sett
         "vae", "reward", "world", 0.0, 0.0
     )  # fmt: skip
     assert not (paper.refine_steps or paper.residual_width or paper.fit_steps)
+
+
+def test_the_default_learner_without_history_learns_from_the_prior_estimate():
+    """``history=0`` (the one-step n = 0 row): no throw to read, so the estimate is the prior's
+    and the share held 0, not the NaN a mean over no throw gives; the critics learn."""
+    from ppt.host import practice_source
+
+    config = override(preset("tiny", "onestep"), [*LEARNER, "history=0", "learning_starts=4", "estimator.pretrain=2"])
+    fleets = build_fleets(config)
+    trainer = make_train(config, fleets[0], practice=practice_source(config, fleets[0]))
+    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    assert np.all(np.isfinite(metrics["critic_loss"])) and np.all(np.isfinite(metrics["estimator_loss"]))
+    assert learner.obs_dim(config) == task.design_slice(config.ranges).stop + 1
+    assert np.all(np.isfinite(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(1))))
