@@ -218,6 +218,14 @@ def decorate(scene: mujoco.MjvScene, path: np.ndarray, target: np.ndarray | None
         _add_line(scene, a, b, 2.0, SHADOW_RGBA)
 
 
+def _osmesa_loads() -> bool:
+    """Whether PyOpenGL found OSMesa's library. Without it MuJoCo's OSMesa context fails half-built, and
+    its ``__del__`` then prints 8 lines of ``Exception ignored in GLContext.__del__`` after the error."""
+    from OpenGL import osmesa
+
+    return bool(osmesa.OSMesaCreateContextExt)
+
+
 def gl_problem() -> str | None:
     """Why MuJoCo cannot render offscreen here, found without touching OpenGL (a GLFW context that
     failed for want of a display can abort the process later); None where it may."""
@@ -225,6 +233,8 @@ def gl_problem() -> str | None:
     context = getattr(mujoco, "GLContext", None)
     if context is None:
         return f"MuJoCo has no OpenGL backend (MUJOCO_GL={backend or 'unset'}); {INSTALL}"
+    if context.__module__.startswith("mujoco.osmesa") and not _osmesa_loads():
+        return f"MUJOCO_GL=osmesa, but no OSMesa library loads here; {INSTALL}"
     headless = sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
     if context.__module__.startswith("mujoco.glfw") and headless:
         if backend is None and (found := ppt._gl_backend()) is not None:

@@ -6,6 +6,7 @@ two fifths of the whole suite, cold cache, 2 cores: docs/testing.md); every chec
 way, their tolerances cover the rounding. absl (orbax's logger) at errors only, so a passing run
 prints only pytest's own lines. Processes the tests start inherit the flags through the environment."""
 
+import gc
 import os
 import sys
 from pathlib import Path
@@ -41,3 +42,14 @@ def tiny_sweep(tmp_path_factory):
     args = ["--preset", "tiny", "--seeds", "0", "1", "2", "3", "episodes=8", "--devices", "1", "--no-progress"]
     assert sweep.main([*args, "--out", str(out)]) == 0
     return out
+
+
+def pytest_sessionfinish(session):
+    """An xdist worker's last garbage collection, before it reports that it is done. Once it has,
+    the controller closes its channel, and execnet sends a worker still busy 5 s later a SIGINT:
+    pytest's own final collection (at unconfigure) could take that long on a worker's heap of
+    compiled programs, and the KeyboardInterrupt then surfaced in JAX's garbage-collection callback
+    as a PytestUnraisableExceptionWarning after a passing run. Here the collection runs within the
+    session (xdist's report wraps this hook), so the one at unconfigure finds nothing left to do."""
+    if hasattr(session.config, "workerinput"):
+        gc.collect()

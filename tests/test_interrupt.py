@@ -115,3 +115,42 @@ def test_ctrl_c_while_a_checkpoint_is_written_prints_one_line_and_leaves_no_part
     assert done and not checkpoint.unfinished(folder)
     assert err.splitlines() == ["", f"interrupted; continue from step {done[-1][0]} with: {resume_command(run)}"], err
     assert "Traceback" not in out[0] and "Error" not in out[0]
+
+
+SLOW_GARBAGE = """
+import gc
+import time
+
+
+class Slow:
+    def __del__(self):
+        time.sleep(7)  # longer than the 5 s execnet waits for a worker that reported it was done
+
+
+def test_leaves_garbage_whose_collection_is_slow():
+    gc.disable()  # kept for the last collection
+    slow = Slow()
+    slow.cycle = slow
+"""
+
+
+@pytest.mark.smoke  # two pytest sessions with a worker each, 7 s of garbage collection in each
+def test_a_worker_collects_its_garbage_before_it_reports_done(tmp_path):
+    """execnet sends a SIGINT to an xdist worker still running 5 s after it reported its results; a slow
+    last garbage collection (pytest's, at unconfigure) then met a KeyboardInterrupt, which a passing run
+    printed as a PytestUnraisableExceptionWarning. tests/conftest.py collects before the report."""
+    (tmp_path / "test_slow_garbage.py").write_text(SLOW_GARBAGE)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    pytest_run = [sys.executable, "-m", "pytest", "-n", "1", "-p", "no:cacheprovider", "-q", "test_slow_garbage.py"]
+
+    def run(*plugins: str) -> str:
+        proc = subprocess.run(
+            [*pytest_run, *plugins], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+        )
+        assert proc.returncode == 0 and "1 passed" in proc.stdout, proc.stdout + proc.stderr
+        return proc.stdout + proc.stderr
+
+    without = run()  # the mechanism: pytest's own final collection interrupted
+    assert "PytestUnraisableExceptionWarning" in without and "KeyboardInterrupt" in without, without
+    with_ours = run("-p", "tests.conftest")
+    assert "Unraisable" not in with_ours and "KeyboardInterrupt" not in with_ours, with_ours
