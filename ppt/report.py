@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-# FACTS.md: rewards on 20 unseen planes, mean and std.
+# The paper's ("Learning to Accurately Throw Paper Planes") rewards on 20 unseen planes, mean and std.
 PAPER_ONESTEP = {0: (-0.4913, 0.2461), 5: (-0.3676, 0.1827)}
 PAPER_MULTISTEP = {
     1: (-2.1175, 1.2290), 2: (-1.9544, 0.8115), 3: (-2.0931, 0.8646),
