@@ -223,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", choices=("auto", *PRESETS), default="cpu", help="the TrainConfig preset")
     p.add_argument("--size", choices=list(SIZES), default="cpu", help="episodes, fit and search (tiny, cpu, gpu)")
     p.add_argument("--episodes", type=int, help="episodes per set (default: the size's)")
-    p.add_argument("--eval-seeds", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--eval-seeds", type=int, nargs="*", default=[1, 2, 3], help="none: --bench-planes alone")
     p.add_argument("--conditions", nargs="+", choices=list(CONDITIONS), default=list(CONDITIONS))
     p.add_argument("--fresh", type=int, default=8, help="fresh launches per episode for the predicted-landing error")
     p.add_argument("--agent-json", type=Path, help="a results.py --json: the agent's misses beside")
