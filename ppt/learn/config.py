@@ -249,8 +249,12 @@ class TrainConfig:
         if not (np.isfinite(self.residual_width) and self.residual_width >= 0):
             raise ConfigError(f"residual_width must be >= 0 (action units), got {self.residual_width}")
         if self.residual_width and not self.refine_steps:
-            raise ConfigError("residual_width corrects the refined launches by previous throws: it needs refine_steps > 0")
-        if self.fit_steps < 0 or (self.fit_steps and not (self.critic == "miss" and self.identity in FITTED_IDENTITIES)):
+            raise ConfigError(
+                "residual_width corrects the refined launches by previous throws: it needs refine_steps > 0"
+            )
+        if self.fit_steps < 0 or (
+            self.fit_steps and not (self.critic == "miss" and self.identity in FITTED_IDENTITIES)
+        ):
             raise ConfigError(
                 f"fit_steps must be >= 0, and > 0 only with critic=miss and identity one of "
                 f"{FITTED_IDENTITIES} (a state that holds the plane's parameters), got {self.fit_steps}"
