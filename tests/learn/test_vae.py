@@ -153,7 +153,7 @@ def test_save_load_round_trip(tmp_path):
 def test_wrong_feature_size_is_a_clear_error():
     x, mask = _batch(jax.random.PRNGKey(10))
     state = vae.init(jax.random.PRNGKey(11), x, mask, CONFIG)
-    with pytest.raises(ValueError, match="features per point"):
+    with pytest.raises(ValueError, match="trajectories have 7 features per point, the VAE expects 10"):
         vae.encode(state, x[..., :7], mask)
     with pytest.raises(ValueError, match="divisible"):
         vae.VAEConfig(hidden=15, heads=2)
@@ -227,3 +227,57 @@ def test_sampled_latents_spread_as_the_encoders_variance():
     np.testing.assert_allclose(mu, np.broadcast_to(mu[0], mu.shape), rtol=1e-5, atol=1e-6)  # one trajectory
     np.testing.assert_allclose(z.std(0), std, rtol=0.05)  # a draw's spread: 1 / sqrt(2 * 4000) = 1.1% per latent
     assert np.all(np.abs(z.mean(0) - mu[0]) < 4 * std / np.sqrt(draws)), (z.mean(0), mu[0], std)
+
+
+def test_the_encoder_pools_the_mean_of_its_valid_points_features():
+    """The vector the latent heads read is the mean of the last per-point layer over valid points
+    only, one valid point included (its mean is that point's features)."""
+    params, normalizer, x, mask = _tiny_case()  # 5, 3 and 1 valid points
+    seen = {}
+
+    def dense_io(next_fun, args, kwargs, context):
+        out = next_fun(*args, **kwargs)
+        if isinstance(context.module, nn.Dense) and context.method_name == "__call__":
+            seen[context.module.name] = (args[0], out)
+        return out
+
+    with nn.intercept_methods(dense_io):
+        vae.TrajectoryVAE(TINY).apply({"params": params}, normalizer(x), mask, method=vae.TrajectoryVAE.encode)
+    per_point = np.maximum(np.asarray(seen["Dense_1"][1], np.float64), 0.0)  # relu of the last per-point layer
+    pooled = np.asarray(seen["mu"][0], np.float64)
+    m = np.asarray(mask)
+    for i in range(x.shape[0]):
+        np.testing.assert_allclose(pooled[i], per_point[i][m[i]].mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(pooled[2], per_point[2, 0], rtol=1e-5, atol=1e-6)
+
+
+def test_the_reported_mse_and_recon_std_are_per_valid_value():
+    """``mse``: the squared error of the normalized features averaged over valid points and
+    features (2 trajectories of 3 features here, so a count of either alone differs); ``recon_std``:
+    the root mean of the decoder's variances."""
+    params, normalizer, x, mask = _tiny_case()
+    x, mask = x[:2], mask[:2]  # 5 and 3 valid points
+    rng = jax.random.PRNGKey(26)
+    _, parts = _loss(params, normalizer, x, mask, rng, TINY)
+    mean = np.asarray(_forward(params, normalizer(x), mask, rng)[0], np.float64)
+    error = (mean - np.asarray(normalizer(x), np.float64)) ** 2
+    np.testing.assert_allclose(parts["mse"], error[np.asarray(mask)].mean(), rtol=1e-5)
+    var = np.exp(np.asarray(params["decoder"]["log_var"], np.float64)) + vae.MIN_RECON_STD**2
+    np.testing.assert_allclose(parts["recon_std"], np.sqrt(var.mean()), rtol=1e-5)
+
+
+def test_a_mask_of_another_shape_is_a_clear_error():
+    x, mask = _batch(jax.random.PRNGKey(10))
+    state = vae.init(jax.random.PRNGKey(11), x, mask, CONFIG)
+    with pytest.raises(ValueError, match=r"mask shape \(16, 23\) does not match trajectories \(16, 24\)"):
+        vae.encode(state, x, mask[:, :23])
+
+
+def test_the_positional_encoding_is_vaswanis():
+    """PE(p, 2i) = sin(p / 10000^(2i / d)), PE(p, 2i + 1) = cos(p / 10000^(2i / d)), odd d included.
+    Over 500 positions another base (9,999) moves the angles by up to 8e-4, float32's rounding by about 4e-6."""
+    for length, dim in ((500, 6), (5, 3)):
+        p, i = np.arange(length)[:, None], np.arange(dim)[None]
+        angle = p / 10000.0 ** (2 * (i // 2) / dim)
+        expected = np.where(i % 2 == 0, np.sin(angle), np.cos(angle))
+        np.testing.assert_allclose(vae.sinusoidal_encoding(length, dim), expected, rtol=0, atol=1e-4)
