@@ -67,13 +67,9 @@ VARIANTS: dict[str, list[str]] = {
     "vae_latent_16": ["vae.latent=16"],
     # what the critic is asked to fit: minus log(1 + miss / scale), precise near the target
     "reward_log": ["reward_shape=log"],
-    # hindsight targets near each throw's own path: the critic learns the near misses
-    "relabel_near_0.5": ["relabel_near=0.5"],
-    "relabel_near_0.5_privileged": ["relabel_near=0.5", "identity=privileged"],
     # the yaw counted from the target's bearing: one map from distance to launch for every bearing
     "target_frame": ["action_frame=target"],
     "target_frame_privileged": ["action_frame=target", "identity=privileged"],
-    "target_frame_near_0.5_privileged": ["action_frame=target", "relabel_near=0.5", "identity=privileged"],
     # the critics regress the miss vector, smooth where the miss's cone has its kink
     "miss_critic_frame": ["critic=miss", "action_frame=target"],
     "miss_critic_frame_privileged": ["critic=miss", "action_frame=target", "identity=privileged"],

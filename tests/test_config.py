@@ -54,9 +54,6 @@ def test_overrides_are_typed_and_nested():
         ("relabel=1.5", "relabel must be a fraction in [0, 1], got 1.5"),
         ("relabel=-0.1", "relabel must be a fraction in [0, 1]"),
         ("relabel=nan", "relabel must be a number"),
-        ("relabel_near=0.5", "relabel_near is a share of the relabelled targets: it needs relabel > 0"),
-        ("relabel_near=2", "relabel_near must be a fraction in [0, 1], got 2"),
-        ("relabel_spread=-1", "relabel_spread must be >= 0 metres"),
         ("action_frame=plane", "action_frame must be one of ('world', 'target')"),
         ("critic=q", "critic must be one of ('reward', 'miss')"),
         (

@@ -64,11 +64,6 @@ class TrainConfig:
       distribution, each reward recomputed from the stored trajectory (``ppt.learn.learner.relabel``;
       0: the paper). A throw's flight does not depend on its target, so one throw tells how well its
       launch would have served any target: hindsight relabelling, exact up to the record interval.
-    relabel_near, relabel_spread: the share of those new targets drawn near the throw's own path
-      instead (``ppt.learn.task.near_targets``: a point along it inside the target region, moved
-      by Gaussian noise of ``relabel_spread`` metres per axis), so the critic learns the near
-      misses, where the best launch is, from every throw; a throw whose path never crosses the
-      region keeps a target from the distribution.
     reward_shape, reward_scale: what SAC maximizes per throw: ``linear`` (the paper: minus the miss
       in metres) or ``log`` (minus log(1 + miss / reward_scale), ``ppt.learn.task.learning_reward``).
       Both rank launches alike; ``log`` spreads the near misses and squeezes the far ones, so the
@@ -139,8 +134,6 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     vae_update_every: int = 64
     relabel: float = 0.0
-    relabel_near: float = 0.0
-    relabel_spread: float = 0.2
     reward_shape: str = "linear"
     reward_scale: float = 0.1
     action_frame: str = "world"
@@ -212,12 +205,6 @@ class TrainConfig:
             )
         if not (0.0 <= self.relabel <= 1.0):
             raise ConfigError(f"relabel must be a fraction in [0, 1], got {self.relabel}")
-        if not (0.0 <= self.relabel_near <= 1.0):
-            raise ConfigError(f"relabel_near must be a fraction in [0, 1], got {self.relabel_near}")
-        if self.relabel_near and not self.relabel:
-            raise ConfigError("relabel_near is a share of the relabelled targets: it needs relabel > 0")
-        if not (np.isfinite(self.relabel_spread) and self.relabel_spread >= 0):
-            raise ConfigError(f"relabel_spread must be >= 0 metres, got {self.relabel_spread}")
         if self.action_frame not in ACTION_FRAMES:
             raise ConfigError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.critic not in CRITICS:

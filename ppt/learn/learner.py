@@ -271,18 +271,6 @@ def uses_latent_table(config: TrainConfig) -> bool:
     )
 
 
-def relabel_targets(points: jax.Array, mask: jax.Array, rng: jax.Array, config: TrainConfig) -> jax.Array:
-    """(N, 3) new targets for throws of paths (N, T, 3) with masks (N, T): from the task's
-    distribution, a ``config.relabel_near`` share of them near each throw's own path."""
-    N = points.shape[0]
-    if not config.relabel_near:
-        return task.sample_targets(rng, N, config.task)
-    target_rng, near_rng, share_rng = jax.random.split(rng, 3)
-    near, usable = task.near_targets(points, mask, near_rng, config.relabel_spread, config.task)
-    take = usable & (jax.random.uniform(share_rng, (N,)) < config.relabel_near)
-    return jnp.where(take[:, None], near, task.sample_targets(target_rng, N, config.task))
-
-
 class Relabelled(NamedTuple):
     """Transitions (N,) of ``relabel``: state task features, actions, rewards and the targets aimed at."""
 
@@ -315,8 +303,7 @@ def stored_targets(features: jax.Array, action: jax.Array, trajectory: jax.Array
 
 def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: TrainConfig) -> Relabelled:
     """The transitions in ``slots`` (N,), a ``config.relabel`` fraction of them aimed at new
-    targets from the task's distribution (none without ``rng``: the stored ones), and a
-    ``config.relabel_near`` share of those near the throw's own path (``task.near_targets``).
+    targets from the task's distribution (none without ``rng``: the stored ones).
 
     A throw's flight does not depend on its target, so its stored trajectory says what its launch
     would have scored against any target (``task.path_distance``); the next state does not depend
@@ -333,7 +320,7 @@ def relabel(replay: rb.Replay, slots: jax.Array, rng: jax.Array | None, config: 
     pick_rng, target_rng = jax.random.split(rng)
     N = slots.shape[0]
     points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
-    target = relabel_targets(points, mask, target_rng, config)
+    target = task.sample_targets(target_rng, N, config.task)
     launch = stored_launches(features)
     miss = task.path_distance(points, mask, target)
     new = features.at[:, : task.TASK_FEATURES].set(task.task_features(launch, target, config.action_frame))

@@ -21,7 +21,6 @@ target distance, the miss of a throw that never left, so no NaN reaches the lear
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -67,34 +66,6 @@ def sample_targets(rng: jax.Array, count: int, config: TaskConfig) -> jax.Array:
     alpha = jnp.deg2rad(jax.random.uniform(a_rng, (count,), minval=config.angle[0], maxval=config.angle[1]))
     z = jax.random.uniform(z_rng, (count,), minval=config.height[0], maxval=config.height[1])
     return jnp.stack([-r * jnp.sin(alpha), r * jnp.cos(alpha), z], axis=-1)
-
-
-def in_target_region(target: jax.Array, config: TaskConfig) -> jax.Array:
-    """(...,) whether targets (..., 3) lie where ``sample_targets`` draws them."""
-    radius = jnp.linalg.norm(target[..., :2], axis=-1)
-    angle = jnp.rad2deg(heading(target))
-    checks = ((radius, config.radius), (angle, config.angle), (target[..., 2], config.height))
-    return functools.reduce(jnp.logical_and, [(x >= lo) & (x <= hi) for x, (lo, hi) in checks])
-
-
-def near_targets(
-    points: jax.Array, mask: jax.Array, rng: jax.Array, spread: float, config: TaskConfig
-) -> tuple[jax.Array, jax.Array]:
-    """Targets (N, 3) that throws nearly hit, and (N,) whether each throw had one: a point drawn
-    uniformly along a random segment of its path (points (N, T, 3), masks (N, T)) whose midpoint
-    lies in the task's target region, moved by Gaussian noise of ``spread`` metres per axis.
-    Relabelling a throw with such a target asks the critic about the misses that matter most, the
-    near ones, which targets drawn at random give a few times in a hundred."""
-    segment_rng, along_rng, noise_rng = jax.random.split(rng, 3)
-    a, b = points[..., :-1, :], points[..., 1:, :]
-    usable = mask[..., 1:] & in_target_region((a + b) / 2, config)
-    score = jnp.where(usable, jax.random.uniform(segment_rng, usable.shape), -1.0)
-    k = jnp.argmax(score, axis=-1)[:, None, None]
-    start, end = jnp.take_along_axis(a, k, axis=-2)[:, 0], jnp.take_along_axis(b, k, axis=-2)[:, 0]
-    N = points.shape[0]
-    target = start + jax.random.uniform(along_rng, (N, 1)) * (end - start)
-    target = target + spread * jax.random.normal(noise_rng, (N, 3))
-    return target, jnp.any(usable, axis=-1)
 
 
 def sample_launches(rng: jax.Array, count: int, config: TaskConfig) -> jax.Array:

@@ -1262,22 +1262,6 @@ def test_bank_share_makes_that_share_of_every_sac_batch_from_the_bank(monkeypatc
         learner.sac_updates(state, jax.random.PRNGKey(0), config)
 
 
-def test_near_relabelling_aims_its_share_at_the_throws_own_paths():
-    r, _ = _relabel_replay(count=512)
-    slots = jnp.arange(512)
-    config = _config("onestep", relabel=1.0, relabel_near=0.5, relabel_spread=0.0)
-    features, _, reward, _ = map(np.asarray, learner.relabel(r, slots, jax.random.PRNGKey(4), config))
-    launch, target = _launch_and_target(features)
-    on_path = np.abs(reward) < 1e-4  # a target on the throw's own path
-    crosses = np.asarray(task.near_targets(r.trajectory[:, :, :3], r.mask, jax.random.PRNGKey(0), 0.0, config.task)[1])
-    assert 0.2 < crosses.mean() < 0.95  # the test's flights include both kinds
-    assert abs(on_path[crosses].mean() - 0.5) < 0.08 and not on_path[~crosses].any()
-    assert np.mean(task.in_target_region(target[on_path], config.task)) > 0.8
-    np.testing.assert_allclose(launch[:, 2], np.asarray(r.task)[:, 0])
-    far = np.asarray(learner.relabel(r, slots, jax.random.PRNGKey(4), _config("onestep", relabel=1.0))[2])
-    assert np.mean(np.abs(far) < 1e-4) < 0.02  # targets from the distribution rarely fall on a path
-
-
 @functools.cache
 def _turned_throws():
     """Tiny planes thrown in the target frame at targets (6, 3), and the same throws at the
@@ -1342,7 +1326,7 @@ def test_target_frame_relabelling_turns_the_yaw_with_the_new_target():
     rng = jax.random.PRNGKey(3)
     features, action, reward, _ = map(np.asarray, learner.relabel(r, jnp.arange(512), rng, config))
     launch, _ = _launch_and_target(features)
-    target = np.asarray(learner.relabel_targets(r.trajectory[:, :, :3], r.mask, jax.random.split(rng)[1], config))
+    target = np.asarray(task.sample_targets(jax.random.split(rng)[1], 512, config.task))
     kept = np.all(features == np.asarray(r.task), axis=-1)
     assert 0.02 < kept.mean() < 0.5  # some new targets lie too far round for any yaw in the bounds
     np.testing.assert_array_equal(action[kept], np.asarray(r.action)[kept])

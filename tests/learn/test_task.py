@@ -216,39 +216,6 @@ def test_path_offset_points_from_the_target_to_the_nearest_point_of_the_path():
     np.testing.assert_allclose(task.path_offset(line, held, jnp.array([-1.0, 0.5, 0])), [1.0, -0.5, 0.0], atol=1e-6)
 
 
-def test_the_target_region_is_where_targets_are_drawn():
-    config = task.TaskConfig()
-    targets = np.asarray(task.sample_targets(jax.random.PRNGKey(3), 512, config))
-    assert np.all(task.in_target_region(targets, config))
-    for axis, shift in ((1, 11.0), (2, 3.0), (1, -20.0)):  # too far, too high, behind the launch
-        moved = targets.copy()
-        moved[:, axis] += shift
-        assert not np.any(task.in_target_region(moved, config))
-
-
-def test_near_targets_lie_on_the_path_inside_the_region_or_within_their_spread():
-    config = task.TaskConfig()
-    count, points = 256, 40
-    rng = np.random.default_rng(0)
-    ends = np.stack([rng.uniform(-3, 3, count), rng.uniform(6, 12, count), np.zeros(count)], axis=-1)
-    start = np.array([0.0, 0.0, 3.0])
-    path = start + np.linspace(0, 1, points)[None, :, None] * (ends - start)[:, None]
-    mask = np.ones((count, points), bool)
-    mask[:, 30:] = False  # the flight ends at point 29: nothing after it may be a target
-    exact, usable = map(np.asarray, task.near_targets(path, mask, jax.random.PRNGKey(1), 0.0, config))
-    assert usable.all()
-    np.testing.assert_allclose(task.path_distance(path, mask, exact), 0.0, atol=1e-5)
-    last = path[:, 29]
-    assert np.all(np.linalg.norm(exact - start, axis=-1) <= np.linalg.norm(last - start, axis=-1) + 1e-5)
-    assert np.mean(task.in_target_region(exact, config)) > 0.9  # a segment's midpoint is in it; its ends nearly
-    spread, _ = map(np.asarray, task.near_targets(path, mask, jax.random.PRNGKey(1), 0.3, config))
-    noise = spread - exact
-    assert 0.25 < noise.std() < 0.35 and abs(noise.mean()) < 0.05
-    short = path.copy()
-    short[:, :, 1] *= 0.2  # every flight ends short of the region
-    assert not np.asarray(task.near_targets(short, mask, jax.random.PRNGKey(1), 0.0, config)[1]).any()
-
-
 def test_the_bearing_is_the_targets_draw_angle_and_the_target_frame_ignores_it():
     config = task.TaskConfig()
     targets = np.asarray(task.sample_targets(jax.random.PRNGKey(6), 256, config))
