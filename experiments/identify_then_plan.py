@@ -209,6 +209,60 @@ def bench(planes: int, config, template, prior, fit, search, repeats: int = 3) -
             "median_decision_seconds": float(np.median(times)), "build_fleet_seconds": time.perf_counter() - started}  # fmt: skip
 
 
+def figures(results: list[dict], folder: Path) -> list[Path]:
+    """Miss against n (beside the true plane's best launch) and parameter error against n, every
+    set and condition of ``results`` (this program's JSONs): two PNGs in ``folder``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for metric, label, name in (
+        ("miss", "mean miss (m)", "miss_against_n.png"),
+        ("parameter_error", "parameter error (RMS, half-widths)", "parameter_error_against_n.png"),
+    ):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for result in results:
+            for s in result["sets"]:
+                for cond in CONDITIONS:
+                    if cond in s:
+                        values = s[cond][metric]
+                        ax.plot(range(len(values)), values, marker="o", label=f"set {s['eval_seed']} {cond}")
+                if metric == "miss":
+                    best = s["best_launch_mean_miss"]
+                    ax.plot(range(len(best)), best, "k--", alpha=0.5, label=f"set {s['eval_seed']} best launch")
+        ax.set_xlabel("n previous throws")
+        ax.set_ylabel(label)
+        ax.legend(fontsize=6)
+        fig.tight_layout()
+        paths.append(folder / name)
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+    return paths
+
+
+def table(results: list[dict]) -> str:
+    """A markdown table per set and condition: per n, the miss, the best launch's, their ratio, the
+    parameter and predicted-landing errors and the decision's seconds."""
+    lines = ["| set | condition | n | miss (m) | best launch (m) | ratio | parameter error | landing error (m) | decision (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for result in results:
+        for s in result["sets"]:
+            for cond in CONDITIONS:
+                if cond not in s:
+                    continue
+                c = s[cond]
+                for n, miss in enumerate(c["miss"]):
+                    lines.append(
+                        f"| {s['eval_seed']} | {cond} | {n} | {miss:.3f} | {s['best_launch_mean_miss'][n]:.3f} | "
+                        f"{c['ratio_to_best_launch'][n]:.2f} | {c['parameter_error'][n]:.3f} | "
+                        f"{c['landing_error'][n]:.3f} | {c['decision_seconds'][n]:.1f} |"
+                    )
+    return "\n".join(lines)
+
+
 def agent_misses(path: Path | None) -> dict:
     """eval_seed -> the agent's mean miss per throw, from a results.py ``--json``."""
     if path is None:
@@ -229,8 +283,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--agent-json", type=Path, help="a results.py --json: the agent's misses beside")
     p.add_argument("--bench-planes", type=int, default=0, help="also time one decision for this many fresh planes")
     p.add_argument("--json", type=Path, help="write everything here")
+    p.add_argument("--from-json", type=Path, nargs="+", help="run nothing: draw --figures from these JSONs")
+    p.add_argument("--figures", type=Path, help="a folder for the figures (miss and parameter error against n)")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
+    if args.from_json:
+        if not args.figures:
+            p.error("--from-json needs --figures")
+        results = [json.loads(path.read_text()) for path in args.from_json]
+        for path in figures(results, args.figures):
+            print(path)
+        print(table(results))
+        return 0
     size = SIZES[args.size]
     fit, search = size["identify"], size["search"]
     episodes = args.episodes or size["episodes"]
@@ -287,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
     result["wall_seconds"] = time.perf_counter() - started
     if args.json:
         write_json(args.json, result)
+    if args.figures and result["sets"]:
+        figures([result], args.figures)
     for s in result["sets"]:
         for name in args.conditions:
             ratio = s[name]["ratio_to_best_launch"]
