@@ -73,8 +73,6 @@ VARIANTS: dict[str, list[str]] = {
     # the critics regress the miss vector, smooth where the miss's cone has its kink
     "miss_critic_frame": ["critic=miss", "action_frame=target"],
     "miss_critic_frame_privileged": ["critic=miss", "action_frame=target", "identity=privileged"],
-    # (critic=miss) what the outcome critics regress: the miss squeezed logarithmically beyond 0.3 m
-    "outcome_scale_0.3": ["outcome_scale=0.3"],
     # a rate that falls along a cosine to a tenth of the cpu preset's over the run
     "final_learning_rate_1e-4": ["sac.final_learning_rate=1e-4"],
     # smooth critics for the searches on their Jacobian; more critics averaging out their errors

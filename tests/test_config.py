@@ -1,4 +1,3 @@
-import dataclasses
 import json
 import re
 import tomllib
@@ -67,10 +66,7 @@ def test_overrides_are_typed_and_nested():
         ),
         ("fit_steps=2", "fit_steps must be >= 0, and > 0 only with critic=miss and identity one of"),
         ("fit_prior=0", "fit_prior must be > 0"),
-        ("outcome_scale=-1", "outcome_scale must be a finite number >= 0 metres"),
-        ("outcome_scale=nan", "outcome_scale must be a number"),
         ("sac.decay_updates=10", "sac.decay_updates is the trainer's to set"),
-        ("outcome_scale=0.3", "outcome_scale shapes the miss an outcome critic regresses: it needs critic=miss"),
         ("bank_share=1", "bank_share must be a fraction in [0, 1), got 1"),
         ("bank_share=-0.5", "bank_share must be a fraction in [0, 1)"),
         (
@@ -194,10 +190,3 @@ def test_a_string_setting_takes_its_text_as_written():
     config = override(TrainConfig(), ["identity=none", "vae.parts='velocity'", "setting=onestep"])
     assert (config.identity, config.vae.parts, config.setting) == ("none", "velocity", "onestep")
     assert override(config, ["identity=vae"]).identity == "vae"
-
-
-@pytest.mark.parametrize("scale", [float("inf"), float("nan"), -0.1])
-def test_an_outcome_scale_from_json_that_is_no_finite_length_is_refused(scale):
-    miss = TrainConfig(setting="onestep", critic="miss", history=0)
-    with pytest.raises(ConfigError, match="outcome_scale must be a finite number >= 0 metres"):
-        dataclasses.replace(miss, outcome_scale=scale)

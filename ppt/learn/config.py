@@ -81,10 +81,6 @@ class TrainConfig:
       there, so a critic can place that launch more precisely. In a multistep episode it scores
       each throw by its own miss: the agent aims every throw as well as its history allows,
       rather than valuing what a throw will tell the ones after it.
-    outcome_scale: with ``critic=miss``, the critics regress each number of the miss vector as
-      ``outcome_scale * asinh(miss / outcome_scale)`` (metres; ``ppt.learn.task.critic_outcome``):
-      the miss near a hit, its logarithm far from one, so the squared error of a wild launch's
-      metres does not outweigh the centimetres that place the best one. 0: the miss itself.
     bank_share: the share of every SAC batch made of the estimator's bank of random launches
       (``estimator.source=bank``; ``ppt.learn.learner.bank_transitions``; in multistep with ``critic=miss``), each aimed at
       a target of the task's distribution with a uniform yaw, its state read from other throws of
@@ -95,7 +91,7 @@ class TrainConfig:
       many Gauss-Newton steps towards the critics' predicted hit (``ppt.learn.sac.refine_to_zero_outcome``:
       planning on the learned miss at decision time, no simulator); 0: the policy's mode.
     residual_width: with ``refine_steps``, each refinement step corrects the critics' predicted
-      outcome (the miss, or with ``outcome_scale`` its squeeze) by what the plane's previous
+      outcome (the miss) by what the plane's previous
       throws of the episode say of it (``ppt.learn.residual``: their paths turned to the launch's
       heading and scored at the current target, against the critics' prediction for them), each
       weighted by a Gaussian of this width in pitch and speed (action units, of 2 across the
@@ -138,7 +134,6 @@ class TrainConfig:
     reward_scale: float = 0.1
     action_frame: str = "world"
     critic: str = "reward"
-    outcome_scale: float = 0.0
     bank_share: float = 0.0
     refine_steps: int = 0
     residual_width: float = 0.0
@@ -209,10 +204,6 @@ class TrainConfig:
             raise ConfigError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.critic not in CRITICS:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
-        if not (np.isfinite(self.outcome_scale) and self.outcome_scale >= 0):
-            raise ConfigError(f"outcome_scale must be a finite number >= 0 metres, got {self.outcome_scale}")
-        if self.outcome_scale and self.critic != "miss":
-            raise ConfigError("outcome_scale shapes the miss an outcome critic regresses: it needs critic=miss")
         if self.sac.decay_updates:
             raise ConfigError("sac.decay_updates is the trainer's to set (the run's updates): leave it 0")
         if not (0.0 <= self.bank_share < 1.0):

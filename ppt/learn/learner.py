@@ -375,8 +375,7 @@ def sac_batch(
     outcome = None
     if config.critic == "miss":
         points, mask = replay.trajectory[slots, :, :3], replay.mask[slots]
-        miss = task.miss_vectors(points, mask, stored_launches(features), target, config.action_frame)
-        outcome = task.critic_outcome(miss, config.outcome_scale)
+        outcome = task.miss_vectors(points, mask, stored_launches(features), target, config.action_frame)
     return sac.Transitions(
         obs=obs, action=action, next_obs=next_obs,
         reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
@@ -387,14 +386,13 @@ def sac_batch(
 
 
 def critic_value(config: TrainConfig) -> Callable[[jax.Array], jax.Array] | None:
-    """With ``critic=miss``, Q of a predicted outcome (..., 3) (``task.critic_outcome``): what the
+    """With ``critic=miss``, Q of a predicted miss vector (..., 3) (``task.miss_vectors``): what the
     learner maximizes for a throw that misses by its miss vector's length (``task.learning_reward``);
     None where the critics predict Q."""
     if config.critic != "miss":
         return None
 
-    def value(outcome: jax.Array) -> jax.Array:
-        miss = task.outcome_miss(outcome, config.outcome_scale)
+    def value(miss: jax.Array) -> jax.Array:
         length = jnp.sqrt(jnp.maximum(jnp.sum(miss**2, axis=-1), 1e-12))  # finite gradients at a hit
         return task.learning_reward(-length, config.reward_shape, config.reward_scale)
 
@@ -487,8 +485,7 @@ def bank_transitions(
     obs = observe(vae_state, estimator_state, features, picked.trajectory[:, 1:], picked.mask[:, 1:], held, config)
     outcome = None
     if config.critic == "miss":
-        miss = task.miss_vectors(points, mask, launch, target, config.action_frame)
-        outcome = task.critic_outcome(miss, config.outcome_scale)
+        outcome = task.miss_vectors(points, mask, launch, target, config.action_frame)
     reward = -task.path_distance(points, mask, target)
     return sac.Transitions(
         obs=obs, action=action, next_obs=obs,

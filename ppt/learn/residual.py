@@ -64,11 +64,10 @@ def turned_misses(previous: Previous, heading: jax.Array, launch: jax.Array, tar
 def at_heading(previous: Previous, action: jax.Array, launch: jax.Array, target: jax.Array, config: TrainConfig):
     """The previous throws launched at the heading of actions (N, A): their actions (N, n, A), of
     their own pitch and speed and the action's yaw, and their true outcomes (N, n, K) at the
-    targets (``turned_misses`` in ``config.action_frame``, as the critics regress them:
-    ``task.critic_outcome``)."""
+    targets (``turned_misses`` in ``config.action_frame``, as the critics regress them)."""
     physical = task.world_action(action, launch, target, config.task.bounds, config.action_frame)
     actual = turned_misses(previous, jnp.deg2rad(physical[:, 1]), launch, target, config.action_frame)
-    return previous.action.at[..., 1].set(action[:, None, 1]), task.critic_outcome(actual, config.outcome_scale)
+    return previous.action.at[..., 1].set(action[:, None, 1]), actual
 
 
 def _predicted(sac_state: sac.SACState, obs: jax.Array, actions: jax.Array, config: TrainConfig) -> jax.Array:

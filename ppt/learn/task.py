@@ -190,19 +190,6 @@ def miss_vectors(points: jax.Array, mask: jax.Array, launch: jax.Array, target: 
     return offset if frame == "world" else yaw_turn(offset, -heading(target - launch))
 
 
-def critic_outcome(miss: jax.Array, scale: float) -> jax.Array:
-    """(..., K) what outcome critics regress for miss vectors (..., K) in metres: the miss itself
-    (``scale`` 0) or ``scale * asinh(miss / scale)`` per number, the miss within a tenth of
-    ``scale`` of a hit and its logarithm beyond, so the squared metres of wild throws do not
-    outweigh the centimetres near a hit. Odd and increasing: a zero outcome is still a hit."""
-    return miss if scale == 0 else scale * jnp.arcsinh(miss / scale)
-
-
-def outcome_miss(outcome: jax.Array, scale: float) -> jax.Array:
-    """(..., K) the miss vectors in metres of critic outcomes (..., K): ``critic_outcome`` undone."""
-    return outcome if scale == 0 else scale * jnp.sinh(outcome / scale)
-
-
 def reward(flight: Flight, task: jax.Array) -> jax.Array:
     """(B,) minus the miss distance; a diverged throw misses by the launch-to-target distance."""
     return -jnp.where(flight.diverged, task[..., 2], flight.min_distance)

@@ -617,12 +617,8 @@ def test_a_miss_critic_regresses_each_throws_miss_vector():
     batch = learner.sac_batch(state.vae, state.replay, ids, miss, rng=jax.random.PRNGKey(1))
     np.testing.assert_allclose(np.linalg.norm(batch.outcome, axis=-1), -np.asarray(batch.reward), atol=0.05)
     assert np.abs(np.asarray(batch.outcome)).min(axis=0).max() < 1.0 and np.all(np.asarray(batch.outcome).std(0) > 0.1)
-    scaled = override(miss, ["outcome_scale=0.3"])  # the same misses, squeezed; Q the same of them
-    squeezed = learner.sac_batch(state.vae, state.replay, ids, scaled, rng=jax.random.PRNGKey(1)).outcome
-    np.testing.assert_allclose(squeezed, task.critic_outcome(batch.outcome, 0.3), rtol=1e-5, atol=1e-6)
-    assert np.abs(np.asarray(squeezed) - np.asarray(batch.outcome)).max() > 0.1
-    value, unscaled = learner.critic_value(scaled), learner.critic_value(miss)
-    np.testing.assert_allclose(value(squeezed), unscaled(batch.outcome), rtol=1e-4, atol=1e-5)
+    value = learner.critic_value(miss)  # Q: minus the predicted miss's length
+    np.testing.assert_allclose(value(batch.outcome), -np.linalg.norm(batch.outcome, axis=-1), rtol=1e-5, atol=1e-6)
     rewards = np.asarray(jax.jit(trainer.evaluate)(after, fleets[1], jax.random.PRNGKey(0)))  # the actor alone acts
     assert np.all(np.isfinite(rewards))
 
@@ -1194,11 +1190,6 @@ def test_bank_transitions_score_what_their_launch_flies_on_their_plane(frame, cr
     else:
         miss = task.miss_vectors(flight.trajectory[..., :3], flight.mask, launch, target, config.action_frame)
         np.testing.assert_allclose(batch.outcome, miss, atol=0.03)
-        scaled = override(config, ["outcome_scale=0.3"])
-        squeezed = jax.jit(functools.partial(learner.bank_transitions, count=N, config=scaled))(
-            bank, reader, jax.random.PRNGKey(3)
-        ).outcome
-        np.testing.assert_allclose(squeezed, task.critic_outcome(batch.outcome, 0.3), rtol=1e-5, atol=1e-6)
     assert np.ptp(-np.asarray(batch.reward)) > 1.0  # targets of the task's distribution, not one
     stored = {tuple(a) for a in np.asarray(bank.action[0][:, ::2]).round(5)}
     assert all(tuple(a) in stored for a in action[:, ::2].round(5))
@@ -1349,13 +1340,10 @@ def test_a_falling_rate_falls_over_the_runs_gradient_steps():
     assert learner.sac_settings(constant) is constant.sac
 
 
-def test_a_tiny_run_trains_on_squeezed_outcomes_at_a_falling_rate():
-    """``outcome_scale`` and ``sac.final_learning_rate`` through the trainer: the critics train, the
-    rate's schedule counts the updates as Adam does, and the agent acts."""
-    config = override(
-        preset("tiny", "onestep"),
-        ["critic=miss", "action_frame=target", "outcome_scale=0.3", "sac.final_learning_rate=1e-4"],
-    )
+def test_a_tiny_run_trains_at_a_falling_rate():
+    """``sac.final_learning_rate`` through the trainer: the critics train, the rate's schedule
+    counts the updates as Adam does, and the agent acts."""
+    config = override(preset("tiny", "onestep"), ["critic=miss", "action_frame=target", "sac.final_learning_rate=1e-4"])
     fleets = build_fleets(config)
     trainer = make_train(config, fleets[0])
     state, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0)))

@@ -61,8 +61,6 @@ def test_a_previous_throw_turned_to_a_heading_misses_as_a_throw_launched_there()
     assert np.abs(np.asarray(world[:, 0]) - np.asarray(own)).max() > 0.05  # another frame, other numbers
     tried, actual = residual.at_heading(previous, action, launch, target, config)  # as the critics regress it
     np.testing.assert_allclose(actual[:, 0], own, rtol=1e-5, atol=1e-6)
-    _, squeezed = residual.at_heading(previous, action, launch, target, override(config, ["outcome_scale=0.3"]))
-    np.testing.assert_allclose(squeezed, task.critic_outcome(actual, 0.3), rtol=1e-5, atol=1e-6)
 
 
 def test_the_correction_is_the_previous_throws_residuals_weighted_by_pitch_and_speed():

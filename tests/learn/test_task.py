@@ -234,15 +234,3 @@ def test_the_bearing_is_the_targets_draw_angle_and_the_target_frame_ignores_it()
     ahead = np.stack([np.zeros(256), np.hypot(targets[:, 0], targets[:, 1]), targets[:, 2]], axis=-1)
     np.testing.assert_allclose(task.task_features(launch, ahead), framed, atol=1e-5)  # as if dead ahead
     assert np.abs(np.asarray(task.task_features(launch, turned))[:, 3:] - framed[:, 3:]).max() > 0.5
-
-
-def test_a_critic_outcome_is_the_miss_near_a_hit_its_log_far_from_one_and_undone_exactly():
-    miss = jnp.array([[-8.0, -0.02, 0.0], [0.005, 0.5, 12.0]])
-    outcome = task.critic_outcome(miss, 0.3)
-    np.testing.assert_allclose(task.outcome_miss(outcome, 0.3), miss, rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(outcome[0, 1:], miss[0, 1:], atol=2e-5)  # centimetres kept
-    np.testing.assert_allclose(outcome[1, 0], 0.005, rtol=1e-4)
-    np.testing.assert_allclose(outcome[1, 2], 0.3 * np.log(2 * 12.0 / 0.3), rtol=1e-3)  # metres squeezed
-    np.testing.assert_allclose(task.critic_outcome(-miss, 0.3), -outcome, rtol=1e-6)  # odd: zero is a hit
-    assert np.all(np.diff(np.asarray(task.critic_outcome(jnp.linspace(-9, 9, 101), 0.3))) > 0)
-    assert task.critic_outcome(miss, 0.0) is miss and task.outcome_miss(miss, 0.0) is miss
