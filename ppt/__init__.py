@@ -32,6 +32,23 @@ def _gl_backend() -> str | None:
     return None
 
 
+# The values MuJoCo accepts (its rendering/classic/gl_context.py); any other makes ``import mujoco`` raise.
+_GL_VALUES = ("", "enable", "enabled", "on", "true", "1", "glfw", "glx", "egl", "osmesa")
+_GL_OFF = ("disable", "disabled", "off", "false", "0")
+
+
+def _checked_gl(value: str) -> str:
+    """``MUJOCO_GL`` as MuJoCo will take it: a value it refuses (``none``, a typo) is one warning and
+    ``off``, so ppt imports and only rendering is left out."""
+    if value.lower().strip() in _GL_VALUES + _GL_OFF or not sys.platform.startswith("linux"):
+        return value
+    print(f"warning: MUJOCO_GL={value!r} is none of {', '.join(v for v in _GL_VALUES if v)} or off;"
+          " rendering is off", file=sys.stderr)  # fmt: skip
+    return "off"
+
+
+if "mujoco" not in sys.modules and "MUJOCO_GL" in os.environ:
+    os.environ["MUJOCO_GL"] = _checked_gl(os.environ["MUJOCO_GL"])
 if sys.platform.startswith("linux") and "mujoco" not in sys.modules and "MUJOCO_GL" not in os.environ:
     if (_backend := _gl_backend()) is not None:
         os.environ["MUJOCO_GL"] = _backend
