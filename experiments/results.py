@@ -41,7 +41,7 @@ import numpy as np
 from sweep import run_sweep
 
 from ppt import oracle
-from ppt.config import PRESETS, configure, split_overrides, to_dict
+from ppt.config import PRESETS, configure, preset, split_overrides, to_dict
 from ppt.host import best_launch_misses, run_keys, stage, unseen_fleet
 from ppt.learn import learner
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
@@ -213,6 +213,31 @@ def reach_split(miss: np.ndarray, best: np.ndarray, reach: float = REACH) -> dic
     }
 
 
+RUN_KEYS = ("history", "seed", "eval_seed")  # what a row of the results sets by itself, not a change to the learner
+
+
+def flat_keys(values: dict, prefix: str = "") -> dict:
+    """The dotted keys of a nested config dict and their values."""
+    out = {}
+    for k, v in values.items():
+        out.update(flat_keys(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def preset_overrides(config: dict) -> tuple[str, list[str]]:
+    """The preset closest to a run's recorded config and the ``key=value`` changes the run made to it
+    beyond ``RUN_KEYS``, read from the config itself rather than from what the run was asked: a row
+    whose list is empty ran a preset's defaults. Keys that one side lacks (added or removed since) do not count."""
+    flat = flat_keys(config)
+    best: tuple[str, list[str]] | None = None
+    for name in PRESETS:
+        base = flat_keys(to_dict(preset(name, config["setting"])))
+        changed = [f"{k}={flat[k]}" for k in flat if k in base and flat[k] != base[k] and k not in RUN_KEYS]
+        if best is None or len(changed) < len(best[1]):
+            best = (name, changed)
+    return best
+
+
 def summary_entry(result: dict, source: Path | None) -> dict:
     """A results JSON's summary: per evaluation set, the agent's and the best launch's mean miss
     (the last throw for one-step, every throw for multistep), with what produced them."""
@@ -220,6 +245,7 @@ def summary_entry(result: dict, source: Path | None) -> dict:
         raise ValueError("it was run with --search none: no best launch to summarize")
     config, sets = result["config"], result["sets"]
     pick = (lambda v: v) if config["setting"] == "multistep" else (lambda v: v[-1])  # the full history
+    name, overrides = preset_overrides(config)
     return {
         "eval_seeds": [s["eval_seed"] for s in sets],
         "agent_mean_miss": [pick(s["agent_mean_miss"]) for s in sets],
@@ -229,6 +255,7 @@ def summary_entry(result: dict, source: Path | None) -> dict:
         "commit": result["versions"]["commit"],
         "config": {k: config.get(k) for k in ("setting", "history", "identity", "designs", "design_filter", "gradient_steps", "relabel", "critic", "action_frame", "bank_share")},
         "evaluation": result.get("evaluation", {}),
+        "preset": name, "overrides": overrides,
     }  # fmt: skip
 
 

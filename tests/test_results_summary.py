@@ -25,3 +25,31 @@ def test_each_row_holds_one_number_per_evaluation_set_from_its_source(name):
     pick = (lambda v: v) if name == "multistep" else (lambda v: v[-1])
     np.testing.assert_allclose([pick(s["agent_mean_miss"]) for s in source["sets"]], entry["agent_mean_miss"])
     assert source["config"]["history"] == {"onestep_n0": 0, "onestep_n5": 5, "multistep": 5}[name]
+
+
+@pytest.mark.parametrize("name", ["onestep_n0", "onestep_n5", "multistep"])
+def test_the_headline_rows_ran_the_defaults(name):
+    """The three headline rows are what a user gets with no overrides beyond the history: their
+    sources' recorded configs equal a preset's but for ``RUN_KEYS``, read from the configs themselves."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from results import preset_overrides
+
+    entry = SUMMARY[name]
+    assert entry["overrides"] == [] and entry["preset"] in ("fast", "cpu")
+    source = json.loads((ROOT / entry["source"]).read_text())
+    assert preset_overrides(source["config"]) == (entry["preset"], [])
+
+
+def test_a_changed_setting_is_an_override_and_the_history_is_not():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from results import preset_overrides
+
+    from ppt.config import override, preset, to_dict
+
+    changed = to_dict(override(preset("fast", "onestep"), ["history=0", "relabel=0.5", "sac.hidden=(64, 64)"]))
+    assert preset_overrides(changed) == ("fast", ["relabel=0.5", "sac.hidden=[64, 64]"])
+    assert preset_overrides(to_dict(preset("paper", "multistep"))) == ("paper", [])
