@@ -73,7 +73,7 @@ from ppt.versions import versions
 
 LEARNERS = ("ppt", "sb3", "brax")
 SEARCHES = {"cheap": oracle.CHEAP, "none": None}
-# The paper's one-step misses on unseen planes (FACTS.md: rewards -0.3676 and -0.4913).
+# The paper's one-step misses on unseen planes (the paper's table of unseen-plane rewards: -0.3676 and -0.4913).
 PAPER_MISS = {"paper_onestep_n5": 0.3676, "paper_onestep_n0": 0.4913}
 BASELINE_PACKAGES = ("stable-baselines3", "torch", "gymnasium")
 

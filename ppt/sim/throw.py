@@ -1,6 +1,6 @@
 """Throwing a batch of planes: launch states from actions, a flight to the ground, what it recorded.
 
-Action convention (FACTS.md): ``(pitch, yaw, speed)``. The plane starts level, nose along +y; it
+Action convention (the paper's): ``(pitch, yaw, speed)``. The plane starts level, nose along +y; it
 is rotated by ``pitch`` degrees about the x axis (positive: nose up), then by ``yaw`` degrees
 about the world z axis (positive: towards -x, i.e. to the left, counter-clockwise seen from
 above); it leaves at ``speed`` m/s along its nose, without spin. Actions outside ``ActionBounds``
