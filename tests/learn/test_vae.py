@@ -281,3 +281,17 @@ def test_the_positional_encoding_is_vaswanis():
         angle = p / 10000.0 ** (2 * (i // 2) / dim)
         expected = np.where(i % 2 == 0, np.sin(angle), np.cos(angle))
         np.testing.assert_allclose(vae.sinusoidal_encoding(length, dim), expected, rtol=0, atol=1e-4)
+
+
+def test_the_normalizer_is_each_features_mean_and_spread_over_valid_points():
+    """Fitted on valid points only (padding holds garbage here), per feature: the mean and the
+    standard deviation (+ 1e-3); applied, it centres and scales each feature by them."""
+    x, mask = _batch(jax.random.PRNGKey(27))
+    x = jnp.where(mask[..., None], x, 1e3)  # padding far off every feature's values
+    norm = vae.Normalizer.fit(x, mask)
+    valid = np.asarray(x, np.float64)[np.asarray(mask)]  # (valid points, 10)
+    np.testing.assert_allclose(norm.mean, valid.mean(0), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(norm.std, valid.std(0) + 1e-3, rtol=1e-4, atol=1e-6)
+    assert len(set(np.round(np.asarray(norm.std), 4))) > 5  # a spread of its own per feature
+    scaled = np.asarray(norm(x), np.float64)[np.asarray(mask)]
+    np.testing.assert_allclose(scaled, (valid - valid.mean(0)) / (valid.std(0) + 1e-3), rtol=1e-4, atol=1e-4)
