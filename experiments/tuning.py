@@ -65,8 +65,6 @@ VARIANTS: dict[str, list[str]] = {
     "hidden_512x2": ["sac.hidden=[512,512]"],
     "hidden_256x3": ["sac.hidden=[256,256,256]"],  # a third layer: a more precise regression of the miss
     "vae_latent_16": ["vae.latent=16"],
-    # what the critic is asked to fit: minus log(1 + miss / scale), precise near the target
-    "reward_log": ["reward_shape=log"],
     # the yaw counted from the target's bearing: one map from distance to launch for every bearing
     "target_frame": ["action_frame=target"],
     "target_frame_privileged": ["action_frame=target", "identity=privileged"],

@@ -74,9 +74,6 @@ def test_overrides_are_typed_and_nested():
             "bank_share mixes the estimator's bank into SAC batches: it needs identity one of",
         ),
         ("fit_prior=-1", "fit_prior must be > 0"),
-        ("reward_shape=square", "reward_shape must be one of ('linear', 'log')"),
-        ("reward_scale=0", "reward_scale must be > 0 metres"),
-        ("reward_scale=-0.1", "reward_scale must be > 0 metres"),
         ("estimator.points=1", "points must be >= 2"),
     ],
 )

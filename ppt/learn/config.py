@@ -27,7 +27,6 @@ DESIGN_DRAWS = ("store", "fresh")
 IDENTITIES = ("vae+estimate", "vae", "summary", "privileged", "estimate", "none")
 ESTIMATED_IDENTITIES = ("vae+estimate", "estimate")  # the states that hold the estimator's reading of the plane
 FITTED_IDENTITIES = (*ESTIMATED_IDENTITIES, "privileged")  # the states that hold the plane's design parameters
-REWARD_SHAPES = ("linear", "log")
 ACTION_FRAMES = ("world", "target")
 CRITICS = ("reward", "miss")
 
@@ -64,11 +63,6 @@ class TrainConfig:
       distribution, each reward recomputed from the stored trajectory (``ppt.learn.learner.relabel``;
       0: the paper). A throw's flight does not depend on its target, so one throw tells how well its
       launch would have served any target: hindsight relabelling, exact up to the record interval.
-    reward_shape, reward_scale: what SAC maximizes per throw: ``linear`` (the paper: minus the miss
-      in metres) or ``log`` (minus log(1 + miss / reward_scale), ``ppt.learn.task.learning_reward``).
-      Both rank launches alike; ``log`` spreads the near misses and squeezes the far ones, so the
-      critic's squared error weighs centimetres near a target as much as metres far from it.
-      Metrics and evaluations report the miss either way.
     action_frame: ``world`` (the paper: the launch yaw and the state's direction as they are) or
       ``target`` (the yaw counted from the target's bearing, and the direction turned with it,
       ``ppt.learn.task.task_features``). A throw turned about the vertical through its launch
@@ -130,8 +124,6 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     vae_update_every: int = 64
     relabel: float = 0.0
-    reward_shape: str = "linear"
-    reward_scale: float = 0.1
     action_frame: str = "world"
     critic: str = "reward"
     bank_share: float = 0.0
@@ -239,10 +231,6 @@ class TrainConfig:
             )
         if not (np.isfinite(self.fit_prior) and self.fit_prior > 0):
             raise ConfigError(f"fit_prior must be > 0, got {self.fit_prior}")
-        if self.reward_shape not in REWARD_SHAPES:
-            raise ConfigError(f"reward_shape must be one of {REWARD_SHAPES}, got {self.reward_shape!r}")
-        if not (np.isfinite(self.reward_scale) and self.reward_scale > 0):
-            raise ConfigError(f"reward_scale must be > 0 metres, got {self.reward_scale}")
         if not (np.isfinite(self.checkpoint_seconds) and self.checkpoint_seconds >= 0):
             raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
         try:

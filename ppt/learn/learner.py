@@ -351,7 +351,7 @@ def sac_batch(
     estimator (``estimated_state``), as ``config.identity`` says.
     A state that does not read its throws (``reads_history``) is never stale: weight 1. With ``rng`` and
     ``config.relabel`` > 0, part of the batch is aimed at new targets (``relabel``). Rewards are
-    what the learner maximizes (``task.learning_reward``)."""
+    minus the miss in metres (``task.reward``, a relabelled one's ``task.path_distance``)."""
     n = config.history
     slots = ids % replay.capacity
     history = replay.history[slots]
@@ -378,7 +378,7 @@ def sac_batch(
         outcome = task.miss_vectors(points, mask, stored_launches(features), target, config.action_frame)
     return sac.Transitions(
         obs=obs, action=action, next_obs=next_obs,
-        reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
+        reward=reward,
         done=replay.done[slots],
         weight=fresh_weight(history, available[:, :n]) if reads_history(config) else jnp.ones(ids.shape, jnp.float32),
         outcome=outcome,
@@ -387,14 +387,14 @@ def sac_batch(
 
 def critic_value(config: TrainConfig) -> Callable[[jax.Array], jax.Array] | None:
     """With ``critic=miss``, Q of a predicted miss vector (..., 3) (``task.miss_vectors``): what the
-    learner maximizes for a throw that misses by its miss vector's length (``task.learning_reward``);
-    None where the critics predict Q."""
+    learner maximizes for a throw that misses by its miss vector's length (the reward: minus that
+    length); None where the critics predict Q."""
     if config.critic != "miss":
         return None
 
     def value(miss: jax.Array) -> jax.Array:
         length = jnp.sqrt(jnp.maximum(jnp.sum(miss**2, axis=-1), 1e-12))  # finite gradients at a hit
-        return task.learning_reward(-length, config.reward_shape, config.reward_scale)
+        return -length
 
     return value
 
@@ -489,7 +489,7 @@ def bank_transitions(
     reward = -task.path_distance(points, mask, target)
     return sac.Transitions(
         obs=obs, action=action, next_obs=obs,
-        reward=task.learning_reward(reward, config.reward_shape, config.reward_scale),
+        reward=reward,
         done=jnp.ones((count,), bool), weight=jnp.ones((count,), jnp.float32), outcome=outcome,
     )  # fmt: skip
 

@@ -1,4 +1,4 @@
-"""The throwing task (FACTS.md): targets, the agent's state, action scaling and the reward.
+"""The throwing task (the paper's): targets, the agent's state, action scaling and the reward.
 
 Targets are drawn around the origin: radius r ~ U(4, 10) m in the x-y plane, angle alpha ~
 U(-30, 30) degrees from the +y axis (positive towards -x, the same sense as the launch yaw), height
@@ -193,14 +193,3 @@ def miss_vectors(points: jax.Array, mask: jax.Array, launch: jax.Array, target: 
 def reward(flight: Flight, task: jax.Array) -> jax.Array:
     """(B,) minus the miss distance; a diverged throw misses by the launch-to-target distance."""
     return -jnp.where(flight.diverged, task[..., 2], flight.min_distance)
-
-
-def learning_reward(reward: jax.Array, shape: str, scale: float) -> jax.Array:
-    """What the learner maximizes for a throw of ``reward`` (minus the miss, metres): the reward
-    itself (``linear``) or minus log(1 + miss / scale) (``log``), equal at no miss, in the same
-    order for every miss, and steepest within ``scale`` of the target."""
-    if shape == "linear":
-        return reward
-    if shape == "log":
-        return -jnp.log1p(-reward / scale)
-    raise ValueError(f"unknown reward shape {shape!r}")

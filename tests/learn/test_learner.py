@@ -210,19 +210,6 @@ def test_relabelling_changes_a_states_target_and_reward_and_nothing_else(setting
     assert np.all(np.asarray(relabelled.reward != stored.reward))
 
 
-@pytest.mark.parametrize("rng", [None, jax.random.PRNGKey(3)])
-def test_the_learner_sees_the_shaped_reward_of_the_stored_or_relabelled_miss(rng):
-    """Shaping changes the rewards SAC is given and nothing else in a batch."""
-    config = _config("onestep", relabel=0.5)
-    shaped_config = override(config, ["reward_shape=log", "reward_scale=0.2"])
-    r, v = _replay(16, EPISODE_HISTORIES), _vae(config)
-    ids = jnp.array([0, 1, 2, 4, 5], jnp.int32)
-    plain, shaped = (learner.sac_batch(v, r, ids, c, rng=rng) for c in (config, shaped_config))
-    np.testing.assert_allclose(shaped.reward, -np.log1p(-np.asarray(plain.reward) / 0.2), rtol=1e-6)
-    for name in ("obs", "action", "next_obs", "done", "weight"):
-        np.testing.assert_array_equal(getattr(shaped, name), getattr(plain, name))
-
-
 @reads_run("onestep")
 def test_relabelling_reaches_the_sac_updates():
     config, _, _ = tiny("onestep")

@@ -61,19 +61,6 @@ def test_reward_is_minus_the_miss_and_diverged_throws_are_finite():
     np.testing.assert_allclose(np.asarray(task.reward(flight, features)), [-0.3, -9.0])
 
 
-def test_the_log_reward_ranks_misses_alike_and_is_steepest_near_the_target():
-    miss = jnp.array([0.0, 0.01, 0.05, 0.1, 0.5, 2.0, 8.0])
-    np.testing.assert_array_equal(task.learning_reward(-miss, "linear", 0.1), -miss)
-    shaped = np.asarray(task.learning_reward(-miss, "log", 0.1))
-    np.testing.assert_allclose(shaped, -np.log1p(np.asarray(miss) / 0.1), rtol=1e-6)
-    assert shaped[0] == 0 and np.all(np.diff(shaped) < 0)  # the same order as the miss
-    # flatter the farther out: a centimetre at the target costs 40 times one between 2 and 8 m
-    slope = np.diff(shaped) / np.diff(np.asarray(miss))
-    assert np.all(np.diff(slope) > 0) and slope[0] / slope[-1] > 40
-    with pytest.raises(ValueError, match="unknown reward shape"):
-        task.learning_reward(-miss, "square", 0.1)
-
-
 @pytest.mark.parametrize(
     "kwargs",
     [{"radius": (5.0, 4.0)}, {"angle": (-100.0, 0.0)}, {"height": (0.0, float("nan"))}, {"launch_height": (0.0, 1.0)}],
