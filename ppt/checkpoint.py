@@ -14,6 +14,7 @@ that comes during one takes effect as soon as it has finished.
 from __future__ import annotations
 
 import contextlib
+import re
 import signal
 import threading
 from collections.abc import Iterator
@@ -141,3 +142,13 @@ def load(path: str | Path, like: Any) -> Any:
         raise CheckpointError(f"checkpoint {path} is corrupt: its arrays cannot be read") from err
     leaves, treedef = jax.tree.flatten(like)
     return treedef.unflatten([next(restored) if np.size(x) else x for x in leaves])
+
+
+CHECKPOINT = re.compile(r"^step_(\d+)$")
+
+
+def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
+    """(step, path) of a run folder's finished checkpoints, oldest first (orbax's temporary folders skipped)."""
+    folder = Path(run_dir) / "checkpoints"
+    found = [(int(m.group(1)), p) for p in folder.glob("step_*") if (m := CHECKPOINT.match(p.name))]
+    return sorted(found)

@@ -32,6 +32,7 @@ import numpy as np
 
 import ppt
 from ppt import checkpoint
+from ppt.checkpoint import checkpoints
 from ppt.config import from_dict
 from ppt.host import build_fleets, practice_source, run_keys, stage
 from ppt.learn import learner
@@ -407,8 +408,6 @@ def clip_after_training(config: TrainConfig, state, fleet: Fleet, rng: jax.Array
 def load_run(run_dir: Path) -> tuple[TrainConfig, learner.TrainState, Fleet]:
     """A run folder's config, its latest checkpoint's state and its unseen planes, rebuilt as
     ``python -m ppt.train --resume`` rebuilds them (nothing in the folder changes)."""
-    from ppt.train import checkpoints  # ppt.train imports this module
-
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():
         raise ConfigError(f"{run_dir} is not a run folder (no config.json)")

@@ -20,7 +20,6 @@ import argparse
 import contextlib
 import errno
 import functools
-import re
 import shlex
 import shutil
 import sys
@@ -28,9 +27,11 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ppt import checkpoint, render, report
+from ppt.checkpoint import checkpoints
 from ppt.config import PRESETS, configure, default_preset, keys_help, read_config, split_overrides, to_dict
 from ppt.host import (
     SPLITS,
@@ -57,15 +58,7 @@ from ppt.versions import versions
 # The library functions that moved to ppt.host and ppt.config stay importable from here.
 __all__ = ["SPLITS", "Runner", "build_fleets", "checkpoints", "default_preset", "load_vae", "main", "sample_plane_sets"]
 
-CHECKPOINT = re.compile(r"^step_(\d+)$")
 LOGS = ("metrics.csv", "eval.csv", "timing.csv")
-
-
-def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
-    """(step, path) of the finished checkpoints, oldest first (orbax's temporary folders skipped)."""
-    folder = Path(run_dir) / "checkpoints"
-    found = [(int(m.group(1)), p) for p in folder.glob("step_*") if (m := CHECKPOINT.match(p.name))]
-    return sorted(found)
 
 
 def check_step(run_dir: Path, step: int) -> None:
@@ -102,6 +95,10 @@ class Runner:
 
     def __init__(self, config: TrainConfig, run_dir: Path, trainer: Trainer, fleets: tuple[Fleet, Fleet]):
         self.config, self.run_dir, self.trainer, self.fleets = config, Path(run_dir), trainer, fleets
+        # an evaluation flies the first eval_designs planes of a fleet: the training store cut to them
+        # has the unseen fleet's shapes, so one compiled evaluation serves both splits
+        evaluated = jnp.arange(min(fleets[0].num_designs, config.eval_designs))
+        self.eval_fleets = (fleets[0].take(evaluated), fleets[1])
         self.eval_rng = run_keys(config).evaluation
         self.clock = Clock()
 
@@ -156,20 +153,20 @@ class Runner:
         ):
             if state is None:
                 state = jax.jit(self.trainer.init)(jax.random.PRNGKey(self.config.seed))
-            evaluate = jax.jit(self.trainer.evaluate)
-            programs = {
-                "chunk": jax.jit(self.trainer.chunk, donate_argnums=0).lower(state).compile(),
-                **{
-                    split: evaluate.lower(state, fleet, self.eval_rng).compile()
-                    for split, fleet in zip(SPLITS, self.fleets)
-                },
-            }
+            programs = {"chunk": jax.jit(self.trainer.chunk, donate_argnums=0).lower(state).compile()}
+            compiled = {}  # by the fleet's shapes: one program where the splits' shapes agree
+            for split, fleet in zip(SPLITS, self.eval_fleets):
+                shapes = (jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet)))
+                if shapes not in compiled:
+                    compiled[shapes] = jax.jit(self.trainer.evaluate).lower(state, fleet, self.eval_rng).compile()
+                programs[split] = compiled[shapes]
         return state, programs
 
     def evaluate(self, programs: dict, state: TrainState) -> dict[str, np.ndarray]:
         """Rewards (episodes, throws) on the training and the unseen planes."""
         return {
-            split: np.asarray(programs[split](state, fleet, self.eval_rng)) for split, fleet in zip(SPLITS, self.fleets)
+            split: np.asarray(programs[split](state, fleet, self.eval_rng))
+            for split, fleet in zip(SPLITS, self.eval_fleets)
         }
 
     def run(self, state: TrainState, step: int, programs: dict, resumed: bool, progress: bool = True):

@@ -78,3 +78,21 @@ def test_the_check_catches_back_imports(tmp_path):
         "ppt/sim/model.py:2: sim module ppt.sim.model imports ppt.config",
         "ppt/sim/throw.py:1: sim module ppt.sim.throw imports ppt.learn.task",
     ]
+
+
+def test_no_two_program_modules_import_each_other():
+    """Data flows one way among the programs too: no module imports one that imports it (as
+    ``ppt.render`` and ``ppt.train`` once did, through a function-level import)."""
+    graph = {}
+    for path in PACKAGE.rglob("*.py"):
+        name = module_name(path, PACKAGE)
+        names = imported(ast.parse(path.read_text()), name, path.name == "__init__.py")
+        graph[name] = {n for _, n in names}
+
+    def imports(a: str, b: str) -> bool:  # a names module b or something inside it
+        return any(n == b or n.startswith(b + ".") for n in graph[a])
+
+    cycles = [
+        (a, b) for a in graph for b in graph if a < b and a != "ppt" and b != "ppt" and imports(a, b) and imports(b, a)
+    ]
+    assert not cycles, cycles

@@ -116,7 +116,8 @@ def test_the_run_evaluates_searches_and_films_the_unseen_planes_and_trains_on_th
     assert unseen.shape != training.shape or not np.array_equal(unseen, training)
     assert len(flown["unseen"]) == len(flown["train"]) == 9  # eval_every = 1: after each of the 9 chunks
     assert [len(flown[k]) for k in ("trained", "best_launch", "clip")] == [1, 1, 1]
-    for name, planes in (("unseen", unseen), ("best_launch", unseen), ("clip", unseen), ("train", training),
+    evaluated = training[: config.eval_designs]  # an evaluation flies a fleet's first eval_designs planes
+    for name, planes in (("unseen", unseen), ("best_launch", unseen), ("clip", unseen), ("train", evaluated),
                          ("trained", training)):  # fmt: skip
         for vertices in flown[name]:
             np.testing.assert_array_equal(vertices, planes, err_msg=name)
