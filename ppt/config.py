@@ -76,11 +76,11 @@ PRESETS: dict[str, dict] = {
         "envs": 256, "episodes": 5120, "gradient_steps": 256, "learning_starts": 1024, "vae_update_every": 256,
         "log_every": 6, "eval_every": 5, "checkpoint_every": 5, **LEARNER, "sac": QUICK_SAC,
     },
-    # The embedded default without a GPU: minutes on two cores. An evaluation flies 2 x 300
-    # episodes: three per run (a curve of 3 points) keeps the run within 10 minutes.
+    # The embedded default without a GPU, within 10 minutes on two cores: fewer throws, gradient
+    # steps and practice planes than a GPU's.
     "cpu": {
-        "episodes": 2048, "gradient_steps": 64, "eval_every": 8, **LEARNER, "sac": QUICK_SAC,
-        "estimator": {**LEARNER["estimator"], "designs": 1024, "pretrain": 1500},
+        "episodes": 1536, "gradient_steps": 32, "eval_every": 6, **LEARNER, "sac": QUICK_SAC,
+        "estimator": {**LEARNER["estimator"], "designs": 512, "pretrain": 1000},
     },
     # For tests: tiny networks, short flights, seconds to compile; the paper's learner.
     "tiny": _tiny(),
@@ -89,7 +89,7 @@ PRESETS: dict[str, dict] = {
 # One-step episodes are single throws: more of them.
 ONESTEP = {
     "fast": {"episodes": 30720},
-    "cpu": {"episodes": 12288},
+    "cpu": {"episodes": 9216},
 }
 
 
