@@ -1,7 +1,8 @@
-"""Mutation check of the learner's modules: ``make mutation [ARGS="--modules replay task"]``.
+"""Mutation check of the learner's modules, the VAE, the oracle, the host loop and the trainer's
+wiring: ``make mutation [ARGS="--modules replay task"]``.
 
-For each module (``ppt/learn/<name>.py``) cosmic-ray plants one fault at a time (an operator swapped, a
-comparison turned, a number changed, a condition negated) and runs that module's fast tests; a
+For each module (``ppt/learn/<name>.py``, or ``SOURCES``' path) cosmic-ray plants one fault at a time (an
+operator swapped, a comparison turned, a number changed, a condition negated) and runs that module's fast tests; a
 fault no test notices is a *survivor*. Only the tests that reach the function a fault is in run
 (``tools/test_selection.py`` records once, on the unmutated code, which test reaches which
 function); ``--all-tests`` runs the whole test file for every mutant instead. Cosmic-ray edits the files it mutates, so everything runs
@@ -37,13 +38,21 @@ import test_selection  # tools/, beside this script
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / ".cache" / "mutation"
 HTTP_LIMIT = 300.0  # seconds: the HTTP distributor's request limit (aiohttp's default), one mutant's whole test
+# Each module's tests: one file, or several separated by spaces.
 MODULES = {
     "replay": "tests/learn/test_replay.py",
     "task": "tests/learn/test_task.py",
     "sac": "tests/learn/test_sac.py",
     "learner": "tests/learn/test_learner.py",
     "residual": "tests/learn/test_residual.py",
+    "vae": "tests/learn/test_vae.py",
+    "oracle": "tests/test_oracle.py",
+    # run_chunks, the logs and the keys are reached through a training run's tests.
+    "host": "tests/test_host.py tests/test_train.py",
+    "train": "tests/test_train.py",  # the trainer's wiring: fleets, Runner, resume, the final evaluation
 }
+# Where a module is not ppt/learn/<name>.py.
+SOURCES = {"oracle": "ppt/oracle.py", "host": "ppt/host.py", "train": "ppt/train.py"}
 KEEP = re.compile(
     r"core/(ReplaceBinaryOperator_(Add|Sub|Mul|Div)_(Add|Sub|Mul|Div)"
     r"|ReplaceBinaryOperator_BitOr_BitAnd|ReplaceBinaryOperator_BitAnd_BitOr"
@@ -51,6 +60,15 @@ KEEP = re.compile(
     r"|NumberReplacer|ReplaceTrueWithFalse|ReplaceFalseWithTrue|AddNot|ReplaceAndWithOr|ReplaceOrWithAnd"
     r"|ZeroIterationForLoop|ReplaceUnaryOperator_.*)$"
 )
+
+
+def source(module: str) -> str:
+    """``module``'s file, relative to the tree."""
+    return SOURCES.get(module, f"ppt/learn/{module}.py")
+
+
+def test_files(module: str) -> list[str]:
+    return MODULES[module].split()
 
 
 def _bin(name: str) -> str:
@@ -73,13 +91,13 @@ def copy_tree(dest: Path) -> None:
             shutil.copy2(source, dest / name)
 
 
-def copy_modules(source: Path, dest: Path) -> None:
+def copy_modules(source_tree: Path, dest: Path) -> None:
     """The mutated modules' files from one tree to another. ``WORK/pristine`` keeps them as copied:
     Ctrl-C during a mutant's tests can leave that mutant in the tree, and a resumed session must
     start from the unmutated code."""
     for module in MODULES:
-        (dest / "ppt" / "learn").mkdir(parents=True, exist_ok=True)
-        shutil.copy2(source / "ppt" / "learn" / f"{module}.py", dest / "ppt" / "learn" / f"{module}.py")
+        (dest / source(module)).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source_tree / source(module), dest / source(module))
 
 
 def excluded_operators() -> list[str]:
@@ -94,7 +112,7 @@ def trees(workers: int) -> list[Path]:
 
 def pristine_module(module: str) -> Path:
     """``module``'s unmutated code, as this run copied it."""
-    return WORK / "pristine" / "ppt" / "learn" / f"{module}.py"
+    return WORK / "pristine" / source(module)
 
 
 def reach_map(module: str) -> Path:
@@ -105,11 +123,11 @@ def reach_map(module: str) -> Path:
 def test_command(module: str, select: bool) -> str:
     """The command that tests a mutant of ``module``: only the tests that reach the function it
     changes (``tools/test_selection.py``), or with ``select`` off the whole test file."""
-    pytest_args = f"-q -p no:cacheprovider -p no:xdist {MODULES[module]}"
+    pytest_args = f"-q -p no:cacheprovider -p no:xdist {' '.join(test_files(module))}"
     if not select:
         return f"{sys.executable} -m pytest -x {pytest_args}"
     return (
-        f"{sys.executable} tools/test_selection.py run --module ppt/learn/{module}.py --pristine {pristine_module(module)} "
+        f"{sys.executable} tools/test_selection.py run --module {source(module)} --pristine {pristine_module(module)} "
         f"--map {reach_map(module)} -- {pytest_args}"
     )
 
@@ -117,15 +135,15 @@ def test_command(module: str, select: bool) -> str:
 def recorded_on_pristine(module: str) -> bool:
     """Whether ``module``'s map was recorded on the unmutated code and the tests of this run."""
     path = reach_map(module)
-    now = test_selection.source_hash(pristine_module(module), WORK / "tree" / MODULES[module])
+    now = test_selection.source_hash(pristine_module(module), *(WORK / "tree" / t for t in test_files(module)))
     return path.is_file() and json.loads(path.read_text()).get("source_sha256") == now
 
 
 def record_reach(tree: Path, module: str) -> None:
     """Run ``module``'s tests once, unmutated, noting which tests reach which function."""
     done = subprocess.run(
-        [sys.executable, "tools/test_selection.py", "record", "--module", f"ppt/learn/{module}.py",
-         "--map", str(reach_map(module)), "--", MODULES[module]], cwd=tree, capture_output=True, text=True,
+        [sys.executable, "tools/test_selection.py", "record", "--module", source(module),
+         "--map", str(reach_map(module)), "--", *test_files(module)], cwd=tree, capture_output=True, text=True,
     )  # fmt: skip
     if done.returncode:
         why = (done.stderr.strip().splitlines() or [f"status {done.returncode}"])[-1]
@@ -142,7 +160,7 @@ def write_config(tree: Path, module: str, timeout: float, urls: list[str], selec
         else 'name = "local"'
     )
     config.write_text(
-        f'[cosmic-ray]\nmodule-path = "ppt/learn/{module}.py"\ntimeout = {timeout}\nexcluded-modules = []\n'
+        f'[cosmic-ray]\nmodule-path = "{source(module)}"\ntimeout = {timeout}\nexcluded-modules = []\n'
         f'test-command = "{test_command(module, select)}"\n\n'
         f"[cosmic-ray.distributor]\n{distributor}\n\n"
         f"[cosmic-ray.filters.operators-filter]\nexclude-operators = [{excluded}]\n"
@@ -307,7 +325,7 @@ def stop_worker(proc: subprocess.Popen) -> None:
 
 def run_modules(args: argparse.Namespace, tree: Path, urls: list[str]) -> int:
     for module in args.modules:
-        print(f"mutating ppt/learn/{module}.py against {MODULES[module]} ...", flush=True)
+        print(f"mutating {source(module)} against {MODULES[module]} ...", flush=True)
         try:
             r = mutate(module, tree, args.timeout, args.resume, urls, select=not args.all_tests)
         except KeyboardInterrupt:
