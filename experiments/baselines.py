@@ -105,14 +105,10 @@ def check_config(config: TrainConfig) -> None:
         raise ConfigError(
             f"history={config.history}: SB3's MlpPolicy needs a flat state, the same for both learners: history=0"
         )
-    if config.sac.final_learning_rate is not None or config.critic != "reward":
-        raise ConfigError(
-            "the baselines train Q at a constant rate: leave critic=reward and sac.final_learning_rate unset"
-        )
-    if config.sac.activation != "relu" or config.sac.critics != 2:
-        raise ConfigError(
-            "the baselines build SB3's and Brax's networks as theirs: leave sac.activation=relu and sac.critics=2"
-        )
+    if config.critic != "reward":
+        raise ConfigError("the baselines train Q: leave critic=reward")
+    if config.sac.critics != 2:
+        raise ConfigError("the baselines build SB3's and Brax's networks as theirs: leave sac.critics=2")
     if config.identity == "privileged":
         raise ConfigError(
             "identity=privileged puts the design's parameters in ppt's state, which the environment lacks"

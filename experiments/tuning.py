@@ -71,10 +71,7 @@ VARIANTS: dict[str, list[str]] = {
     # the critics regress the miss vector, smooth where the miss's cone has its kink
     "miss_critic_frame": ["critic=miss", "action_frame=target"],
     "miss_critic_frame_privileged": ["critic=miss", "action_frame=target", "identity=privileged"],
-    # a rate that falls along a cosine to a tenth of the cpu preset's over the run
-    "final_learning_rate_1e-4": ["sac.final_learning_rate=1e-4"],
-    # smooth critics for the searches on their Jacobian; more critics averaging out their errors
-    "activation_silu": ["sac.activation=silu"],
+    # more critics averaging out their errors
     "critics_5": ["sac.critics=5"],
 }
 

@@ -32,8 +32,6 @@ TINY = ["--preset", "tiny", "--search", "none"]
         (["history=5"], "history=5"),
         (["identity=privileged"], "identity=privileged"),
         (["critic=miss"], "leave critic=reward"),
-        (["sac.final_learning_rate=1e-4"], "at a constant rate"),
-        (["sac.activation=silu"], "leave sac.activation=relu"),
         (["sac.critics=5"], "sac.critics=2"),
         (["setting=multistep"], "one-step"),
         (["--budget-seconds", "0"], "must be > 0"),

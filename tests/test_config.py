@@ -66,7 +66,6 @@ def test_overrides_are_typed_and_nested():
         ),
         ("fit_steps=2", "fit_steps must be >= 0, and > 0 only with critic=miss and identity one of"),
         ("fit_prior=0", "fit_prior must be > 0"),
-        ("sac.decay_updates=10", "sac.decay_updates is the trainer's to set"),
         ("bank_share=1", "bank_share must be a fraction in [0, 1), got 1"),
         ("bank_share=-0.5", "bank_share must be a fraction in [0, 1)"),
         (

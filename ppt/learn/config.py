@@ -196,8 +196,6 @@ class TrainConfig:
             raise ConfigError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if self.critic not in CRITICS:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
-        if self.sac.decay_updates:
-            raise ConfigError("sac.decay_updates is the trainer's to set (the run's updates): leave it 0")
         if not (0.0 <= self.bank_share < 1.0):
             raise ConfigError(f"bank_share must be a fraction in [0, 1), got {self.bank_share}")
         if self.bank_share and not (self.estimates and self.estimator.source == "bank"):

@@ -544,14 +544,6 @@ def update_metrics(config: TrainConfig) -> tuple[str, ...]:
     return SAC_METRICS + (("estimator_loss",) if config.estimates and not practices_estimator(config) else ())
 
 
-def sac_settings(config: TrainConfig) -> sac.SACConfig:
-    """``config.sac`` with a falling rate's ``decay_updates`` set to the run's steps times its
-    gradient steps (a few more than it takes: none runs before ``learning_starts``)."""
-    if config.sac.final_learning_rate is None:
-        return config.sac
-    return dataclasses.replace(config.sac, decay_updates=config.steps * config.gradient_steps)
-
-
 def bank_rows(config: TrainConfig) -> int:
     """How many of each SAC batch's rows are the bank's random launches (``bank_share``): never
     all of them."""
@@ -586,7 +578,7 @@ def sac_updates(
             if banked:
                 extra = bank_transitions(practice, reader, jax.random.fold_in(key, 3), banked, config, state.vae)
                 batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch, extra)
-            agent, m = sac.update(agent, batch, u_rng, sac_settings(config), critic_value(config))
+            agent, m = sac.update(agent, batch, u_rng, config.sac, critic_value(config))
             if reader is not None and not practices_estimator(config):
                 reader, m["estimator_loss"] = estimator_update(reader, state.replay, ids, config)
             return (agent, reader), m
@@ -819,9 +811,7 @@ def init_state(
         key = jax.random.fold_in(rng, 2)
         reader, _ = estimator_practice(reader, practice, replay, key, config.estimator.pretrain, config)
     return TrainState(
-        sac=sac.init(
-            sac_rng, obs_dim(config), ACTION_DIM, sac_settings(config), MISS_DIM if config.critic == "miss" else None
-        ),
+        sac=sac.init(sac_rng, obs_dim(config), ACTION_DIM, config.sac, MISS_DIM if config.critic == "miss" else None),
         vae=vae_state,
         replay=replay,
         plane_store=jnp.full((config.designs, n), rb.MISSING, jnp.int32),

@@ -10,22 +10,15 @@ import jax.numpy as jnp
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # stable-baselines3's clip
 
-# A ReLU network is piecewise linear: its Jacobian jumps from piece to piece. The smooth ones give
-# the searches that read the critics' Jacobian (``ppt.learn.sac.refine_to_zero_outcome``, the plane's
-# fit) a derivative that changes smoothly with the launch, as a flight's outcome does.
-ACTIVATIONS = {"relu": nn.relu, "silu": nn.silu, "gelu": nn.gelu, "elu": nn.elu, "tanh": jnp.tanh}
-
 
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
-    activation: str = "relu"  # a key of ACTIVATIONS
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        act = ACTIVATIONS[self.activation]
         for width in self.hidden:
-            x = act(nn.Dense(width)(x))
+            x = nn.relu(nn.Dense(width)(x))
         return nn.Dense(self.out)(x)
 
 
@@ -34,11 +27,10 @@ class Actor(nn.Module):
 
     hidden: Sequence[int]
     action_dim: int
-    activation: str = "relu"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden, 2 * self.action_dim, self.activation)(obs)
+        out = MLP(self.hidden, 2 * self.action_dim)(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
@@ -50,7 +42,6 @@ class Critics(nn.Module):
     hidden: Sequence[int]
     count: int = 2
     outputs: int | None = None
-    activation: str = "relu"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -62,7 +53,7 @@ class Critics(nn.Module):
             out_axes=0,
             axis_size=self.count,
         )
-        out = ensemble(self.hidden, self.outputs or 1, self.activation)(jnp.concatenate([obs, action], axis=-1))
+        out = ensemble(self.hidden, self.outputs or 1)(jnp.concatenate([obs, action], axis=-1))
         return out[..., 0] if self.outputs is None else out
 
 

@@ -27,7 +27,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from ppt.learn.networks import ACTIVATIONS, Actor, Critics, deterministic_action, sample_tanh_gaussian
+from ppt.learn.networks import Actor, Critics, deterministic_action, sample_tanh_gaussian
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,19 +40,12 @@ class SACConfig:
     tau: float = 0.005
     gamma: float = 0.99
     hidden: tuple[int, ...] = (256, 256)
-    # The actor's and the critics' nonlinearity (``ppt.learn.networks.ACTIVATIONS``).
-    activation: str = "relu"
     # The critics in the ensemble: the Q target and the actor take their minimum (two: clipped
     # double Q; more is more pessimistic), the outcome critics' prediction their mean (more average
     # out more of each one's error).
     critics: int = 2
     initial_temperature: float = 1.0
     target_entropy: float | None = None  # None: -action_dim
-    # None keeps the rate; a rate falls to it along a cosine over ``decay_updates`` updates (the
-    # trainer sets those to its run's, ``ppt.learn.learner.sac_settings``), the temperature's, the
-    # critics' and the actor's alike: a regression settles where a constant rate keeps it moving.
-    final_learning_rate: float | None = None
-    decay_updates: int = 0
 
     def __post_init__(self):
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -65,17 +58,10 @@ class SACConfig:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more positive widths, got {self.hidden}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
         if self.critics < 2:
             raise ValueError(f"critics must be >= 2 (clipped double Q), got {self.critics}")
         if not (np.isfinite(self.initial_temperature) and self.initial_temperature > 0):
             raise ValueError(f"initial_temperature must be > 0, got {self.initial_temperature}")
-        final = self.final_learning_rate
-        if final is not None and not (np.isfinite(final) and 0 < final <= self.learning_rate):
-            raise ValueError(f"final_learning_rate must be in (0, learning_rate={self.learning_rate}], got {final}")
-        if self.decay_updates < 0:
-            raise ValueError(f"decay_updates must be >= 0, got {self.decay_updates}")
 
 
 @struct.dataclass
@@ -103,24 +89,11 @@ class SACState:
 
 
 def _nets(config: SACConfig, action_dim: int, outcome_dim: int | None = None) -> tuple[Actor, Critics]:
-    return Actor(config.hidden, action_dim, config.activation), Critics(
-        config.hidden, config.critics, outcome_dim, config.activation
-    )
-
-
-def learning_rate(config: SACConfig) -> optax.ScalarOrSchedule:
-    """The rate, or with ``final_learning_rate`` its cosine from ``learning_rate`` to that over
-    ``decay_updates`` updates (constant after)."""
-    if config.final_learning_rate is None:
-        return config.learning_rate
-    if config.decay_updates < 1:
-        raise ValueError("final_learning_rate needs decay_updates >= 1: the updates over which the rate falls")
-    ratio = config.final_learning_rate / config.learning_rate
-    return optax.cosine_decay_schedule(config.learning_rate, config.decay_updates, alpha=ratio)
+    return Actor(config.hidden, action_dim), Critics(config.hidden, config.critics, outcome_dim)
 
 
 def _optimizer(config: SACConfig) -> optax.GradientTransformation:
-    return optax.adam(learning_rate(config))
+    return optax.adam(config.learning_rate)
 
 
 def init(rng: jax.Array, obs_dim: int, action_dim: int, config: SACConfig, outcome_dim: int | None = None) -> SACState:

@@ -1318,29 +1318,6 @@ def test_target_frame_relabelling_turns_the_yaw_with_the_new_target():
     np.testing.assert_allclose(reward[~kept], -task.path_distance(r.trajectory[:, :, :3], r.mask, target)[~kept])
 
 
-def test_a_falling_rate_falls_over_the_runs_gradient_steps():
-    config = override(preset("tiny", "onestep"), ["sac.final_learning_rate=1e-4", "episodes=32"])
-    settings = learner.sac_settings(config)
-    assert settings.decay_updates == config.steps * config.gradient_steps == 16
-    assert dataclasses.replace(settings, decay_updates=0) == config.sac
-    constant = preset("tiny", "onestep")
-    assert learner.sac_settings(constant) is constant.sac
-
-
-def test_a_tiny_run_trains_at_a_falling_rate():
-    """``sac.final_learning_rate`` through the trainer: the critics train, the rate's schedule
-    counts the updates as Adam does, and the agent acts."""
-    config = override(preset("tiny", "onestep"), ["critic=miss", "action_frame=target", "sac.final_learning_rate=1e-4"])
-    fleets = build_fleets(config)
-    trainer = make_train(config, fleets[0])
-    state, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
-    losses = np.asarray(metrics["critic_loss"])
-    updates = int(np.isfinite(losses).sum()) * config.gradient_steps
-    counts = [int(c) for _, c in optax.tree_utils.tree_get_all_with_path(state.sac.critic_opt, "count")]
-    assert updates > 0 and counts == [updates, updates]  # Adam's and the schedule's
-    assert np.all(np.isfinite(np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(1)))))
-
-
 # --- the default learner: latents and an estimate, the bank, planning on the previous throws ----
 
 # ppt.config.LEARNER at tiny sizes

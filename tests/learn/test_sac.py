@@ -229,52 +229,24 @@ def test_defaults_are_stable_baselines3s():
     "kwargs",
     [{"tau": 0.0}, {"tau": 1.5}, {"gamma": 1.0}, {"gamma": -0.5}, {"batch_size": 0}, {"learning_rate": 0.0},
      {"learning_rate": float("nan")}, {"hidden": ()}, {"hidden": (8, 0)}, {"initial_temperature": 0.0},
-     {"initial_temperature": float("inf")}, {"final_learning_rate": 0.0}, {"final_learning_rate": 1e-3},
-     {"final_learning_rate": float("nan")}, {"decay_updates": -1}, {"activation": "swish"}, {"critics": 1}],
+     {"initial_temperature": float("inf")}, {"critics": 1}],
 )  # fmt: skip
 def test_bad_sac_configs_are_rejected(kwargs):
     with pytest.raises(ValueError):
         sac.SACConfig(**kwargs)
 
 
-def test_a_falling_rate_moves_the_first_update_as_far_as_the_rate_and_the_last_as_its_final_rate():
-    """Adam's step is about the rate per parameter: the first update of a falling rate moves the
-    critics as a constant rate does, one past ``decay_updates`` a hundredth of that (a rate that
-    never fell, or fell from the wrong end, would not)."""
-    falling = dataclasses.replace(CONFIG, final_learning_rate=1e-5, decay_updates=4)
-    batch = _bandit_batch(jax.random.PRNGKey(1))
-
-    def moves(config, n=6):  # the largest change of a critic weight, per update
-        state, out = init(jax.random.PRNGKey(0), 3, 3, config), []
-        for i in range(n):
-            new, _ = update(state, batch, jax.random.PRNGKey(i), config)
-            out.append(
-                max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(*map(jax.tree.leaves, (new.critic, state.critic))))
-            )
-            state = new
-        return out
-
-    constant, fallen = moves(CONFIG), moves(falling)
-    np.testing.assert_allclose(fallen[0], constant[0], rtol=1e-4)
-    assert fallen[-1] < 0.03 * constant[-1]
-    rate = sac.learning_rate(falling)
-    np.testing.assert_allclose([rate(0), rate(2), rate(4), rate(100)], [1e-3, 5.05e-4, 1e-5, 1e-5], rtol=1e-5)
-    assert sac.learning_rate(CONFIG) == CONFIG.learning_rate
-    with pytest.raises(ValueError, match="decay_updates"):
-        sac.learning_rate(dataclasses.replace(CONFIG, final_learning_rate=1e-5))
-
-
-def test_an_ensemble_of_smooth_critics_is_the_configs_and_its_prediction_their_mean():
-    """``critics=3 activation=silu``: three critics, each silu(x W0 + b0) W1 + b1 written out by
-    hand on the concatenated state and action; the outcome prediction the mean of all three (a mean
-    of the first two, or a ReLU, would differ), the actor climbing the minimum of their values."""
-    config = sac.SACConfig(hidden=(8,), critics=3, activation="silu", initial_temperature=0.7)
+def test_an_ensemble_of_critics_is_the_configs_and_its_prediction_their_mean():
+    """``critics=3``: three critics, each relu(x W0 + b0) W1 + b1 written out by hand on the
+    concatenated state and action; the outcome prediction the mean of all three (a mean of the
+    first two would differ), the actor climbing the minimum of their values."""
+    config = sac.SACConfig(hidden=(8,), critics=3, initial_temperature=0.7)
     state = init(jax.random.PRNGKey(0), 3, 3, config, 3)
     batch = _bandit_batch(jax.random.PRNGKey(1), 16)
     p = state.critic["VmapMLP_0"]
     x = jnp.concatenate([batch.obs, batch.action], axis=-1)
     by_hand = jnp.stack(
-        [jax.nn.silu(x @ p["Dense_0"]["kernel"][i] + p["Dense_0"]["bias"][i]) @ p["Dense_1"]["kernel"][i]
+        [jax.nn.relu(x @ p["Dense_0"]["kernel"][i] + p["Dense_0"]["bias"][i]) @ p["Dense_1"]["kernel"][i]
          + p["Dense_1"]["bias"][i] for i in range(3)]
     )  # fmt: skip
     np.testing.assert_allclose(
@@ -285,9 +257,9 @@ def test_an_ensemble_of_smooth_critics_is_the_configs_and_its_prediction_their_m
     new, metrics = jax.jit(functools.partial(sac.update, value=_miss_value), static_argnums=3)(
         state, batch, rng, config
     )
-    action, log_prob = sample_tanh_gaussian(jax.random.split(rng)[0], *Actor(config.hidden, 3, "silu").apply(
+    action, log_prob = sample_tanh_gaussian(jax.random.split(rng)[0], *Actor(config.hidden, 3).apply(
         {"params": state.actor}, batch.obs))  # fmt: skip
-    critics = Critics(config.hidden, 3, 3, "silu")
+    critics = Critics(config.hidden, 3, 3)
     q_pi = _miss_value(critics.apply({"params": new.critic}, batch.obs, action)).min(axis=0)
     np.testing.assert_allclose(metrics["actor_loss"], jnp.mean(0.7 * log_prob - q_pi), rtol=1e-5, atol=1e-6)
 
