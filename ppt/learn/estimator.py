@@ -32,10 +32,8 @@ from flax import struct
 
 from ppt.learn.networks import MLP
 from ppt.learn.vae import Normalizer
-from ppt.sim.throw import launch_heading, turned
 
 SOURCES = ("replay", "simulated", "bank")
-FRAMES = ("world", "launch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,9 +50,6 @@ class EstimatorConfig:
       of each plane with random actions, simulated once before training (``ppt.host.practice_source``):
       n of a plane's throws in a random order, so many histories per plane for few flights (cheap
       on a CPU), though not the agent's launches.
-    frame: how it reads each throw: ``world`` as recorded, or ``launch``, turned about the vertical
-      by minus its launch's heading (``ppt.sim.throw.turned``), so a plane's drift reads the same
-      whatever bearing it was thrown at.
     designs: the planes it practises on: 0, the training planes; more, that many drawn from the
       ranges for it alone (``ppt.host.practice_fleet``), never thrown by the agent. Telling unseen
       planes takes thousands: a thousand are learned as a lookup.
@@ -69,11 +64,8 @@ class EstimatorConfig:
     pretrain: int = 0
     designs: int = 0
     throws: int = 10
-    frame: str = "world"
 
     def __post_init__(self):
-        if self.frame not in FRAMES:
-            raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
         if self.source not in SOURCES:
             raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
         if self.histories < 1 or self.updates < 1 or self.pretrain < 0:
@@ -145,7 +137,6 @@ def init(
 ) -> EstimatorState:
     """A fresh estimator of ``parameters`` numbers, its normalization fitted to (a sample of)
     trajectories (N, T, F) with masks (N, T)."""
-    trajectories = in_frame(trajectories, config)
     normalizer = Normalizer.fit(trajectories, mask)
     digests = digest(trajectories[:1, None], mask[:1, None], normalizer, config.points)  # (1, 1, D)
     params = _module(config, parameters).init(rng, digests, jnp.ones((1, 1), bool))["params"]
@@ -156,19 +147,8 @@ def _parameters(params) -> int:
     return jax.tree.leaves(params["design"])[-1].shape[-1]  # the last layer's kernel (H, P)
 
 
-def in_frame(trajectory: jax.Array, config: EstimatorConfig) -> jax.Array:
-    """Trajectories (..., T, F) as the estimator reads them, in ``config.frame``."""
-    if config.frame == "world":
-        return trajectory
-    facing = turned(trajectory, -launch_heading(trajectory))
-    # q and -q are one attitude: the sign that makes the launch's w >= 0, so that a heading
-    # counted past +-180 degrees (a turn of the quaternion by 2 pi) reads alike
-    sign = jnp.where(facing[..., :1, 6:7] < 0, -1.0, 1.0)
-    return facing.at[..., 6:10].multiply(sign)
-
-
 def _apply(params, normalizer, trajectory, mask, held, config: EstimatorConfig) -> jax.Array:
-    digests = digest(in_frame(trajectory, config), mask, normalizer, config.points)
+    digests = digest(trajectory, mask, normalizer, config.points)
     return _module(config, _parameters(params)).apply({"params": params}, digests, held)
 
 

@@ -96,21 +96,3 @@ def test_a_history_of_weight_zero_does_not_move_the_estimator():
 def test_impossible_estimator_settings_are_refused(field, value, message):
     with pytest.raises(ValueError, match=message):
         EstimatorConfig(**{field: value})
-
-
-def test_in_the_launch_frame_an_estimate_does_not_depend_on_the_bearing_of_each_throw():
-    from ppt.sim.throw import turned
-
-    launch = EstimatorConfig(points=4, hidden=(32, 32), frame="launch")
-    trajectory, mask = _throws(jax.random.PRNGKey(3), (6, 3))
-    angle = jax.random.uniform(jax.random.PRNGKey(4), (6, 3), minval=-1.0, maxval=1.0)
-    quat = trajectory[..., 6:10] / jnp.linalg.norm(trajectory[..., 6:10], axis=-1, keepdims=True)
-    trajectory = trajectory.at[..., 6:10].set(quat)
-    held = jnp.ones((6, 3), bool)
-    for config, invariant in ((launch, True), (CONFIG, False)):
-        state = _state(config=config)
-        base = estimator.estimate(state, trajectory, mask, held, config)
-        other = estimator.estimate(state, turned(trajectory, angle), mask, held, config)
-        assert np.allclose(other, base, rtol=1e-4, atol=1e-4) == invariant
-    with pytest.raises(ValueError, match="frame must be one of"):
-        EstimatorConfig(frame="plane")
