@@ -460,7 +460,8 @@ def test_tuning_refuses_refined_launches_without_a_miss_critic_before_training(t
     assert "they need --refine-steps" in capsys.readouterr().err
     assert script("tuning").main([*fitted, "--refine-steps", "3"]) == 2  # the VAE's state holds no plane to fit
     assert (
-        "identity one of ('estimate', 'privileged')" in capsys.readouterr().err and not (tmp_path / "sweeps").exists()
+        "identity one of ('vae+estimate', 'estimate', 'privileged')" in capsys.readouterr().err
+        and not (tmp_path / "sweeps").exists()
     )
 
 
