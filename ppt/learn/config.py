@@ -95,8 +95,8 @@ class TrainConfig:
       this many Gauss-Newton steps so that the critics' predictions explain the episode's previous
       throws (``ppt.learn.residual.fit_plane``), then acts and refines on the fitted state; 0: none.
     fit_prior: the weight, per squared design half-width, of the plane's distance from where the
-      fit started, beside the throws' squared residuals (metres squared, or squeezed ones with
-      ``outcome_scale``): how far a few throws may move it.
+      fit started, beside the throws' squared residuals (metres squared): how far a few throws
+      may move it.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
