@@ -17,7 +17,14 @@ overrides, and ``REFERENCES`` names the variant the others are compared with):
   an estimator regresses them from the previous throws, nothing;
 - ``kl``: the VAE's KL weight ``vae.beta`` = 0.1, 0.3, 1, 3;
 - ``designs``: a store of 10, 100 or 1,000 training designs, and (multistep) a fresh design every episode
-  (``design_draw=fresh`` with as many designs as the run has episodes).
+  (``design_draw=fresh`` with as many designs as the run has episodes);
+- ``learner``: the default learner (``ppt.config.LEARNER``, docs/method.md) with one part switched off
+  at a time: the latents, the estimate, the bank's rows, relabelling, the target frame, the fit, the
+  correction, the refinement, the miss critics (critics of Q, planning off), the store of 1,000.
+
+A part that needs another goes with it: without the estimate in the state there is no plane to fit
+and no bank rows (``without_plane``), and an identity study on the default does the same for the
+identities that hold no estimate.
 
 Every variant runs as ``experiments/tuning.py`` runs one (``tuning.variant_result``): its seeds train
 together, and each seed's final agent is evaluated on the unseen planes of every ``--eval-seed``.
@@ -44,11 +51,48 @@ import jax
 from tuning import compare, interval_table, variant_result
 
 from ppt.config import PRESETS, configure, default_preset, split_overrides
-from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
+from ppt.learn.config import ESTIMATED_IDENTITIES, FITTED_IDENTITIES, SETTINGS, ConfigError, TrainConfig
 from ppt.versions import versions
 
 CPU_SIZES = ["episodes=32"]  # on top of the tiny preset: a few rounds of training per variant
-REFERENCES = {"parts": "all", "history": "n_0", "identity": "vae", "kl": "beta_1", "designs": "store_10"}
+# the default learner at the tiny preset's sizes, for the learner study on a CPU
+TINY_LEARNER = [
+    "identity=vae+estimate", "designs=3", "relabel=0.9", "action_frame=target", "critic=miss", "bank_share=0.25",
+    "refine_steps=2", "residual_width=0.25", "fit_steps=2", "fit_prior=10", "estimator.source=bank",
+    "estimator.designs=8", "estimator.throws=6", "estimator.histories=8", "estimator.pretrain=2",
+]  # fmt: skip
+REFERENCES = {
+    "parts": "all", "history": "n_0", "identity": "vae", "kl": "beta_1", "designs": "store_10", "learner": "default",
+}  # fmt: skip
+
+
+def without_plane(config: TrainConfig, identity: str) -> list[str]:
+    """``identity`` and what has to go with it where the state then holds no estimate of the plane:
+    the fit (nothing to fit) and the bank's rows (their states are read by the estimator)."""
+    if identity in ESTIMATED_IDENTITIES:
+        return [f"identity={identity}"]
+    off = ["bank_share=0"] if config.bank_share else []
+    if config.fit_steps and identity not in FITTED_IDENTITIES:
+        off.append("fit_steps=0")
+    return [f"identity={identity}", *off]
+
+
+def learner_variants(config: TrainConfig) -> dict[str, list[str]]:
+    """The default learner and each of its parts switched off (``docs/method.md``)."""
+    planning_off = ["refine_steps=0", "residual_width=0", "fit_steps=0"]
+    return {
+        "default": [],
+        "no_latents": ["identity=estimate"],
+        "no_estimate": without_plane(config, "vae"),
+        "no_bank_rows": ["bank_share=0"],
+        "no_relabel": ["relabel=0"],
+        "world_frame": ["action_frame=world"],
+        "no_fit": ["fit_steps=0"],
+        "no_correction": ["residual_width=0"],
+        "no_refinement": planning_off,
+        "critics_of_q": ["critic=reward", "bank_share=0", *planning_off],
+        "store_10": ["designs=10"],
+    }
 
 
 def fresh_designs(config: TrainConfig) -> int:
@@ -63,7 +107,11 @@ def study_variants(study: str, config: TrainConfig) -> dict[str, list[str]]:
     if study == "history":
         return {f"n_{n}": [f"history={n}"] for n in (0, 1, 2, 3, 5, 8)}
     if study == "identity":
-        return {i: [f"identity={i}"] for i in ("vae", "summary", "privileged", "estimate", "none")}
+        return {
+            i: without_plane(config, i) for i in ("vae+estimate", "vae", "summary", "privileged", "estimate", "none")
+        }
+    if study == "learner":
+        return learner_variants(config)
     if study == "kl":
         return {f"beta_{b:g}": [f"vae.beta={b}"] for b in (0.1, 0.3, 1.0, 3.0)}
     if study == "designs":
@@ -77,11 +125,14 @@ def study_variants(study: str, config: TrainConfig) -> dict[str, list[str]]:
 STUDIES = tuple(REFERENCES)
 
 
-def preset_and_sizes(preset: str) -> tuple[str, list[str]]:
-    """The preset a study runs on and the overrides that come before the command line's."""
+def preset_and_sizes(preset: str, study: str | None = None) -> tuple[str, list[str]]:
+    """The preset a study runs on and the overrides that come before the command line's: on a CPU
+    the tiny preset, with the default learner at its sizes for the learner study."""
     if preset != "auto":
         return preset, []
-    return ("fast", []) if default_preset() == "fast" else ("tiny", CPU_SIZES)
+    if default_preset() == "fast":
+        return "fast", []
+    return "tiny", CPU_SIZES + (TINY_LEARNER if study == "learner" else [])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.study is None:
         p.error("name a study (or --table FILES)")
-    preset, sizes = preset_and_sizes(args.preset)
+    preset, sizes = preset_and_sizes(args.preset, args.study)
     try:
         base = configure(preset, args.setting, sizes + overrides)
         variants = study_variants(args.study, base)

@@ -508,3 +508,25 @@ def test_identification(tmp_path):
     assert len(row["error_unseen_mean"]) == len(row["error_pool_fresh"]) == 6  # 0..5 throws held (tiny: n = 5)
     assert len(row["unseen_explained_per_parameter"]) == 16
     assert _finite(row["final_loss"], row["error_unseen_mean"], row["error_pool_fresh"])
+
+
+@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+def test_the_learner_study_switches_off_one_part_of_the_default_at_a_time(setting):
+    """Each variant of the ``learner`` study is a valid config of the presets users run, the default
+    itself among them, and differs from it only in its part (and what that part needs)."""
+    from ppt.config import configure, preset, to_dict
+
+    ablations = script("ablations")
+    for name in ("fast", "cpu"):
+        base = preset(name, setting)
+        variants = ablations.study_variants("learner", base)
+        assert variants["default"] == [] and len(variants) == 11
+        flat = to_dict(base)
+        for variant, overrides in variants.items():
+            changed = to_dict(configure(name, setting, overrides))
+            diff = {k for k in flat if flat[k] != changed[k]}
+            assert diff == {o.split("=")[0] for o in overrides}, variant
+        assert set(variants["no_estimate"]) == {"identity=vae", "bank_share=0", "fit_steps=0"}
+    # on a CPU the study runs the default learner at the tiny preset's sizes
+    tiny = configure("tiny", setting, ablations.CPU_SIZES + ablations.TINY_LEARNER)
+    assert tiny.identity == "vae+estimate" and tiny.critic == "miss" and tiny.bank_share and tiny.fit_steps
