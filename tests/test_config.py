@@ -48,7 +48,10 @@ def test_overrides_are_typed_and_nested():
         ("sac=3", "sac is a group of settings"),
         ("envs", "must look like key=value"),
         ("learning_starts=10000000", "nothing is learned"),
-        ("identity=latent", "identity must be one of ('vae+estimate', 'vae', 'summary', 'privileged', 'estimate', 'none')"),
+        (
+            "identity=latent",
+            "identity must be one of ('vae+estimate', 'vae', 'summary', 'privileged', 'estimate', 'none')",
+        ),
         ("vae.parts=wings", "parts must be one of ('all', 'position', 'velocity', 'orientation')"),
         ("relabel=1.5", "relabel must be a fraction in [0, 1], got 1.5"),
         ("relabel=-0.1", "relabel must be a fraction in [0, 1]"),
