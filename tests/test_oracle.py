@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from ppt import oracle
+from ppt.learn import task
 from ppt.learn.task import TaskConfig
 from ppt.oracle import (
     SearchConfig,
@@ -16,7 +17,7 @@ from ppt.oracle import (
     segment_distance,
 )
 from ppt.sim.model import PhysicsConfig, build_fleet
-from ppt.sim.plane import DesignRanges, base_design
+from ppt.sim.plane import DesignRanges, base_design, sample_designs
 from ppt.sim.throw import ActionBounds, FlightConfig, launch_from_action, throw
 
 FLIGHT = FlightConfig(max_time=1.5, record_points=16)
@@ -175,7 +176,7 @@ def test_gradient_steps_stay_in_the_bounds(fleet, planted, monkeypatch):
     assert np.all(np.asarray(miss) <= np.asarray(start_miss))
 
 
-def test_usable_designs_scores_each_design_on_its_own_targets(monkeypatch):
+def test_usable_designs_scores_each_design_on_its_own_targets(monkeypatch, capsys):
     seen = []
 
     def spy(fleet, design, launch, target, *args):  # traced: the filter jits it
@@ -192,7 +193,57 @@ def test_usable_designs_scores_each_design_on_its_own_targets(monkeypatch):
     np.testing.assert_array_equal(design, np.repeat(np.arange(4), 4))
     assert len({tuple(t.ravel().round(6)) for t in per_design}) == 4  # no two designs share targets
     assert designs.vertices.shape == (3, 10, 3) and info["accepted"] == 4  # everything passes 100 m
-    again, _ = oracle.usable_designs(jax.random.PRNGKey(0), 3, *args, **kwargs)
+    assert capsys.readouterr().err == ""  # quiet unless asked
+    again, _ = oracle.usable_designs(jax.random.PRNGKey(0), 3, *args, **kwargs, progress=True)
     np.testing.assert_array_equal(designs.vertices, again.vertices)
+    assert capsys.readouterr().err.startswith("design filter: 4/3 accepted of 4 candidates")
     with pytest.raises(ValueError, match="reach the targets"):
         oracle.usable_designs(jax.random.PRNGKey(0), 1, *args[:3], 1e-6, (2, 2, 2), max_candidates=8, **kwargs)
+
+
+def test_episodes_search_every_throw_of_every_episode_on_its_own_plane():
+    """``best_launch_episodes``: design (E,), launches and targets (T, E, 3) -> (T, E, ...); each
+    throw's miss is that of its action flown by its episode's plane from its launch at its target."""
+    planes = build_fleet(sample_designs(jax.random.PRNGKey(3), 2, DesignRanges()), PhysicsConfig())
+    throws, design = 2, jnp.array([0, 1, 1])
+    l_rng, t_rng = jax.random.split(jax.random.PRNGKey(4))
+    launch = task.sample_launches(l_rng, throws * 3, TaskConfig()).reshape(throws, 3, 3)
+    target = task.sample_targets(t_rng, throws * 3, TaskConfig()).reshape(throws, 3, 3)
+    config = SearchConfig(grid=(2, 3, 2), population=4, elites=2, iterations=1)
+    found = jax.jit(oracle.best_launch_episodes, static_argnums=(4, 5, 6))(
+        planes, design, launch, target, BOUNDS, FLIGHT, config, jax.random.PRNGKey(5)
+    )
+    assert found.miss.shape == found.grid_miss.shape == (throws, 3) and found.action.shape == (throws, 3, 3)
+    for t in range(throws):
+        flown = launch_miss(planes, design, launch[t], target[t], found.action[t], BOUNDS, FLIGHT)
+        np.testing.assert_allclose(flown, found.miss[t], atol=1e-4)
+    assert np.all(np.asarray(found.miss) <= np.asarray(found.grid_miss))
+    assert _in_bounds(found.action, BOUNDS)
+
+
+def test_the_search_presets_are_the_ones_the_recorded_results_used():
+    """The best-launch numbers docs/ and runs/ quote were searched with these (a search's cache
+    key holds its config, so another preset would silently search anew)."""
+    assert SearchConfig(grid=(5, 7, 5), population=4, elites=1, iterations=1) == oracle.CHEAP
+    assert SearchConfig(grid=(12, 15, 11), population=16, elites=4, iterations=3) == oracle.MEDIUM
+    assert (
+        SearchConfig(grid=(14, 19, 13), population=64, elites=8, iterations=6, gradient_steps=8, learning_rate=0.01)
+        == oracle.THOROUGH
+    )
+    assert SearchConfig() == SearchConfig(grid=(5, 7, 5), population=8, elites=2, iterations=2, spread=0.5,
+                                          gradient_steps=0, learning_rate=0.005)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"grid": (0, 5, 5)}, {"grid": (5, 5, -1)}, {"elites": 0}, {"elites": 9, "population": 8}, {"iterations": -1},
+     {"gradient_steps": -1}, {"spread": 0.0}, {"learning_rate": 0.0}],
+)  # fmt: skip
+def test_bad_search_configs_are_rejected(kwargs):
+    with pytest.raises(ValueError):
+        SearchConfig(**kwargs)
+
+
+def test_the_edges_of_the_valid_search_configs_are_accepted():
+    SearchConfig(grid=(1, 1, 1), population=3, elites=3, iterations=0, gradient_steps=0)
+    SearchConfig(population=1, elites=1, spread=1e-9, learning_rate=1e-9)
