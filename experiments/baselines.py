@@ -7,7 +7,7 @@
 Both learners train on the one-step task with n = 0 previous throws (``history=0``) on the same 10
 training planes (``design_seed``), one after the other in this process, each for at most
 ``--budget-seconds`` of wall time, and both are scored by the same evaluation: the 300 episodes of
-``ppt.learn.learner.evaluation_tasks`` on the 20 unseen planes of ``eval_seed`` (the planes, launch
+``ppt.learn.evaluation.evaluation_tasks`` on the 20 unseen planes of ``eval_seed`` (the planes, launch
 points and targets that ``python -m ppt.train`` evaluates on), the deterministic policy, minus
 ppt's reward (the miss in metres).
 
@@ -65,8 +65,9 @@ import numpy as np
 from ppt import oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
 from ppt.host import best_launch_misses, run_keys, sample_plane_sets, unseen_fleet
-from ppt.learn import learner, task
+from ppt.learn import learner, relabel, task
 from ppt.learn.config import ConfigError, TrainConfig
+from ppt.learn.evaluation import evaluation_tasks
 from ppt.report import write_json
 from ppt.sim.model import Fleet, build_fleet
 from ppt.versions import versions
@@ -117,17 +118,17 @@ def check_config(config: TrainConfig) -> None:
 
 class Evaluation:
     """The unseen planes, launch points and targets of ``config.eval_seed`` (E episodes of one throw),
-    and a compiled scorer of a policy's actions on them: the misses of ``ppt.learn.learner.evaluate``."""
+    and a compiled scorer of a policy's actions on them: the misses of ``ppt.learn.evaluation.evaluate``."""
 
     def __init__(self, config: TrainConfig, unseen: Fleet):
         self.config, self.fleet, self.rng = config, unseen, run_keys(config).evaluation
-        self.tasks = learner.evaluation_tasks(config, unseen.num_designs, self.rng)
+        self.tasks = evaluation_tasks(config, unseen.num_designs, self.rng)
         # The state each episode's agent sees: the task features (n = 0), as the environment gives them.
         self.observations = np.asarray(task.task_features(self.tasks.launch[0], self.tasks.target[0]), np.float32)
 
         def misses(actions):
             t = self.tasks
-            flight = learner.fly(unseen, t.design, actions, t.launch[0], t.target[0], config)
+            flight = relabel.fly(unseen, t.design, actions, t.launch[0], t.target[0], config)
             return -task.reward(flight, task.task_features(t.launch[0], t.target[0]))
 
         self._misses = jax.jit(misses)
@@ -139,8 +140,8 @@ class Evaluation:
     def misses(self, actions: np.ndarray) -> np.ndarray:
         """(E,) the miss (metres) of actions (E, 3) in [-1, 1], one per episode."""
         actions = np.asarray(actions, np.float32)
-        if actions.shape != (self.episodes, learner.ACTION_DIM):
-            raise ValueError(f"actions must have shape {(self.episodes, learner.ACTION_DIM)}, got {actions.shape}")
+        if actions.shape != (self.episodes, relabel.ACTION_DIM):
+            raise ValueError(f"actions must have shape {(self.episodes, relabel.ACTION_DIM)}, got {actions.shape}")
         return np.asarray(self._misses(jnp.asarray(actions)))
 
 
@@ -207,7 +208,7 @@ def run_ppt(
 
 def ppt_updates(config: TrainConfig, steps: int) -> int:
     """SAC gradient steps of ppt's first ``steps`` training steps: G per step once the replay holds
-    ``learning_starts`` throws (``ppt.learn.learner.sac_updates`` checks after the step's throws)."""
+    ``learning_starts`` throws (``ppt.learn.updates.sac_updates`` checks after the step's throws)."""
     held = np.arange(1, steps + 1) * config.envs
     return int(np.sum(held >= config.learning_starts)) * config.gradient_steps
 

@@ -5,7 +5,7 @@
 
 Every accuracy figure in ppt is read against the best launch, which knows the plane exactly; an
 agent knows it only from its previous throws. This program plays the controls engineer: on the
-unseen planes and episodes of each ``eval_seed`` (``ppt.learn.learner.evaluation_tasks``, the
+unseen planes and episodes of each ``eval_seed`` (``ppt.learn.evaluation.evaluation_tasks``, the
 episodes ``experiments/results.py`` scores, their first ``--episodes``), throw k of an episode
 (k = 0..history) fits the plane's design to the episode's k previous throws (``ppt.identify``,
 through the simulator), searches the best launch on the fitted plane (``ppt.oracle.best_launch``)
@@ -42,7 +42,7 @@ from ppt import identify as idf
 from ppt import oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
 from ppt.host import run_keys, unseen_fleet
-from ppt.learn import learner, task
+from ppt.learn import evaluation, task
 from ppt.report import write_json
 from ppt.sim.design_model import design_fleet, template_fleet
 from ppt.sim.plane import sample_designs
@@ -314,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         template = template_fleet(config.physics)
         prior = idf.design_prior(config.ranges, fit.prior_samples)
         rng = run_keys(config).evaluation
-        tasks = learner.evaluation_tasks(config, unseen.num_designs, rng)
+        tasks = evaluation.evaluation_tasks(config, unseen.num_designs, rng)
         count = min(episodes, tasks.design.shape[0])
         tasks = tasks.replace(
             design=tasks.design[:count], launch=tasks.launch[:, :count], target=tasks.target[:, :count]

@@ -34,7 +34,7 @@ from sweep import run_sweep
 from ppt import oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
 from ppt.host import run_keys, stage, unseen_fleet
-from ppt.learn import learner
+from ppt.learn import evaluation
 from ppt.learn.config import SETTINGS, ConfigError
 from ppt.report import write_json
 from ppt.versions import versions
@@ -91,8 +91,8 @@ def anatomy(agent: np.ndarray, best: np.ndarray, radius: np.ndarray, agent_launc
 def last_throws(config, state, search: oracle.SearchConfig) -> dict:
     """The agent's and the best launch's last throws on ``config.eval_seed``'s unseen planes."""
     unseen = unseen_fleet(config)
-    tasks = learner.evaluation_tasks(config, unseen.num_designs, run_keys(config).evaluation)
-    rewards, flights, _ = jax.jit(functools.partial(learner.evaluation_flights, config=config))(state, unseen, tasks)
+    tasks = evaluation.evaluation_tasks(config, unseen.num_designs, run_keys(config).evaluation)
+    rewards, flights, _ = jax.jit(functools.partial(evaluation.evaluation_flights, config=config))(state, unseen, tasks)
     last = jax.tree.map(lambda x: x[-1], (tasks.launch, tasks.target))
     found = jax.jit(oracle.best_launch, static_argnums=(4, 5, 6))(
         unseen, tasks.design, *last, config.task.bounds, config.flight, search, jax.random.PRNGKey(0)

@@ -2,7 +2,7 @@
 
     python experiments/oracle_eval.py --setting onestep --preset fast [--search thorough] [--json PATH] [key=value ...]
 
-Rebuilds the evaluation's planes and its exact launches and targets (``ppt.learn.learner.evaluation_tasks``
+Rebuilds the evaluation's planes and its exact launches and targets (``ppt.learn.evaluation.evaluation_tasks``
 with the run's evaluation key, as training's ``evaluate`` draws them) and searches the best launch
 of every throw (``ppt.oracle.best_launch``: grid, CEM, gradient steps, scored like the reward). The
 result is achievable, so it bounds the best miss from above; it is no floor for an agent, which

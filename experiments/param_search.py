@@ -14,7 +14,7 @@ iteration is one throw (stable-baselines3's environment step, a one-step episode
 ``--iterations`` sets ``episodes``; the agent throws only its own plane; and it sees no history,
 because the paper's search ran before its VAE existed (the VAE was pretrained on the range it
 found) and one plane leaves a history nothing to tell apart (so its VAE is never trained:
-``ppt.learn.learner.trains_vae``).
+``ppt.learn.updates.trains_vae``).
 
 Designs come unfiltered (``design_filter`` is what this search informs) from the report's wing-tip
 and winglet z intervals (``REPORT_WING_TIP_Z``, ``REPORT_WINGLET_Z``), the ranges the paper
@@ -56,7 +56,7 @@ from range_search import _spearman, design_parameters  # noqa: E402
 from ppt import oracle  # noqa: E402
 from ppt.config import PRESETS, configure, default_preset, split_overrides, to_dict  # noqa: E402
 from ppt.host import Clock, run_chunks, run_keys, stage, to_host  # noqa: E402
-from ppt.learn import learner  # noqa: E402
+from ppt.learn import evaluation, learner  # noqa: E402
 from ppt.learn.config import ConfigError, TrainConfig  # noqa: E402
 from ppt.sim.model import Fleet, build_fleet  # noqa: E402
 from ppt.sim.plane import REPORT_WING_TIP_Z, REPORT_WINGLET_Z, sample_designs  # noqa: E402
@@ -104,7 +104,7 @@ def programs(config: TrainConfig, axes: Fleet):
     an estimator practising on its agent's own plane."""
     init = jax.vmap(lambda key, fleet: learner.init_state(key, fleet, config, practice=fleet), in_axes=(0, axes))
     chunk = jax.vmap(lambda state, fleet: learner.run_chunk(state, fleet, config, fleet), in_axes=(0, axes))
-    evaluate = jax.vmap(functools.partial(learner.evaluate, config=config), in_axes=(0, axes, None))
+    evaluate = jax.vmap(functools.partial(evaluation.evaluate, config=config), in_axes=(0, axes, None))
     return jax.jit(init), jax.jit(chunk, donate_argnums=0), jax.jit(evaluate)
 
 
@@ -143,8 +143,8 @@ def train_agents(config: TrainConfig, fleet: Fleet, seed: int, clock: Clock, pro
 
 def best_launch_misses(config: TrainConfig, fleet: Fleet, search: oracle.SearchConfig, seed: int = 0) -> np.ndarray:
     """(D, E) the best launch's miss on each design's evaluation throws: the launches and targets
-    that ``learner.evaluate`` draws for a one-design fleet, the same for every design."""
-    tasks = learner.evaluation_tasks(config, 1, run_keys(config).evaluation)  # design (E,) zeros, (1, E, 3)
+    that ``evaluation.evaluate`` draws for a one-design fleet, the same for every design."""
+    tasks = evaluation.evaluation_tasks(config, 1, run_keys(config).evaluation)  # design (E,) zeros, (1, E, 3)
     D, E = fleet.num_designs, tasks.design.shape[0]
     found = jax.jit(oracle.best_launch_episodes, static_argnums=(4, 5, 6))(
         fleet, jnp.repeat(jnp.arange(D, dtype=jnp.int32), E), jnp.tile(tasks.launch, (1, D, 1)),

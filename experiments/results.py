@@ -4,7 +4,7 @@
         history=5 [--preset P] [--search thorough] [--summary docs/results_summary.json] [--json PATH]
 
 Trains the seeds together (``experiments/sweep.py``'s program), then evaluates every seed's final
-agent on each ``eval_seed``'s unseen planes and targets (``ppt.learn.learner.evaluation_tasks``), and
+agent on each ``eval_seed``'s unseen planes and targets (``ppt.learn.evaluation.evaluation_tasks``), and
 searches the best launch for exactly those planes, launch points and targets (``ppt.oracle``), so
 what the planes allow and what the agent learned are told apart. The best launch is an achievable
 miss: it bounds the optimum from above (a finer search can only do better); it is not a floor for
@@ -43,7 +43,7 @@ from sweep import run_sweep
 from ppt import oracle
 from ppt.config import PRESETS, configure, preset, split_overrides, to_dict
 from ppt.host import best_launch_misses, run_keys, stage, unseen_fleet
-from ppt.learn import learner
+from ppt.learn import evaluation
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
 from ppt.report import write_json
 from ppt.sim.model import Fleet
@@ -100,9 +100,9 @@ def plan(config: TrainConfig, seeds: list[int], eval_seeds: list[int], search: s
 
 
 def estimates_program(config: TrainConfig):
-    """The jitted ``ppt.learn.learner.evaluate_estimates`` of stacked seeds' states: per seed, the
+    """The jitted ``ppt.learn.evaluation.evaluate_estimates`` of stacked seeds' states: per seed, the
     rewards (E, T) and the design estimate's squared errors (E, T) of one set of flights."""
-    return jax.jit(jax.vmap(functools.partial(learner.evaluate_estimates, config=config), in_axes=(0, None, None)))
+    return jax.jit(jax.vmap(functools.partial(evaluation.evaluate_estimates, config=config), in_axes=(0, None, None)))
 
 
 REACH = 0.1  # metres: a target the best launch comes this close to counts as reachable
@@ -124,7 +124,7 @@ def evaluation_set(
     if config.estimates:  # the misses and the estimate's errors from the same flights
         rewards, errors = estimates_program(config)(states, unseen, rng)
     else:
-        rewards = jax.jit(jax.vmap(functools.partial(learner.evaluate, config=config), in_axes=(0, None, None)))(
+        rewards = jax.jit(jax.vmap(functools.partial(evaluation.evaluate, config=config), in_axes=(0, None, None)))(
             states, unseen, rng
         )
     miss = -np.asarray(rewards)  # (seeds, E, T)

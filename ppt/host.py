@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ppt import checkpoint, oracle, report
-from ppt.learn import learner, task
+from ppt.learn import bank, evaluation, task
 from ppt.learn import vae as vae_lib
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.sim.model import Fleet, build_fleet
@@ -41,7 +41,7 @@ class RunKeys(NamedTuple):
 
     train_designs: jax.Array
     unseen_designs: jax.Array
-    evaluation: jax.Array  # the evaluation's launches and targets (``ppt.learn.learner.evaluation_tasks``)
+    evaluation: jax.Array  # the evaluation's launches and targets (``ppt.learn.evaluation.evaluation_tasks``)
     practice_designs: jax.Array  # the planes only the estimator throws (``practice_fleet``)
 
 
@@ -190,11 +190,11 @@ def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
 
 def bank_of_throws(
     fleet: Fleet, throws: int, rng: jax.Array, config: TrainConfig, chunk: int = 2048
-) -> learner.PracticeBank:
+) -> bank.PracticeBank:
     """``throws`` throws of every design of ``fleet`` with uniform random actions, simulated about
-    ``chunk`` throws at a time (``learner.simulated_histories``), as a ``learner.PracticeBank``."""
+    ``chunk`` throws at a time (``bank.simulated_histories``), as a ``bank.PracticeBank``."""
     per = max(1, chunk // throws)
-    fly = jax.jit(functools.partial(learner.simulated_histories, config=config))  # a config is not hashable
+    fly = jax.jit(functools.partial(bank.simulated_histories, config=config))  # a config is not hashable
     trajectories, masks, actions = [], [], []
     for i, start in enumerate(range(0, fleet.num_designs, per)):
         design = jnp.arange(start, min(fleet.num_designs, start + per), dtype=jnp.int32)
@@ -204,7 +204,7 @@ def bank_of_throws(
         trajectories.append(np.asarray(trajectory))
         masks.append(np.asarray(mask))
         actions.append(np.asarray(action))
-    return learner.PracticeBank(
+    return bank.PracticeBank(
         trajectory=jnp.asarray(np.concatenate(trajectories)),
         mask=jnp.asarray(np.concatenate(masks)),
         action=jnp.asarray(np.concatenate(actions)),
@@ -237,7 +237,7 @@ def evaluation_best_launch(
     """The best launch found on exactly the episodes an evaluation with ``rng`` throws on
     ``fleet``, fields (T, E, ...): an achievable miss, beside which the agent's tells learning
     from reach. ``seed`` is the search's (CEM's)."""
-    tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
+    tasks = evaluation.evaluation_tasks(config, fleet.num_designs, rng)
     return jax.jit(oracle.best_launch_episodes, static_argnums=(4, 5, 6))(
         fleet, tasks.design, tasks.launch, tasks.target, config.task.bounds, config.flight, search,
         jax.random.PRNGKey(seed),
@@ -270,7 +270,7 @@ def best_launch_key(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: o
     the episodes' designs, launch points and targets, the task's bounds, the flight, the physics and
     the search, and the kind of device that searches (another rounds differently); a run that
     differs only in its training shares it."""
-    tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
+    tasks = evaluation.evaluation_tasks(config, fleet.num_designs, rng)
     digest = hashlib.sha256()
     for leaf in jax.tree.leaves((fleet, tasks)):
         array = np.asarray(leaf)

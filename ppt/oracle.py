@@ -286,7 +286,7 @@ def best_launch_episodes(
     rng: jax.Array,
 ) -> BestLaunch:
     """``best_launch`` of evaluation episodes: design (E,), launch and target (T, E, 3) -> fields
-    (T, E, ...), every throw of every episode as one search (``ppt.learn.learner.evaluation_tasks``)."""
+    (T, E, ...), every throw of every episode as one search (``ppt.learn.evaluation.evaluation_tasks``)."""
     throws = launch.shape[0]
     found = best_launch(
         fleet, jnp.tile(design, throws), launch.reshape(-1, 3), target.reshape(-1, 3), bounds, flight, config, rng

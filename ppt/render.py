@@ -1,7 +1,7 @@
 """Videos of throws with MuJoCo's own renderer, headless: ``python -m ppt.render RUN_FOLDER``.
 
 A run's clip shows its trained policy's last throw of a few evaluation episodes on each of a few
-unseen planes (``ppt.learn.learner.evaluation_tasks``: the planes and targets the run was scored on). The
+unseen planes (``ppt.learn.evaluation.evaluation_tasks``: the planes and targets the run was scored on). The
 plane is its MuJoCo model with the free joint at the recorded position and quaternion, interpolated
 to the frame rate; the target is a red ball on a pole, the path flown so far a line with its shadow
 on the ground, and the camera looks from behind the throw, above and a little to its side, as
@@ -35,7 +35,7 @@ from ppt import checkpoint
 from ppt.checkpoint import checkpoints
 from ppt.config import from_dict
 from ppt.host import build_fleets, practice_source, run_keys, stage
-from ppt.learn import learner
+from ppt.learn import evaluation, learner, updates
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.sim.model import Fleet, build_spec
 from ppt.sim.plane import base_design
@@ -363,20 +363,20 @@ def clip_episodes(num_designs: int, episodes: int, planes: int, targets: int) ->
     )
 
 
-def take_episodes(tasks: learner.EvalTasks, episodes: np.ndarray) -> learner.EvalTasks:
-    return learner.EvalTasks(design=tasks.design[episodes], launch=tasks.launch[:, episodes],
+def take_episodes(tasks: evaluation.EvalTasks, episodes: np.ndarray) -> evaluation.EvalTasks:
+    return evaluation.EvalTasks(design=tasks.design[episodes], launch=tasks.launch[:, episodes],
                              target=tasks.target[:, episodes])  # fmt: skip
 
 
 def policy_shots(
-    config: TrainConfig, state: learner.TrainState, fleet: Fleet, rng: jax.Array, planes: int = 3, targets: int = 2
+    config: TrainConfig, state: updates.TrainState, fleet: Fleet, rng: jax.Array, planes: int = 3, targets: int = 2
 ) -> list[Shot]:
     """The last throw (the one with the full history) of ``targets`` evaluation episodes on each of
     the first ``planes`` designs of ``fleet``, evaluated with ``rng`` as the run's evaluation is."""
-    tasks = learner.evaluation_tasks(config, fleet.num_designs, rng)
+    tasks = evaluation.evaluation_tasks(config, fleet.num_designs, rng)
     chosen = clip_episodes(fleet.num_designs, tasks.design.shape[0], planes, targets)
     tasks = take_episodes(tasks, chosen)
-    _, flights, _ = jax.jit(functools.partial(learner.evaluation_flights, config=config))(state, fleet, tasks)
+    _, flights, _ = jax.jit(functools.partial(evaluation.evaluation_flights, config=config))(state, fleet, tasks)
     last = jax.tree.map(lambda x: np.asarray(x[-1]), flights)
     return [
         flight_shot(last, e, d, tasks.target[-1, e], config.flight, config.physics.timestep,
@@ -405,7 +405,7 @@ def clip_after_training(config: TrainConfig, state, fleet: Fleet, rng: jax.Array
         return None
 
 
-def load_run(run_dir: Path) -> tuple[TrainConfig, learner.TrainState, Fleet]:
+def load_run(run_dir: Path) -> tuple[TrainConfig, updates.TrainState, Fleet]:
     """A run folder's config, its latest checkpoint's state and its unseen planes, rebuilt as
     ``python -m ppt.train --resume`` rebuilds them (nothing in the folder changes)."""
     run_dir = Path(run_dir)

@@ -51,7 +51,8 @@ from ppt.host import (
     truncate_csv,
 )
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
-from ppt.learn.learner import Trainer, TrainState, make_train
+from ppt.learn.learner import Trainer, make_train
+from ppt.learn.updates import TrainState
 from ppt.sim.model import Fleet
 from ppt.versions import versions
 

@@ -16,7 +16,8 @@ import pytest
 
 from ppt.config import configure
 from ppt.host import sample_plane_sets
-from ppt.learn import learner, sac
+from ppt.learn import relabel, sac, updates
+from ppt.learn.evaluation import evaluate
 from ppt.sim.model import build_fleet
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,12 +85,12 @@ def test_evaluation_scores_actions_as_ppt_evaluates_its_agent():
     unseen = build_fleet(sample_plane_sets(config)[1], config.physics)
     evaluation = baselines.Evaluation(config, unseen)
     assert evaluation.episodes == config.eval_episodes and evaluation.observations.shape == (config.eval_episodes, 6)
-    agent = jax.jit(sac.init, static_argnums=(1, 2, 3))(jax.random.PRNGKey(0), 6, learner.ACTION_DIM, config.sac)
+    agent = jax.jit(sac.init, static_argnums=(1, 2, 3))(jax.random.PRNGKey(0), 6, relabel.ACTION_DIM, config.sac)
     # With n = 0 an evaluation reads only the agent of a train state (no VAE, no replay): the rest stays empty.
-    state = learner.TrainState(
+    state = updates.TrainState(
         sac=agent, **dict.fromkeys(("vae", "replay", "plane_store", "envs", "rng", "step", "vae_updates"))
     )
-    own = -np.asarray(jax.jit(functools.partial(learner.evaluate, config=config))(state, unseen, evaluation.rng))[:, -1]
+    own = -np.asarray(jax.jit(functools.partial(evaluate, config=config))(state, unseen, evaluation.rng))[:, -1]
     actions = np.asarray(sac.act(agent, evaluation.observations, None, config.sac))
     np.testing.assert_allclose(evaluation.misses(actions), own, rtol=1e-5)
     assert not np.allclose(evaluation.misses(-actions), own)  # the actions matter

@@ -23,7 +23,7 @@ from gymnasium.vector import AutoresetMode
 import ppt.envs  # noqa: F401  (registers the environments)
 from ppt import checkpoint
 from ppt.envs import core
-from ppt.learn import learner, task
+from ppt.learn import observation, task, updates
 from ppt.learn import replay as rb
 from ppt.learn import vae as vae_lib
 from ppt.learn.vae import VAEConfig
@@ -94,7 +94,7 @@ def remember(replay: rb.Replay, store: jax.Array, design: jax.Array, throw: dict
         replay, zeros, zeros, jnp.zeros((1, 3)), jnp.zeros(1), jnp.ones(1, bool), store[design][None],
         throw["trajectory"][None], throw["mask"][None],
     )  # fmt: skip
-    return replay, learner.push_store(store, design[None], ids)
+    return replay, updates.push_store(store, design[None], ids)
 
 
 def assert_reward_is_the_miss(reward: float, throw: dict) -> None:
@@ -114,7 +114,7 @@ def test_onestep_sees_what_the_learner_sees(vae_path):
     config, vae_state = env.setup.config, env.setup.vae
     replay = rb.init(16, N, 3, 8, 10)
     store = jnp.full((config.designs, N), rb.MISSING, jnp.int32)
-    latents = jax.jit(lambda replay, ids: learner.throw_features(vae_state, *rb.lookup(replay, ids), config))
+    latents = jax.jit(lambda replay, ids: observation.throw_features(vae_state, *rb.lookup(replay, ids), config))
     features = jax.jit(task.task_features)
     rng = np.random.default_rng(0)
     first, info = env.reset(seed=0)

@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 import param_search  # noqa: E402
 
 from ppt.host import Clock, run_keys  # noqa: E402
-from ppt.learn import learner, task  # noqa: E402
+from ppt.learn import learner, observation, task  # noqa: E402
 from ppt.sim.model import build_fleet  # noqa: E402
 from ppt.sim.plane import REPORT_WING_TIP_Z, sample_designs, vertex_index  # noqa: E402
 
@@ -58,7 +58,7 @@ def test_script_writes_a_row_per_design_beside_its_best_launch(tmp_path):
 def test_swapping_the_designs_swaps_the_agents():
     config = param_search.agent_config("tiny", 16, [])
     assert (config.designs, config.history, config.setting) == (1, 0, "onestep")
-    assert learner.obs_dim(config) == task.TASK_FEATURES  # the agent sees no history
+    assert observation.obs_dim(config) == task.TASK_FEATURES  # the agent sees no history
     fleet = _fleet(config)
     _, rewards, _ = param_search.train_agents(config, fleet, 0, Clock(), progress=False)
     _, swapped, _ = param_search.train_agents(config, fleet.take(jnp.array([1, 0])), 0, Clock(), progress=False)

@@ -18,7 +18,7 @@ import pytest
 from ppt import render
 from ppt.config import override, preset
 from ppt.host import build_fleets, run_keys
-from ppt.learn import learner
+from ppt.learn import evaluation, learner
 from ppt.sim.model import build_fleet, build_mj_model
 from ppt.sim.plane import DesignRanges, PlaneDesign, sample_designs
 
@@ -169,10 +169,10 @@ def test_the_policys_filmed_throws_are_the_evaluations(tmp_path):
     fleets = build_fleets(config)
     trainer = learner.make_train(config, fleets[0])
     state, rng = jax.jit(trainer.init)(jax.random.PRNGKey(0)), run_keys(config).evaluation
-    tasks = learner.evaluation_tasks(config, fleets[1].num_designs, rng)
+    tasks = evaluation.evaluation_tasks(config, fleets[1].num_designs, rng)
     chosen = render.clip_episodes(fleets[1].num_designs, tasks.design.shape[0], planes=3, targets=2)
     assert chosen.tolist() == [0, 2, 1, 3]  # both unseen planes, two episodes each
-    _, flights, _ = jax.jit(functools.partial(learner.evaluation_flights, config=config))(
+    _, flights, _ = jax.jit(functools.partial(evaluation.evaluation_flights, config=config))(
         state, fleets[1], render.take_episodes(tasks, chosen)
     )  # the chosen episodes alone fly as they do within the whole evaluation
     rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], rng))

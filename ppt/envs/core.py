@@ -3,7 +3,7 @@
 Every environment's state is an ``EnvState`` with a leading axis of B environments: Gymnasium's
 single environment is a batch of one, its vector environment a batch of N thrown in one call of
 the simulator, and Brax's environment a batch of one under Brax's own ``vmap``. The task is ppt's
-own: each piece calls the learner's function for it (``ppt.learn.learner.new_envs`` for an episode's
+own: each piece calls the learner's function for it (``ppt.learn.updates.new_envs`` for an episode's
 plane and targets, ``fly`` for the throw, ``encode_available`` for the history latents), so an
 environment sees exactly what the learner's agent sees.
 
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ppt import host
-from ppt.learn import learner
+from ppt.learn import observation, relabel, updates
 from ppt.learn import task as ppt_task
 from ppt.learn import vae as vae_lib
 from ppt.learn.config import TrainConfig
@@ -34,7 +34,7 @@ from ppt.sim.model import Fleet, PhysicsConfig, build_fleet
 from ppt.sim.plane import DesignRanges, PlaneDesign
 from ppt.sim.throw import TRAJECTORY_FEATURES, Flight, FlightConfig
 
-ACTION_DIM = learner.ACTION_DIM
+ACTION_DIM = relabel.ACTION_DIM
 PLANES = ("train", "unseen")
 
 
@@ -180,10 +180,10 @@ def _select(where: jax.Array, new, old):
     return jax.tree.map(pick, new, old)
 
 
-def _draw(spec: Spec, keys: jax.Array, episode: jax.Array) -> learner.Envs:
+def _draw(spec: Spec, keys: jax.Array, episode: jax.Array) -> updates.Envs:
     """The learner's new environment of round ``episode`` for each key (B, 2): fields (B, ...)."""
     config = spec.learner_config()
-    fresh = jax.vmap(lambda k, e: learner.new_envs(k, config, e))(keys, episode)
+    fresh = jax.vmap(lambda k, e: updates.new_envs(k, config, e))(keys, episode)
     return jax.tree.map(lambda x: x[:, 0], fresh)
 
 
@@ -231,7 +231,7 @@ def observe(spec: Spec, state: EnvState, vae: vae_lib.VAEState | None) -> jax.Ar
         return features
     if vae is None:
         return {"task": features, "trajectory": trajectory, "mask": mask}
-    latents = learner.encode_available(vae, trajectory, mask, available, spec.learner_config())
+    latents = observation.encode_available(vae, trajectory, mask, available, spec.learner_config())
     return ppt_task.observation(features, latents)
 
 
@@ -252,7 +252,7 @@ def step(
     ``advance_envs``). Returns the state, the flight, the reward (B,) (``ppt.learn.task.reward``) and
     whether the episode ended (B,)."""
     config = spec.learner_config()
-    flight = learner.fly(fleet, state.design, action, state.launch, state.target, config)
+    flight = relabel.fly(fleet, state.design, action, state.launch, state.target, config)
     reward = ppt_task.reward(flight, ppt_task.task_features(state.launch, state.target))
     split = jax.vmap(jax.random.split)(state.key)
     fresh = _draw(spec, split[:, 0], state.episode)

@@ -60,7 +60,7 @@ class TrainConfig:
       uniform random actions come first.
     vae_update_every: k; the VAE takes an Adam step on every k consecutive throws' trajectories.
     relabel: the fraction of every SAC batch whose targets are redrawn from the task's target
-      distribution, each reward recomputed from the stored trajectory (``ppt.learn.learner.relabel``;
+      distribution, each reward recomputed from the stored trajectory (``ppt.learn.relabel.relabel``;
       0: the paper). A throw's flight does not depend on its target, so one throw tells how well its
       launch would have served any target: hindsight relabelling, exact up to the record interval.
     action_frame: ``world`` (the paper: the launch yaw and the state's direction as they are) or
@@ -76,7 +76,7 @@ class TrainConfig:
       each throw by its own miss: the agent aims every throw as well as its history allows,
       rather than valuing what a throw will tell the ones after it.
     bank_share: the share of every SAC batch made of the estimator's bank of random launches
-      (``estimator.source=bank``; ``ppt.learn.learner.bank_transitions``; in multistep with ``critic=miss``), each aimed at
+      (``estimator.source=bank``; ``ppt.learn.bank.bank_transitions``; in multistep with ``critic=miss``), each aimed at
       a target of the task's distribution with a uniform yaw, its state read from other throws of
       its plane: the critics learn launches across the whole action box, not only the policy's,
       so that a search on them (``refine_steps``, ``fit_steps``) meets fewer launches they never

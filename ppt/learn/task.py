@@ -10,7 +10,7 @@ State: ``(z_initial, z_target, d, v, z_1..z_n)``. The paper normalizes ``v = tar
 so ``v`` keeps its signs and ``|v|_1 = 1``. Missing latents (fewer than n previous throws) are 0.
 
 What else the state may tell of the plane (``TrainConfig.identity``): the paper's VAE latents of
-previous throws (``ppt.learn.learner``), or a trivial summary of each (``throw_summary``), or the
+previous throws (``ppt.learn.observation``), or a trivial summary of each (``throw_summary``), or the
 design itself (``design_parameters``).
 
 Reward: minus the minimal distance between the plane's COM and the target over the flight. A

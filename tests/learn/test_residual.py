@@ -6,7 +6,7 @@ import numpy as np
 
 from ppt.config import override, preset
 from ppt.host import build_fleets
-from ppt.learn import learner, residual, sac, task
+from ppt.learn import learner, observation, relabel, residual, sac, task
 from ppt.learn.config import FITTED_IDENTITIES
 from ppt.learn.residual import PRIOR_WEIGHT, Previous
 
@@ -25,7 +25,7 @@ def _throws():
     target = task.sample_targets(jax.random.PRNGKey(2), COUNT, config.task)
     turn = np.radians(40.0)
     rotate = np.array([[np.cos(turn), -np.sin(turn), 0], [np.sin(turn), np.cos(turn), 0], [0, 0, 1]], np.float32)
-    fly = jax.jit(functools.partial(learner.fly, config=config))
+    fly = jax.jit(functools.partial(relabel.fly, config=config))
     one, other = fly(fleet, design, action, launch, target), fly(fleet, design, action, launch, target @ rotate.T)
     return config, action, launch, target, target @ rotate.T, one, other
 
@@ -69,8 +69,8 @@ def test_the_correction_is_the_previous_throws_residuals_weighted_by_pitch_and_s
     and speed, over the weights plus ``PRIOR_WEIGHT``; nothing where no throw is held."""
     config, action, launch, target, turned_target, one, other = _throws()
     config = override(config, ["residual_width=0.3"])
-    obs_dim = learner.obs_dim(config)
-    agent = sac.init(jax.random.PRNGKey(3), obs_dim, learner.ACTION_DIM, config.sac, learner.MISS_DIM)
+    obs_dim = observation.obs_dim(config)
+    agent = sac.init(jax.random.PRNGKey(3), obs_dim, relabel.ACTION_DIM, config.sac, learner.MISS_DIM)
     obs = jax.random.normal(jax.random.PRNGKey(4), (COUNT, obs_dim))
     second = action.at[:, 0].add(0.2)  # a second previous throw of another pitch (on the other path)
     available = np.array([[True, True], [True, False], [False, True], [False, False], [True, True], [True, True]])
@@ -106,8 +106,8 @@ def _fit_case():
     """A random outcome critic, states (N, O) and two previous throws per state (N, 2, A), some not
     held, whose outcomes (N, 2, K) are the critic's own for the same states of other planes."""
     config = override(preset("tiny", "onestep"), ["identity=estimate", "critic=miss", "fit_steps=1"])
-    obs_dim, part = learner.obs_dim(config), task.design_slice(config.ranges)
-    agent = sac.init(jax.random.PRNGKey(3), obs_dim, learner.ACTION_DIM, config.sac, learner.MISS_DIM)
+    obs_dim, part = observation.obs_dim(config), task.design_slice(config.ranges)
+    agent = sac.init(jax.random.PRNGKey(3), obs_dim, relabel.ACTION_DIM, config.sac, learner.MISS_DIM)
     obs = jax.random.uniform(jax.random.PRNGKey(4), (COUNT, obs_dim), minval=-0.5, maxval=0.5)
     tried = jax.random.uniform(jax.random.PRNGKey(5), (COUNT, 2, 3), minval=-0.8, maxval=0.8)
     shift = jax.random.uniform(jax.random.PRNGKey(6), (COUNT, part.stop - part.start), minval=-0.3, maxval=0.3)
@@ -129,7 +129,7 @@ def test_a_step_of_the_planes_fit_solves_the_ridge_regression_of_the_held_throws
     config, part, agent, obs, tried, actual, available = _fit_case()
     for identity in FITTED_IDENTITIES:  # the design parameters the replay stores, after the task features
         stored = override(config, [f"identity={identity}"])
-        assert part == slice(task.TASK_FEATURES, learner.task_dim(stored))
+        assert part == slice(task.TASK_FEATURES, observation.task_dim(stored))
         assert part.stop - part.start == task.design_parameters(jnp.zeros((10, 3)), stored.ranges).shape[-1]
     config = override(config, ["fit_prior=0.3"])
     got = np.asarray(residual.fit_plane(agent, obs, tried, actual, available, config))
