@@ -38,12 +38,16 @@ import test_selection  # tools/, beside this script
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / ".cache" / "mutation"
 HTTP_LIMIT = 300.0  # seconds: the HTTP distributor's request limit (aiohttp's default), one mutant's whole test
+LEARNER_TESTS = " ".join(
+    f"tests/learn/test_{name}.py" for name in ("observation", "relabel", "bank", "updates", "evaluation", "learner")
+)
 # Each module's tests: one file, or several separated by spaces.
 MODULES = {
     "replay": "tests/learn/test_replay.py",
     "task": "tests/learn/test_task.py",
     "sac": "tests/learn/test_sac.py",
-    "learner": "tests/learn/test_learner.py",
+    # learner.py's pieces, split into modules of one job each: their tests reach one another's code.
+    **dict.fromkeys(("observation", "relabel", "bank", "updates", "evaluation", "learner"), LEARNER_TESTS),
     "residual": "tests/learn/test_residual.py",
     "vae": "tests/learn/test_vae.py",
     "oracle": "tests/test_oracle.py",
