@@ -60,7 +60,8 @@ def test_reached_is_the_first_point_at_or_below_the_threshold():
 def test_brax_trains_with_ppts_sizes():
     config = configure("cpu", "onestep", ["history=0"])
     got = baselines.brax_settings(config, evals=7)
-    assert (got["num_envs"], got["grad_updates_per_step"], got["batch_size"]) == (64, 16, 256)  # per step, as ppt's
+    per_step = (config.envs, config.gradient_steps, config.sac.batch_size)  # per step, as ppt's
+    assert (got["num_envs"], got["grad_updates_per_step"], got["batch_size"]) == per_step == (64, 32, 256)
     assert (got["num_timesteps"], got["episode_length"], got["min_replay_size"]) == (config.throws, 1, 100)
     assert got["max_replay_size"] == config.throws and got["hidden_layer_sizes"] == (256, 256)
     assert (got["learning_rate"], got["discounting"], got["tau"]) == (1e-3, 0.99, 0.005)  # the cpu preset's
@@ -75,8 +76,8 @@ def test_stopwatch_leaves_out_paused_time():
 
 
 def test_ppt_gradient_steps_count_from_learning_starts():
-    config = configure("cpu", "onestep", ["history=0"])  # 64 planes a step, 16 gradient steps, learning starts 100
-    assert [baselines.ppt_updates(config, s) for s in (0, 1, 2, 3)] == [0, 0, 16, 32]
+    config = configure("cpu", "onestep", ["history=0"])  # 64 planes a step, 32 gradient steps, learning starts 100
+    assert [baselines.ppt_updates(config, s) for s in (0, 1, 2, 3)] == [0, 0, 32, 64]
 
 
 def test_evaluation_scores_actions_as_ppt_evaluates_its_agent():

@@ -20,7 +20,7 @@ from ppt import train as train_module
 from ppt.config import from_dict, override, preset
 from ppt.host import SPLITS, run_keys, sample_plane_sets, unseen_fleet
 from ppt.learn.config import ConfigError
-from ppt.train import checkpoints, main
+from ppt.train import checkpoints, main, resume_command
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--preset", "tiny", "--no-progress", "episodes=12"]  # 18 steps: 9 chunks, a checkpoint each
@@ -203,7 +203,7 @@ def test_ctrl_c_before_the_first_checkpoint_says_one_line_and_resume_completes(s
     err = proc.stderr.read().strip()
     assert proc.wait() == 130 and not checkpoints(run)
     assert err.splitlines() == [
-        f"interrupted; continue from step 0 (no checkpoint yet) with: python -m ppt.train --resume {run}"
+        f"interrupted; continue from step 0 (no checkpoint yet) with: {resume_command(run)}"  # the same interpreter
     ]
     assert WARP not in "".join(out) + err
     _run(["--resume", str(run), *QUIET])
