@@ -1,3 +1,5 @@
+import inspect
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,6 +58,11 @@ def test_segment_distance_is_exact_for_a_straight_line():
     assert float(segment_distance(points, mask, jnp.array([1.5, 0.4, 0.0]))) == np.float32(0.4)
     # The last segment is masked: beyond x = 2 the distance is to the point (2, 0, 0).
     np.testing.assert_allclose(float(segment_distance(points, mask, jnp.array([3.0, 0.0, 0.0]))), 1.0, rtol=1e-6)
+    # Segments of length 2 and 0.5: the foot of the perpendicular is found on each, not only on unit ones.
+    points = jnp.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 0.5, 0.0]])
+    mask = jnp.ones(3, bool)
+    np.testing.assert_allclose(float(segment_distance(points, mask, jnp.array([0.5, -0.3, 0.0]))), 0.3, rtol=1e-6)
+    np.testing.assert_allclose(float(segment_distance(points, mask, jnp.array([2.4, 0.25, 0.0]))), 0.4, rtol=1e-6)
 
 
 def test_best_miss_throws_within_the_given_bounds(fleet):
@@ -219,6 +226,14 @@ def test_episodes_search_every_throw_of_every_episode_on_its_own_plane():
         np.testing.assert_allclose(flown, found.miss[t], atol=1e-4)
     assert np.all(np.asarray(found.miss) <= np.asarray(found.grid_miss))
     assert _in_bounds(found.action, BOUNDS)
+
+
+def test_the_design_filter_draws_as_the_recorded_runs_did():
+    """Which designs a filtered run gets depends on how many candidates and targets each batch
+    draws: other defaults would give recorded runs other planes."""
+    defaults = {k: v.default for k, v in inspect.signature(oracle.usable_designs).parameters.items()}
+    assert (defaults["targets"], defaults["candidates"], defaults["max_candidates"]) == (32, 16, 4096)
+    assert defaults["progress"] is False
 
 
 def test_the_search_presets_are_the_ones_the_recorded_results_used():
