@@ -96,12 +96,16 @@ class Runner:
 
     def __init__(self, config: TrainConfig, run_dir: Path, trainer: Trainer, fleets: tuple[Fleet, Fleet]):
         self.config, self.run_dir, self.trainer, self.fleets = config, Path(run_dir), trainer, fleets
-        # an evaluation flies the first eval_designs planes of a fleet: the training store cut to them
-        # has the unseen fleet's shapes, so one compiled evaluation serves both splits
-        evaluated = jnp.arange(min(fleets[0].num_designs, config.eval_designs))
-        self.eval_fleets = (fleets[0].take(evaluated), fleets[1])
         self.eval_rng = run_keys(config).evaluation
         self.clock = Clock()
+
+    @functools.cached_property
+    def eval_fleets(self) -> tuple[Fleet, Fleet]:
+        """The fleets an evaluation flies: an evaluation flies a fleet's first ``eval_designs`` planes,
+        so the training store cut to them has the unseen fleet's shapes and one compiled evaluation
+        serves both splits."""
+        evaluated = jnp.arange(min(self.fleets[0].num_designs, self.config.eval_designs))
+        return self.fleets[0].take(evaluated), self.fleets[1]
 
     def save(self, state: TrainState, step: int) -> None:
         """Checkpoint ``step`` and drop those beyond ``keep_checkpoints``; a Ctrl-C meanwhile stops

@@ -179,7 +179,9 @@ def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_eva
     )
 
 
-@pytest.mark.parametrize("setting", ["onestep", "multistep"])
+@pytest.mark.parametrize(  # a group per setting: the multistep run is test_evaluation's too, trained once
+    "setting", [pytest.param(s, marks=pytest.mark.xdist_group(f"tiny_learner_{s}")) for s in ("onestep", "multistep")]
+)
 def test_the_default_learners_state_holds_the_estimate_and_the_latents(setting):
     """``vae+estimate``: the task features, the estimator's reading of the history, the share held,
     then the VAE's latent of each previous throw; the VAE learns, the critics regress miss vectors
