@@ -23,6 +23,10 @@ def _launches(key, planes: int, throws: int):
     return jax.tree.map(lambda x: x.reshape(planes, throws, *x.shape[1:]), launch)
 
 
+# one worker for the file: the planted planes' fit is its module fixture, compiled once (make test)
+pytestmark = pytest.mark.xdist_group("identify")
+
+
 @pytest.fixture(scope="module")
 def planted():
     """Two planted planes, 5 noiseless throws each; the second plane's throws are withheld."""
