@@ -95,15 +95,6 @@ def action_grid(bounds: ActionBounds, shape: tuple[int, int, int] = (14, 19, 13)
     return jnp.asarray(np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1), jnp.float32)
 
 
-def segment_distance(points: jax.Array, mask: jax.Array, target: jax.Array) -> jax.Array:
-    """Min distance (...) from target (3,) to the polyline points (..., T, 3) over valid segments."""
-    a, b = points[..., :-1, :], points[..., 1:, :]
-    ab = b - a
-    t = jnp.clip(jnp.sum((target - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    d = jnp.linalg.norm(a + t[..., None] * ab - target, axis=-1)
-    return jnp.min(jnp.where(mask[..., 1:], d, jnp.inf), axis=-1)
-
-
 def launch_miss(
     fleet: Fleet,
     design: jax.Array,
@@ -141,7 +132,7 @@ def best_miss(
     ``actions`` must lie in ``bounds`` (``action_grid(bounds, ...)``): launches are clipped to them.
     """
     points, mask = grid_flights(fleet, actions, launch, bounds, flight)
-    return jax.vmap(lambda tg: jnp.min(segment_distance(points, mask, tg), axis=1), out_axes=1)(targets)
+    return jax.vmap(lambda tg: jnp.min(task.path_distance(points, mask, tg), axis=1), out_axes=1)(targets)
 
 
 def grid_launch(
@@ -166,7 +157,7 @@ def grid_launch(
     def one(pair):
         d, shift, goal = pair
         path = points[d] + shift
-        return segment_distance(path, mask[d] & (path[..., 2] >= 0), goal)  # (G,)
+        return task.path_distance(path, mask[d] & (path[..., 2] >= 0), goal)  # (G,)
 
     chunk = max(1, DISTANCE_CHUNK // (actions.shape[0] * points.shape[2]))
     distance = jax.lax.map(one, (design, launch - top, target), batch_size=min(chunk, design.shape[0]))

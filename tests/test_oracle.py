@@ -16,7 +16,6 @@ from ppt.oracle import (
     cem,
     gradient_descent,
     launch_miss,
-    segment_distance,
 )
 from ppt.sim.model import PhysicsConfig, build_fleet
 from ppt.sim.plane import DesignRanges, base_design, sample_designs
@@ -50,19 +49,6 @@ def planted(fleet):
 def search(fleet, target, seed=0):
     run = jax.jit(best_launch, static_argnums=(4, 5, 6))
     return run(fleet, DESIGN, LAUNCH, target, BOUNDS, FLIGHT, SEARCH, jax.random.PRNGKey(seed))
-
-
-def test_segment_distance_is_exact_for_a_straight_line():
-    points = jnp.stack([jnp.linspace(0, 3, 4), jnp.zeros(4), jnp.zeros(4)], axis=-1)
-    mask = jnp.array([True, True, True, False])
-    assert float(segment_distance(points, mask, jnp.array([1.5, 0.4, 0.0]))) == np.float32(0.4)
-    # The last segment is masked: beyond x = 2 the distance is to the point (2, 0, 0).
-    np.testing.assert_allclose(float(segment_distance(points, mask, jnp.array([3.0, 0.0, 0.0]))), 1.0, rtol=1e-6)
-    # Segments of length 2 and 0.5: the foot of the perpendicular is found on each, not only on unit ones.
-    points = jnp.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 0.5, 0.0]])
-    mask = jnp.ones(3, bool)
-    np.testing.assert_allclose(float(segment_distance(points, mask, jnp.array([0.5, -0.3, 0.0]))), 0.3, rtol=1e-6)
-    np.testing.assert_allclose(float(segment_distance(points, mask, jnp.array([2.4, 0.25, 0.0]))), 0.4, rtol=1e-6)
 
 
 def test_best_miss_throws_within_the_given_bounds(fleet):

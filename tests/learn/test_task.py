@@ -221,3 +221,17 @@ def test_the_bearing_is_the_targets_draw_angle_and_the_target_frame_ignores_it()
     ahead = np.stack([np.zeros(256), np.hypot(targets[:, 0], targets[:, 1]), targets[:, 2]], axis=-1)
     np.testing.assert_allclose(task.task_features(launch, ahead), framed, atol=1e-5)  # as if dead ahead
     assert np.abs(np.asarray(task.task_features(launch, turned))[:, 3:] - framed[:, 3:]).max() > 0.5
+
+
+def test_path_distance_finds_the_foot_on_segments_of_any_length():
+    """The best-launch search scores its grid with this distance too (``ppt.oracle``)."""
+    points = jnp.stack([jnp.linspace(0, 3, 4), jnp.zeros(4), jnp.zeros(4)], axis=-1)
+    mask = jnp.array([True, True, True, False])
+    assert float(task.path_distance(points, mask, jnp.array([1.5, 0.4, 0.0]))) == np.float32(0.4)
+    # The last segment is masked: beyond x = 2 the distance is to the point (2, 0, 0).
+    np.testing.assert_allclose(float(task.path_distance(points, mask, jnp.array([3.0, 0.0, 0.0]))), 1.0, rtol=1e-6)
+    # Segments of length 2 and 0.5: the foot of the perpendicular is found on each, not only on unit ones.
+    points = jnp.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 0.5, 0.0]])
+    mask = jnp.ones(3, bool)
+    np.testing.assert_allclose(float(task.path_distance(points, mask, jnp.array([0.5, -0.3, 0.0]))), 0.3, rtol=1e-6)
+    np.testing.assert_allclose(float(task.path_distance(points, mask, jnp.array([2.4, 0.25, 0.0]))), 0.4, rtol=1e-6)
