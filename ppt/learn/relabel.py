@@ -107,8 +107,8 @@ def frame_yaw(trajectory: jax.Array, launch: jax.Array, target: jax.Array, confi
     yaw = jnp.rad2deg(launch_heading(trajectory))
     if config.action_frame == "target":
         yaw = yaw - task.bearing(launch, target)
-    low, high = config.task.bounds.yaw
-    return 2.0 * (yaw - low) / (high - low) - 1.0
+    physical = jnp.stack([jnp.zeros_like(yaw), yaw, jnp.zeros_like(yaw)], axis=-1)  # pitch and speed unread
+    return task.action_of(physical, config.task.bounds)[..., 1]
 
 
 def fly(fleet: Fleet, design, action, launch, target, config: TrainConfig) -> Flight:

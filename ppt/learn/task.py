@@ -139,6 +139,13 @@ def scale_action(action: jax.Array, bounds: ActionBounds) -> jax.Array:
     return low + (jnp.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
 
 
+def action_of(physical: jax.Array, bounds: ActionBounds) -> jax.Array:
+    """``scale_action`` undone: pitch (deg), yaw (deg), speed (m/s) (..., 3) -> actions, [-1, 1] inside
+    the bounds and beyond them outside (not clipped: a launch no action reaches reads as such)."""
+    low, high = jnp.asarray(bounds.low, physical.dtype), jnp.asarray(bounds.high, physical.dtype)
+    return 2.0 * (physical - low) / (high - low) - 1.0
+
+
 def world_action(
     action: jax.Array, launch: jax.Array, target: jax.Array, bounds: ActionBounds, frame: str
 ) -> jax.Array:

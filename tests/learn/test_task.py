@@ -235,3 +235,11 @@ def test_path_distance_finds_the_foot_on_segments_of_any_length():
     mask = jnp.ones(3, bool)
     np.testing.assert_allclose(float(task.path_distance(points, mask, jnp.array([0.5, -0.3, 0.0]))), 0.3, rtol=1e-6)
     np.testing.assert_allclose(float(task.path_distance(points, mask, jnp.array([2.4, 0.25, 0.0]))), 0.4, rtol=1e-6)
+
+
+def test_action_of_undoes_scale_action_and_reads_launches_beyond_the_bounds():
+    bounds = ActionBounds()
+    action = jnp.array([[-1.0, 0.0, 1.0], [0.3, -0.7, 0.1]])
+    np.testing.assert_allclose(task.action_of(task.scale_action(action, bounds), bounds), action, atol=1e-6)
+    beyond = task.action_of(jnp.array([[0.0, 2 * bounds.yaw[1], 0.0]]), bounds)  # twice the widest yaw
+    np.testing.assert_allclose(beyond[0, 1], 2.0, rtol=1e-6)  # 90 deg of -45..45 reads as 2
