@@ -25,6 +25,7 @@ from ppt.sim.throw import FlightConfig
 SETTINGS = ("onestep", "multistep")
 DESIGN_DRAWS = ("store", "fresh")
 IDENTITIES = ("vae+estimate", "vae", "summary", "privileged", "estimate", "none")
+LATENT_IDENTITIES = ("vae+estimate", "vae")  # the states that hold the VAE's latents of the previous throws
 ESTIMATED_IDENTITIES = ("vae+estimate", "estimate")  # the states that hold the estimator's reading of the plane
 FITTED_IDENTITIES = (*ESTIMATED_IDENTITIES, "privileged")  # the states that hold the plane's design parameters
 ACTION_FRAMES = ("world", "target")
@@ -241,6 +242,11 @@ class TrainConfig:
             raise ConfigError(
                 f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"
             )
+
+    @property
+    def encodes(self) -> bool:
+        """Whether the state holds the VAE's latents of the previous throws."""
+        return self.identity in LATENT_IDENTITIES
 
     @property
     def estimates(self) -> bool:

@@ -18,9 +18,9 @@ from ppt.sim.model import Fleet
 
 def throw_dim(config: TrainConfig) -> int:
     """Numbers per previous throw in the agent's state: a latent, a summary, or none."""
-    return {"vae": config.vae.latent, "vae+estimate": config.vae.latent, "summary": task.SUMMARY_FEATURES}.get(
-        config.identity, 0
-    )
+    if config.encodes:
+        return config.vae.latent
+    return task.SUMMARY_FEATURES if config.identity == "summary" else 0
 
 
 def reads_history(config: TrainConfig) -> bool:
@@ -61,7 +61,7 @@ def encode_available(vae_state: vae.VAEState, trajectory, mask, available, confi
 def throw_features(vae_state: vae.VAEState, trajectory, mask, available, config: TrainConfig) -> jax.Array:
     """(..., ``throw_dim``) what the state holds of each trajectory (..., T, F): its VAE mean or its
     summary, zero where ``available`` is False; nothing for the identities without a history."""
-    if config.identity in ("vae", "vae+estimate"):
+    if config.encodes:
         return encode_available(vae_state, trajectory, mask, available, config)
     if config.identity == "summary":
         interval = config.flight.record_every(config.physics.timestep) * config.physics.timestep

@@ -264,7 +264,7 @@ def vae_update_ids(count: jax.Array, envs: int, every: int) -> tuple[jax.Array, 
 def trains_vae(config: TrainConfig) -> bool:
     """Whether the agent's states read the VAE (``identity=vae`` or ``vae+estimate``, with a history). When they do not,
     the VAE is never updated: under ``vmap`` its ``cond`` would run the update every step for nothing."""
-    return config.identity in ("vae", "vae+estimate") and config.history > 0
+    return config.encodes and config.history > 0
 
 
 def vae_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple[vae.VAEState, jax.Array, dict]:
