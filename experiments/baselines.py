@@ -172,9 +172,11 @@ def run_ppt(
     train_designs = sample_plane_sets(config)[0]
     train_fleet = build_fleet(train_designs, config.physics)
     trainer = learner.make_train(config, train_fleet)
-    state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(config.seed)))
+    state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(config.seed), trainer.data))
     phases["setup_s"] = clock.elapsed()
-    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+    chunk = functools.partial(
+        jax.jit(trainer.chunk, donate_argnums=0).lower(state, trainer.data).compile(), data=trainer.data
+    )
     phases["compile_s"] = clock.elapsed() - phases["setup_s"]
     with clock.paused():
         evaluate = jax.jit(trainer.evaluate).lower(state, evaluation.fleet, evaluation.rng).compile()

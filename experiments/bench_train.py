@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from ppt.config import PRESETS, configure, default_preset, split_overrides, to_dict
-from ppt.host import build_fleets
+from ppt.host import build_fleets, load_vae, practice_source
 from ppt.learn.learner import make_train
 from ppt.report import write_json
 from ppt.versions import versions
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     small = CPU_DEFAULT if on_cpu and args.preset == "auto" else []
     config = configure(args.preset, args.setting, small + args.overrides + overrides)
     fleets = build_fleets(config)
-    trainer = make_train(config, fleets[0])
+    trainer = make_train(config, fleets[0], load_vae(config), practice_source(config, fleets[0]))
     key = jax.random.PRNGKey(0)
     result = {"config": to_dict(config), "device": str(jax.devices()[0]), "date": time.strftime("%Y-%m-%d"),
               "versions": versions(), "throws_per_run": config.throws, "steps_per_run": config.steps}  # fmt: skip
@@ -70,10 +70,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             write_json(args.json, result)
 
-    state = jax.jit(trainer.init)(key)
-    chunk, compile_chunk = _compile(trainer.chunk, state)
-    (state, _), _ = _timed(chunk, state)  # warm
-    (state, _), seconds = _timed(chunk, state)
+    data = trainer.data
+    state = jax.jit(trainer.init)(key, data)
+    chunk, compile_chunk = _compile(trainer.chunk, state, data)
+    (state, _), _ = _timed(chunk, state, data)  # warm
+    (state, _), seconds = _timed(chunk, state, data)
     record("fused_step", {
         "compile_s": compile_chunk, "steps": config.log_every, "seconds": seconds,
         "seconds_per_step": seconds / config.log_every, "throws_per_s": config.log_every * config.envs / seconds,
@@ -81,15 +82,15 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.skip_full:
         started = time.perf_counter()
-        train, compile_one = _compile(trainer.train, key)
-        (_, metrics), run_one = _timed(train, key)
+        train, compile_one = _compile(trainer.train, key, data)
+        (_, metrics), run_one = _timed(train, key, data)
         record("one_seed", {"compile_s": compile_one, "run_s": run_one, "end_to_end_s": time.perf_counter() - started,
                             "throws_per_s": config.throws / run_one,
                             "final_miss_m": float(np.mean(np.asarray(metrics["miss"])[-config.episode_throws :]))})  # fmt: skip
         keys = jax.random.split(key, args.seeds)
         started = time.perf_counter()
-        train_many, compile_many = _compile(jax.vmap(trainer.train), keys)
-        _, run_many = _timed(train_many, keys)
+        train_many, compile_many = _compile(jax.vmap(trainer.train, in_axes=(0, None)), keys, data)
+        _, run_many = _timed(train_many, keys, data)
         record("many_seeds", {"seeds": args.seeds, "compile_s": compile_many, "run_s": run_many,
                               "end_to_end_s": time.perf_counter() - started, "time_ratio_vs_one_seed": run_many / run_one,
                               "throws_per_s": args.seeds * config.throws / run_many})  # fmt: skip

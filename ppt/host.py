@@ -29,6 +29,7 @@ from ppt import checkpoint, oracle, report
 from ppt.learn import bank, evaluation, task
 from ppt.learn import vae as vae_lib
 from ppt.learn.config import ConfigError, TrainConfig
+from ppt.sim.design_model import design_fleet, template_fleet
 from ppt.sim.model import Fleet, build_fleet
 from ppt.sim.plane import PlaneDesign, sample_designs
 
@@ -180,12 +181,14 @@ def unseen_fleet(config: TrainConfig, progress: bool = False) -> Fleet:
 def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
     """The ``estimator.designs`` planes the estimator alone practises on, drawn from the ranges
     (no reachability filter: it learns to read planes, not to throw them), or None where there are
-    none (``ppt.learn.learner.make_train``'s ``practice``)."""
+    none (``ppt.learn.learner.make_train``'s ``practice``). Built in JAX (``design_fleet``): the
+    fast preset's 4,096 planes took seconds through MuJoCo's compiler, one plane at a time."""
     count = config.estimator.designs if config.estimates else 0
     if not count:
         return None
-    with stage(f"building the MuJoCo models of {count} planes for the estimator to practise on", progress):
-        return build_fleet(sample_designs(run_keys(config).practice_designs, count, config.ranges), config.physics)
+    designs = sample_designs(run_keys(config).practice_designs, count, config.ranges)
+    build = jax.jit(functools.partial(design_fleet, paper=config.physics.paper))
+    return build(designs.vertices, template_fleet(config.physics))
 
 
 def bank_of_throws(
@@ -227,8 +230,9 @@ def practice_source(config: TrainConfig, train_fleet: Fleet, progress: bool = Fa
 
 
 def default_search() -> oracle.SearchConfig:
-    """How hard the best-launch search looks: thoroughly on a GPU, cheaply (about a minute) on a CPU."""
-    return oracle.THOROUGH if jax.default_backend() == "gpu" else oracle.CHEAP
+    """How hard the best-launch search looks: on a GPU as the documented results' (``MEDIUM``: within
+    a few millimetres of ``THOROUGH`` there at a fraction of its time), cheaply (about a minute) on a CPU."""
+    return oracle.MEDIUM if jax.default_backend() == "gpu" else oracle.CHEAP
 
 
 def evaluation_best_launch(

@@ -132,7 +132,9 @@ class Runner:
         else:
             step, path = found[-1]
             try:
-                state = checkpoint.load(path, jax.eval_shape(self.trainer.init, jax.random.PRNGKey(0)))
+                state = checkpoint.load(
+                    path, jax.eval_shape(self.trainer.init, jax.random.PRNGKey(0), self.trainer.data)
+                )
             except checkpoint.CheckpointError as err:
                 earlier = [s for s, _ in checkpoints(self.run_dir) if s < step]
                 hint = f"; earlier checkpoints: steps {earlier}, resume one with --from-step" if earlier else ""
@@ -157,8 +159,9 @@ class Runner:
             stage("compiling the training step and the evaluation (cached after the first time)"),
         ):
             if state is None:
-                state = jax.jit(self.trainer.init)(jax.random.PRNGKey(self.config.seed))
-            programs = {"chunk": jax.jit(self.trainer.chunk, donate_argnums=0).lower(state).compile()}
+                state = jax.jit(self.trainer.init)(jax.random.PRNGKey(self.config.seed), self.trainer.data)
+            chunk = jax.jit(self.trainer.chunk, donate_argnums=0).lower(state, self.trainer.data).compile()
+            programs = {"chunk": functools.partial(chunk, data=self.trainer.data)}
             compiled = {}  # by the fleet's shapes: one program where the splits' shapes agree
             for split, fleet in zip(SPLITS, self.eval_fleets):
                 shapes = (jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet)))

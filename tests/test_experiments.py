@@ -291,6 +291,31 @@ def test_bench_sim(tmp_path, monkeypatch):
     assert row["plane_steps_per_s"] > 0
 
 
+@pytest.mark.smoke  # two tiny runs of the main job in child processes, the first compiled cold (make smoke)
+def test_bench_main_runs_the_main_job_cold_then_warm_on_one_cache(tmp_path):
+    out, cache = tmp_path / "main.json", tmp_path / "cache"
+    train = ["--preset", "tiny", "episodes=8", "--no-clip", "--no-best-launch"]
+    assert (
+        script("bench_main").main(["--json", str(out), "--cache", str(cache), "--out", str(tmp_path), "--", *train])
+        == 0
+    )
+    cold, warm = _json(out)["runs"]
+    assert (cold["cache"], warm["cache"]) == ("cold", "warm") and any(cache.iterdir())
+    for run in (cold, warm):
+        assert set(run["unseen_miss_per_throw"]) == {str(t) for t in range(1, 7)}
+        assert _finite(run["wall_s"], *run["timing"].values(), *run["unseen_miss_per_throw"].values())
+    assert warm["unseen_miss_per_throw"] == cold["unseen_miss_per_throw"]  # the same seed: the same run
+    assert warm["timing"]["compile"] < cold["timing"]["compile"]  # its programs came from the cache
+
+
+def test_bench_main_refuses_a_cache_that_is_not_empty(tmp_path, capsys):
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / "entry").write_text("")
+    argv = ["--json", str(tmp_path / "x.json"), "--cache", str(tmp_path / "cache")]
+    assert script("bench_main").main(argv) == 2
+    assert "not empty" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
+
+
 @pytest.mark.smoke  # three tiny training programs, compiled cold: minutes (make smoke)
 def test_bench_train(tmp_path):
     out = tmp_path / "bench.json"

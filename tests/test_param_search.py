@@ -75,7 +75,7 @@ def test_a_lane_trains_as_its_design_trained_alone():
     states, rewards, _ = param_search.train_agents(config, fleet, 0, Clock(), progress=False)
     alone = fleet.take(jnp.array([1]))
     trainer = learner.make_train(config, alone)
-    state, _ = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    state, _ = jax.jit(trainer.train)(jax.random.PRNGKey(0), trainer.data)
     own = jax.jit(trainer.evaluate)(state, alone, run_keys(config).evaluation)
     np.testing.assert_allclose(rewards[1], np.asarray(own), rtol=1e-4, atol=1e-5)
     lane = jax.tree.map(lambda x: x[1], states.sac.actor)

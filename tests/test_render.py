@@ -168,7 +168,7 @@ def test_the_policys_filmed_throws_are_the_evaluations(tmp_path):
     config = override(preset("tiny", "multistep"), [])  # tests/learn/test_learner.py's programs: compiled once
     fleets = build_fleets(config)
     trainer = learner.make_train(config, fleets[0])
-    state, rng = jax.jit(trainer.init)(jax.random.PRNGKey(0)), run_keys(config).evaluation
+    state, rng = jax.jit(trainer.init)(jax.random.PRNGKey(0), trainer.data), run_keys(config).evaluation
     tasks = evaluation.evaluation_tasks(config, fleets[1].num_designs, rng)
     chosen = render.clip_episodes(fleets[1].num_designs, tasks.design.shape[0], planes=3, targets=2)
     assert chosen.tolist() == [0, 2, 1, 3]  # both unseen planes, two episodes each

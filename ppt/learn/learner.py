@@ -8,7 +8,7 @@ of its own module (``ppt.learn.updates``: the step and the updates; ``ppt.learn.
 estimator's practice; ``ppt.learn.evaluation``: ``evaluate``); this module only assembles them
 (``train_step``, ``init_state``, ``run_chunk``) and ``make_train`` binds them to a config and a
 fleet. The host loop (``ppt.train``) logs, evaluates, checkpoints and draws, and
-``jax.jit(jax.vmap(trainer.train))`` trains many seeds at once.
+``jax.jit(jax.vmap(trainer.train, in_axes=(0, None)))(rngs, trainer.data)`` trains many seeds at once.
 """
 
 from __future__ import annotations
@@ -28,13 +28,23 @@ from ppt.sim.model import Fleet
 MISS_DIM = 3  # a miss vector's numbers (``task.miss_vectors``)
 
 
-class Trainer(NamedTuple):
-    """Pure functions of one run, bound to its config and training fleet."""
+class TrainData(NamedTuple):
+    """What a run trains on, handed to its programs as arguments. Closed over instead, the arrays
+    would be compiled into every program as constants: the fast preset's bank alone (4,096 planes
+    x 10 recorded throws) is over 100 MB, and a program's compile time grew with it."""
 
-    init: Callable  # rng -> TrainState
-    chunk: Callable  # TrainState -> (TrainState, metrics (log_every,) each)
+    fleet: Fleet  # the training designs
+    practice: Fleet | bank.PracticeBank  # the estimator's planes or bank, or ``fleet`` again (``make_train``)
+
+
+class Trainer(NamedTuple):
+    """Pure functions of one run, bound to its config, and the data they take (``data``)."""
+
+    init: Callable  # (rng, TrainData) -> TrainState
+    chunk: Callable  # (TrainState, TrainData) -> (TrainState, metrics (log_every,) each)
     evaluate: Callable  # (TrainState, Fleet, rng) -> rewards (episodes, throws)
-    train: Callable  # rng -> (TrainState, metrics (steps,) each)
+    train: Callable  # (rng, TrainData) -> (TrainState, metrics (steps,) each)
+    data: TrainData
 
 
 def train_step(
@@ -132,12 +142,17 @@ def make_train(
         got = "none" if practice is None else f"a {kind} of {have} planes"
         want = f"a {'bank' if banked else 'fleet'} of {wanted}" if wanted else "none"
         raise ValueError(f"practice: got {got}, estimator.source and estimator.designs ask for {want}")
-    practice = fleet if practice is None else practice  # where it practises on the training planes
-    init = functools.partial(init_state, fleet=fleet, config=config, vae_init=vae_init, practice=practice)
-    chunk = functools.partial(run_chunk, fleet=fleet, config=config, practice=practice)
+    given = TrainData(fleet, fleet if practice is None else practice)  # ``fleet`` where it practises on it
 
-    def train(rng) -> tuple[updates.TrainState, dict]:
-        state, metrics = jax.lax.scan(lambda s, _: chunk(s), init(rng), None, length=config.chunks)
+    def init(rng: jax.Array, data: TrainData) -> updates.TrainState:
+        return init_state(rng, data.fleet, config, vae_init, practice=data.practice)
+
+    def chunk(state: updates.TrainState, data: TrainData) -> tuple[updates.TrainState, dict]:
+        return run_chunk(state, data.fleet, config, data.practice)
+
+    def train(rng: jax.Array, data: TrainData) -> tuple[updates.TrainState, dict]:
+        state, metrics = jax.lax.scan(lambda s, _: chunk(s, data), init(rng, data), None, length=config.chunks)
         return state, jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), metrics)
 
-    return Trainer(init=init, chunk=chunk, evaluate=functools.partial(evaluation.evaluate, config=config), train=train)
+    evaluate = functools.partial(evaluation.evaluate, config=config)
+    return Trainer(init=init, chunk=chunk, evaluate=evaluate, train=train, data=given)

@@ -25,11 +25,11 @@ def tiny(setting: str, *overrides: str):
 
 
 def run(trainer, config, key=0):
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(key))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(key), trainer.data)
     chunk = jax.jit(trainer.chunk)
     metrics = []
     for _ in range(config.chunks):
-        state, m = chunk(state)
+        state, m = chunk(state, trainer.data)
         metrics.append(jax.tree.map(np.asarray, m))
     return state, {k: np.concatenate([m[k] for m in metrics]) for k in metrics[0]}
 

@@ -150,12 +150,14 @@ def test_the_estimator_practises_on_planes_of_its_own_before_the_first_throw():
     with pytest.raises(ValueError, match="ask for none"):
         make_train(override(config, ["estimator.designs=0"]), fleets[0], practice=practice)
     count = lambda reader: int(optax.tree_utils.tree_get(reader.opt_state, "count"))  # noqa: E731
-    init = jax.jit(make_train(config, fleets[0], practice=practice).init)
+    trainer = make_train(config, fleets[0], practice=practice)
+    init = functools.partial(jax.jit(trainer.init), data=trainer.data)
     pretrained, again = init(jax.random.PRNGKey(0)).estimator, init(jax.random.PRNGKey(0)).estimator
     for a, b in zip(jax.tree.leaves(pretrained), jax.tree.leaves(again)):
         np.testing.assert_array_equal(a, b)
     unpractised = override(config, ["estimator.pretrain=0"])
-    start = jax.jit(make_train(unpractised, fleets[0], practice=practice).init)(jax.random.PRNGKey(0))
+    other = make_train(unpractised, fleets[0], practice=practice)
+    start = jax.jit(other.init)(jax.random.PRNGKey(0), other.data)
     assert count(pretrained) == 1 and count(start.estimator) == 0
     key = jax.random.fold_in(jax.random.PRNGKey(0), 2)
     practise = jax.jit(functools.partial(estimator_practice, updates=1, config=config))
@@ -212,9 +214,8 @@ def test_the_estimator_practises_on_a_bank_of_throws():
     with pytest.raises(ValueError, match="got a fleet"):
         make_train(config, fleets[0], practice=fleets[0])
     # the training step practises as with source=simulated (test above); here the bank in init
-    state = jax.jit(make_train(override(config, ["estimator.pretrain=2"]), fleets[0], practice=bank).init)(
-        jax.random.PRNGKey(0)
-    )
+    pretrained = make_train(override(config, ["estimator.pretrain=2"]), fleets[0], practice=bank)
+    state = jax.jit(pretrained.init)(jax.random.PRNGKey(0), pretrained.data)
     assert int(optax.tree_utils.tree_get(state.estimator.opt_state, "count")) == 2
     rng = jax.random.PRNGKey(4)
     new, loss = jax.jit(functools.partial(estimator_practice, updates=1, config=config))(
@@ -322,7 +323,7 @@ def test_bank_share_makes_that_share_of_every_sac_batch_from_the_bank(monkeypatc
     monkeypatch.setattr(sac, "update", lambda state, batch, *a: seen.append(batch) or real_update(state, batch, *a))
     monkeypatch.setattr("ppt.learn.bank.bank_transitions", lambda *a: seen.append(a[3]) or real_bank(*a))
     trainer = make_train(config, fleets[0], practice=bank)
-    state, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    state, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0), trainer.data), trainer.data)
     count, batch = seen[0], seen[1]
     assert count == updates.bank_rows(config) == 2 and batch.obs.shape[0] == config.sac.batch_size
     assert np.all(np.isfinite(np.asarray(metrics["critic_loss"])[-1]))

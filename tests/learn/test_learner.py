@@ -44,7 +44,7 @@ def test_train_is_init_then_every_chunk_in_one_program():
     state and the metrics, one row per step, of running them one by one."""
     config, _, trainer = tiny("onestep")
     state, metrics = trained("onestep")
-    whole_state, whole = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    whole_state, whole = jax.jit(trainer.train)(jax.random.PRNGKey(0), trainer.data)
     assert set(whole) == set(metrics)
     for k in metrics:
         assert whole[k].shape == metrics[k].shape == (config.steps,), k
@@ -61,7 +61,7 @@ def test_vae_learns_when_k_exceeds_the_parallel_throws():
     assert config.vae_update_every > config.envs
     assert int(state.vae_updates) == config.throws // 8 > 0
     assert np.isfinite(metrics["vae_loss"]).sum() == config.throws // 8
-    start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    start = jax.jit(trainer.init)(jax.random.PRNGKey(0), trainer.data)
     assert any(
         not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state.vae.params), jax.tree.leaves(start.vae.params))
     )
@@ -107,9 +107,10 @@ def test_onestep_plane_store_holds_each_throw_once_oldest_first():
 def test_vmapped_seeds_match_single_seeds():
     config, _, trainer = tiny("multistep")
     keys = jax.random.split(jax.random.PRNGKey(7), 2)
-    batched = jax.jit(jax.vmap(trainer.chunk))(jax.jit(jax.vmap(trainer.init))(keys))[1]
+    vmapped = lambda f: jax.jit(jax.vmap(f, in_axes=(0, None)))  # noqa: E731
+    batched = vmapped(trainer.chunk)(vmapped(trainer.init)(keys, trainer.data), trainer.data)[1]
     for i in range(2):  # the single-seed programs are those the other tests compiled
-        single = jax.jit(trainer.chunk)(jax.jit(trainer.init)(keys[i]))[1]
+        single = jax.jit(trainer.chunk)(jax.jit(trainer.init)(keys[i], trainer.data), trainer.data)[1]
         np.testing.assert_allclose(batched["reward"][i], single["reward"], rtol=1e-4, atol=1e-5)
     assert not np.allclose(batched["reward"][0], batched["reward"][1])
 
@@ -118,8 +119,8 @@ def test_vmapped_seeds_match_single_seeds():
 def test_same_seed_same_result_from_independently_built_programs():
     config = override(preset("tiny", "onestep"), [])
     a, b = (make_train(config, build_fleets(config)[0]) for _ in range(2))
-    ma = jax.jit(a.chunk)(jax.jit(a.init)(jax.random.PRNGKey(1)))[1]
-    mb = jax.jit(b.chunk)(jax.jit(b.init)(jax.random.PRNGKey(1)))[1]
+    ma = jax.jit(a.chunk)(jax.jit(a.init)(jax.random.PRNGKey(1), a.data), a.data)[1]
+    mb = jax.jit(b.chunk)(jax.jit(b.init)(jax.random.PRNGKey(1), b.data), b.data)[1]
     for k in ma:
         np.testing.assert_array_equal(ma[k], mb[k])
 
@@ -134,7 +135,7 @@ def test_history_zero_trains_and_evaluates():
     rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
     assert rewards.shape == (config.eval_episodes, 1) and np.all(np.isfinite(rewards))
     # Nothing reads the VAE, so it is never trained: it ends as it started.
-    start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    start = jax.jit(trainer.init)(jax.random.PRNGKey(0), trainer.data)
     for a, b in zip(jax.tree.leaves(state.vae), jax.tree.leaves(start.vae)):
         np.testing.assert_array_equal(a, b)
     assert int(state.vae_updates) == 0 and np.all(np.isnan(metrics["vae_loss"]))
@@ -145,10 +146,11 @@ def test_a_pretrained_vae_is_where_training_starts():
     config, fleets, _ = tiny("multistep")
     pretrained = _vae(config)
     trainer = make_train(config, fleets[0], pretrained)
-    start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    start = jax.jit(trainer.init)(jax.random.PRNGKey(0), trainer.data)
     for a, b in zip(jax.tree.leaves(start.vae), jax.tree.leaves(pretrained)):
         np.testing.assert_array_equal(a, b)
-    fresh = jax.jit(tiny("multistep")[2].init)(jax.random.PRNGKey(0))
+    plain = tiny("multistep")[2]
+    fresh = jax.jit(plain.init)(jax.random.PRNGKey(0), plain.data)
     assert not np.array_equal(np.asarray(fresh.vae.normalizer.mean), np.asarray(pretrained.normalizer.mean))
 
 
@@ -186,10 +188,10 @@ def test_a_checkpoint_of_an_estimate_run_continues_it_exactly(tmp_path):
     from the loaded state as from the one saved."""
     config, _, trainer = tiny("onestep", "identity=estimate")
     state, _ = trained("onestep", "identity=estimate")
-    like = jax.jit(trainer.init)(jax.random.PRNGKey(5))
+    like = jax.jit(trainer.init)(jax.random.PRNGKey(5), trainer.data)
     loaded = checkpoint.load(checkpoint.save(tmp_path / "state", state), like)
     chunk = jax.jit(trainer.chunk)
-    (a, ma), (b, mb) = chunk(state), chunk(loaded)
+    (a, ma), (b, mb) = chunk(state, trainer.data), chunk(loaded, trainer.data)
     for x, y in zip(jax.tree.leaves((a.estimator, ma)), jax.tree.leaves((b.estimator, mb))):
         np.testing.assert_array_equal(x, y)
     assert not np.array_equal(jax.tree.leaves(a.estimator.params)[0], jax.tree.leaves(like.estimator.params)[0])
@@ -251,7 +253,7 @@ def test_the_default_learner_without_history_learns_from_the_prior_estimate():
     config = override(preset("tiny", "onestep"), [*LEARNER, "history=0", "learning_starts=4", "estimator.pretrain=2"])
     fleets = build_fleets(config)
     trainer = make_train(config, fleets[0], practice=practice_source(config, fleets[0]))
-    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0), trainer.data)
     assert np.all(np.isfinite(metrics["critic_loss"])) and np.all(np.isfinite(metrics["estimator_loss"]))
     assert observation.obs_dim(config) == task.design_slice(config.ranges).stop + 1
     assert np.all(np.isfinite(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(1))))

@@ -94,7 +94,8 @@ def test_privileged_states_carry_the_design_parameters_in_training_and_evaluatio
     P = int(np.sum(np.asarray(config.ranges.bounds()[1]) > np.asarray(config.ranges.bounds()[0])))
     assert observation.obs_dim(config) == task.TASK_FEATURES + P and P == 16  # B, B', C, C' (x, y, z); M, M' (x, y)
 
-    state = jax.jit(make_train(config, fleets[0]).init)(jax.random.PRNGKey(0))
+    trainer = make_train(config, fleets[0])
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0), trainer.data)
     state = state.replace(replay=state.replay.replace(count=jnp.asarray(config.learning_starts)))  # the policy acts
     after, _ = jax.jit(lambda s, k: updates.env_step(s, fleets[0], k, config))(state, jax.random.PRNGKey(1))
     expected = _plain_parameters(fleets[0].vertices[np.asarray(state.envs.design)], config)

@@ -275,7 +275,7 @@ def test_sac_updates_take_g_steps_once_learning_starts(steps):
 def test_zero_gradient_steps_leave_the_agent_untouched():
     config, _, trainer = tiny("multistep", *K_ABOVE_ENVS)
     state, metrics = trained("multistep", *K_ABOVE_ENVS)
-    start = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    start = jax.jit(trainer.init)(jax.random.PRNGKey(0), trainer.data)
     for a, b in zip(jax.tree.leaves(state.sac), jax.tree.leaves(start.sac)):
         np.testing.assert_array_equal(a, b)
     assert np.all(np.isnan(metrics["critic_loss"])) and int(state.replay.count) == config.throws
