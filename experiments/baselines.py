@@ -174,9 +174,8 @@ def run_ppt(
     trainer = learner.make_train(config, train_fleet)
     state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(config.seed), trainer.data))
     phases["setup_s"] = clock.elapsed()
-    chunk = functools.partial(
-        jax.jit(trainer.chunk, donate_argnums=0).lower(state, trainer.data).compile(), data=trainer.data
-    )
+    compiled = jax.jit(trainer.chunk, donate_argnums=0).lower(state, trainer.data).compile()
+    chunk = lambda s: compiled(s, trainer.data)  # noqa: E731 (a compiled program takes no keywords)
     phases["compile_s"] = clock.elapsed() - phases["setup_s"]
     with clock.paused():
         evaluate = jax.jit(trainer.evaluate).lower(state, evaluation.fleet, evaluation.rng).compile()

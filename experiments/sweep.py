@@ -20,7 +20,6 @@ seed, stacked) and OUT/config.json, OUT/versions.json. Sweeps do not resume; ``p
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import sys
 import time
@@ -78,7 +77,8 @@ def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: 
         data = jax.device_put(trainer.data, NamedSharding(mesh, PartitionSpec()))
         states = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)), out_shardings=sharded)(keys, data)
         chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)), out_shardings=sharded, donate_argnums=0)
-        chunk = functools.partial(chunk.lower(states, data).compile(), data=data)
+        compiled = chunk.lower(states, data).compile()
+        chunk = lambda s: compiled(s, data)  # noqa: E731 (a compiled program takes no keywords)
         evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None)), out_shardings=sharded)
         evaluations = [evaluate.lower(states, fleet, eval_rng).compile() for fleet in fleets]
     logs = [RunLog(out / f"seed_{s}", config.envs) for s in seeds] if out is not None and process_zero else []

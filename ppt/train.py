@@ -160,8 +160,9 @@ class Runner:
         ):
             if state is None:
                 state = jax.jit(self.trainer.init)(jax.random.PRNGKey(self.config.seed), self.trainer.data)
-            chunk = jax.jit(self.trainer.chunk, donate_argnums=0).lower(state, self.trainer.data).compile()
-            programs = {"chunk": functools.partial(chunk, data=self.trainer.data)}
+            data = self.trainer.data
+            chunk = jax.jit(self.trainer.chunk, donate_argnums=0).lower(state, data).compile()
+            programs = {"chunk": lambda s: chunk(s, data)}  # a compiled program takes no keywords
             compiled = {}  # by the fleet's shapes: one program where the splits' shapes agree
             for split, fleet in zip(SPLITS, self.eval_fleets):
                 shapes = (jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet)))
