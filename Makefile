@@ -27,8 +27,8 @@ TEST_CACHE := JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
 test: venv
 	$(TEST_CACHE) $(BIN)/python -m pytest -n 2 --dist loadgroup -m "not smoke" --durations=15 tests
 
-# Every experiments/ script on a tiny setting (tests/test_experiments.py), the slower clips and the slowest
-# integration tests (a smoke mark each): their compiles take minutes, so make test leaves them out.
+# Every experiments/ script on a tiny setting (tests/test_experiments.py, tests/test_notebook.py), the slower
+# clips and the slowest integration tests (a smoke mark each): their compiles take minutes, so make test leaves them out.
 smoke: venv
 	$(TEST_CACHE) $(BIN)/python -m pytest -n 2 -m smoke --durations=0 tests
 

@@ -13,9 +13,9 @@ A run is one of:
 Several runs of disjoint seeds join with ``+`` (``a.json#v+b.json#v``). Seeds are paired by
 number, so both sides must hold the same seeds, and JSON runs the same evaluation sets.
 
-    python experiments/paired.py docs/results/gpu_h200/sweeps/onestep_n5 docs/results/gpu_h200/sweeps/onestep_n0 \
+    python experiments/notebook/paired.py docs/results/gpu_h200/sweeps/onestep_n5 docs/results/gpu_h200/sweeps/onestep_n0 \
         --json docs/results/gpu_h200/paired_n5_n0.json
-    python experiments/paired.py "docs/tuning/a.json#designs_1000" docs/results/cpu_onestep/onestep_n5.json
+    python experiments/notebook/paired.py "docs/tuning/a.json#designs_1000" docs/results/cpu_onestep/onestep_n5.json
 """
 
 from __future__ import annotations
@@ -26,9 +26,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from tuning import seed_means, t_interval
 
-from ppt.report import write_json
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/, whose scripts this one imports
+from tuning import seed_means, t_interval  # noqa: E402
+
+from ppt.report import write_json  # noqa: E402
 
 UNSEEN = 1  # eval.csv's split column: 0 the training planes, 1 the unseen planes
 EVALUATIONS = ("refined", "refined_residual", "fitted")  # a tuning variant's evaluations of the same agents

@@ -1,6 +1,6 @@
 """How well previous throws tell a plane: the design estimator trained on simulated throws.
 
-    python experiments/identification.py --setting onestep --pools 1000 8000 --eval-seeds 1 2 3 \
+    python experiments/notebook/identification.py --setting onestep --pools 1000 8000 --eval-seeds 1 2 3 \
         estimator.throws=10 --json runs/identification.json [key=value ...]
 
 For each pool size P, P designs are drawn from the config's ranges (``ppt.host.practice_fleet``:
