@@ -31,8 +31,8 @@ together, and each seed's final agent is evaluated on the unseen planes of every
 Reported per variant (``tuning.compare``): the last throw's mean miss per unseen-plane set, the mean
 over the sets, a 95% t-interval over the training seeds (of each seed's mean over the sets), and the
 difference to the reference with its 95% interval (seeds paired). The JSON (rewritten after every
-variant, so a run cut short keeps what finished) holds that, each variant's config and wall time,
-the versions, the device and the command.
+variant, so a run cut short keeps what finished) holds that, each variant's record
+(``experiments/record.py``: its config, misses, versions, device and wall times) and the command.
 
 ``--preset auto`` is ``fast`` on a GPU; on a CPU it is ``tiny`` with ``CPU_SIZES``, small enough that
 a study finishes in minutes (its numbers test the program, not the ablation).
@@ -47,12 +47,11 @@ import sys
 import time
 from pathlib import Path
 
-import jax
+from record import last_throw
 from tuning import compare, interval_table, variant_result
 
 from ppt.config import PRESETS, configure, default_preset, split_overrides
 from ppt.learn.config import ESTIMATED_IDENTITIES, FITTED_IDENTITIES, SETTINGS, ConfigError, TrainConfig
-from ppt.versions import versions
 
 CPU_SIZES = ["episodes=32"]  # on top of the tiny preset: a few rounds of training per variant
 # the default learner at the tiny preset's sizes, for the learner study on a CPU
@@ -178,9 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         "study": args.study, "setting": args.setting, "preset": preset, "sizes": sizes, "overrides": overrides,
         "reference": reference, "seeds": args.seeds, "eval_seeds": args.eval_seeds,
         "command": ["experiments/ablations.py", *(sys.argv[1:] if argv is None else argv)],
-        "device": {"platform": jax.default_backend(), "kind": jax.devices()[0].device_kind,
-                   "count": jax.device_count()},
-        "versions": versions(), "variants": {}, "summary": {}, "seconds": 0.0,
+        "variants": {}, "summary": {}, "seconds": 0.0,
     }  # fmt: skip
     for name, config in configs.items():
         result["variants"][name] = variant_result(name, config, args.seeds, args.eval_seeds, out, variants[name])
@@ -188,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             result["summary"] = compare(result["variants"], reference)
         result["seconds"] = time.perf_counter() - started
         path.write_text(json.dumps(result, indent=2))
-        print(f"{name}: unseen {[round(m, 3) for m in result['variants'][name]['unseen_mean_miss']]} m", flush=True)
+        print(f"{name}: unseen {[round(m, 3) for m in last_throw(result['variants'][name]['sets'])[0]]} m", flush=True)
     print(interval_table([path]))
     return 0
 

@@ -5,7 +5,7 @@
         [--search medium] --json PATH
 
 Trains one seed (``experiments/sweep.py``'s program), evaluates it as ``experiments/results.py``
-does (the most complete of ``results.evaluations_of``: the refinement, correction and fit
+does (the most complete of ``record.evaluations_of``: the refinement, correction and fit
 given) on each ``eval_seed``'s unseen planes, and searches the best launch (``ppt.oracle``) for exactly the last throws of those
 episodes, the throws with the full history. Pooled over the sets, it writes per episode-level
 split the agent's and the best launch's mean miss: by the target's horizontal distance from the
@@ -28,7 +28,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from results import REACH, SEARCHES, add_evaluation_options, evaluations_of
+from record import REACH, evaluations_of
+from results import SEARCHES, add_evaluation_options
 from sweep import run_sweep
 
 from ppt import oracle
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     started = time.perf_counter()
     out = args.out or Path("runs") / f"anatomy-{time.strftime('%Y%m%d-%H%M%S')}"
-    states, _, train_seconds, _ = run_sweep(config, [args.seed], out)
+    states, _, train_seconds, _, _ = run_sweep(config, [args.seed], out)
     state = jax.tree.map(lambda x: x[0], states)
     sets = []
     for eval_seed in args.eval_seeds:

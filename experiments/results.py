@@ -10,19 +10,23 @@ what the planes allow and what the agent learned are told apart. The best launch
 miss: it bounds the optimum from above (a finer search can only do better); it is not a floor for
 the agent, which may beat it.
 
-``--json`` gets everything (per evaluation set and throw: the agent's mean miss pooled over the
-training seeds, each seed's mean, the best launch's mean miss, the fraction of targets the best
-launch brings within 0.10 m; the config, versions, device and wall times). ``--summary`` merges
+``--json`` gets the run's record (``experiments/record.py``, the shape ``tuning.py`` writes for each
+variant, with the run's ``name``): per evaluation set and throw the agent's mean miss pooled over
+the training seeds, each seed's, the share within 0.1 m, the best launch's mean miss and share, the
+misses split by whether the best launch comes within 0.1 m; the training planes' misses; the
+config, versions, device and wall times. ``--summary`` merges
 ``{eval_seeds, agent_mean_miss, best_launch_mean_miss}`` under ``--name`` into a summary file:
 one number per evaluation set (the last throw, the one with the full history) for one-step runs,
 one list per throw for multistep ones; with the seeds, search, devices, commit and the config's
-main choices. ``--from-json PATH --summary FILE`` merges an earlier run's ``--json`` the same way; with several
-paths (runs of one command on different ``--eval-seeds``, e.g. one cut short and one for the rest)
-it joins their sets first (``join_results``), and ``--json`` writes the joined result.
+main choices. ``--from-json PATH --summary FILE`` merges an earlier run's ``--json`` the same way
+(one written before the record too: ``record.upgrade``); with several paths (runs of one command on
+different ``--eval-seeds``, e.g. one cut short and one for the rest) it joins their sets first
+(``join_results``), and ``--json`` writes the joined record.
 ``--best-launch-cache DIR`` lets runs that differ only in their training search each set once.
-``--refine-steps``, ``--residual-width``, ``--fit-steps``, ``--fit-prior`` (``evaluations_of``) score
-the most complete of those evaluations as the agent's launches, the policy's mode beside them
-(``mode_sets``); the JSON is rewritten after every set, so a run cut short keeps the sets it finished.
+``--refine-steps``, ``--residual-width``, ``--fit-steps``, ``--fit-prior`` (``record.evaluations_of``)
+evaluate the same agents' launches under those changes too (the record's ``evaluations``), and the
+summary scores the most complete of them; the JSON is rewritten after every set, so a run cut short
+keeps the sets it finished.
 """
 
 from __future__ import annotations
@@ -38,7 +42,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from sweep import run_sweep
+from record import REACH, Scored, SetScores, device_of, evaluations_of, headline, load, record
+from sweep import Swept, run_sweep
 
 from ppt import oracle
 from ppt.config import PRESETS, configure, preset, split_overrides, to_dict
@@ -105,68 +110,44 @@ def estimates_program(config: TrainConfig):
     return jax.jit(jax.vmap(functools.partial(evaluation.evaluate_estimates, config=config), in_axes=(0, None, None)))
 
 
-REACH = 0.1  # metres: a target the best launch comes this close to counts as reachable
+def score(config: TrainConfig, states, fleet: Fleet) -> Scored:
+    """The stacked seeds' agents on ``fleet`` under ``config``, on its ``eval_seed``'s episodes:
+    their misses and, for a state that holds an estimate, the estimate's errors from the same flights."""
+    rng = run_keys(config).evaluation
+    if config.estimates:
+        rewards, errors = estimates_program(config)(states, fleet, rng)
+        return Scored(-np.asarray(rewards), np.asarray(errors))
+    evaluate = jax.jit(jax.vmap(functools.partial(evaluation.evaluate, config=config), in_axes=(0, None, None)))
+    return Scored(-np.asarray(evaluate(states, fleet, rng)))
 
 
-def evaluation_set(
+def evaluate_set(
     config: TrainConfig,
     states,
-    search: oracle.SearchConfig | None,
+    evaluations: dict[str, dict],
+    search: oracle.SearchConfig | None = None,
     cache: Path | None = None,
-    unseen: Fleet | None = None,
-) -> dict:
-    """The agents' and the best launch's misses (metres) on the unseen planes of ``config.eval_seed``
-    (without ``search``, the agents' alone: for quick comparisons of training settings), the search
-    shared through ``cache`` with other runs on the same episodes (``ppt.host.best_launch_misses``);
-    ``unseen``: those planes' fleet, where the caller evaluates them more than once."""
-    unseen = unseen_fleet(config) if unseen is None else unseen
-    rng = run_keys(config).evaluation
-    if config.estimates:  # the misses and the estimate's errors from the same flights
-        rewards, errors = estimates_program(config)(states, unseen, rng)
-    else:
-        rewards = jax.jit(jax.vmap(functools.partial(evaluation.evaluate, config=config), in_axes=(0, None, None)))(
-            states, unseen, rng
-        )
-    miss = -np.asarray(rewards)  # (seeds, E, T)
-    agent = {
-        "eval_seed": config.eval_seed,
-        "agent_mean_miss": miss.mean(axis=(0, 1)).tolist(),  # per throw, pooled over seeds and episodes
-        "agent_seed_means": miss.mean(axis=1).tolist(),  # (seeds, T)
-        "agent_std": miss.reshape(-1, miss.shape[-1]).std(axis=0).tolist(),
-        f"agent_within_{REACH}": (miss <= REACH).mean(axis=(0, 1)).tolist(),
+) -> SetScores:
+    """The unseen planes of ``config.eval_seed``: the agents' launches, the same agents' under each
+    of ``evaluations`` (``record.evaluations_of``) and, with ``search``, the best launch on the same
+    planes, launch points and targets, shared through ``cache`` with other runs on the same episodes
+    (``ppt.host.best_launch_misses``)."""
+    unseen = unseen_fleet(config)
+    best = None if search is None else best_launch_misses(config, unseen, run_keys(config).evaluation, search, cache)
+    others = {
+        name: score(dataclasses.replace(config, **changes), states, unseen) for name, changes in evaluations.items()
     }
-    if config.estimates:
-        agent["estimate_error"] = np.asarray(errors).mean(axis=(0, 1)).tolist()  # per throw, pooled
-    if search is None:
-        return agent
-    best = best_launch_misses(config, unseen, rng, search, cache)  # (E, T), like the agent's
-    return {
-        **agent,
-        "best_launch_mean_miss": best.mean(axis=0).tolist(),
-        f"best_launch_within_{REACH}": (best <= REACH).mean(axis=0).tolist(),
-        **reach_split(miss, best),
-    }
+    return SetScores(score(config, states, unseen), others, best)
 
 
-def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps: int = 0, fit_prior: float = 1.0):
-    """The evaluations of the same agents beside the policy's mode, by name, each the config
-    changes it makes: ``refined`` (``TrainConfig.refine_steps``, ``critic=miss``), with
-    ``residual_width`` also ``refined_residual`` (corrected by each episode's previous throws,
-    ``TrainConfig.residual_width``), with ``fit_steps`` also ``fitted`` (the refined and corrected
-    launches of states whose plane was fitted to those throws, ``TrainConfig.fit_steps``); the last
-    is the most complete. A correction or fit without refinement is a ConfigError."""
-    if (residual_width or fit_steps) and not refine_steps:
-        raise ConfigError("--residual-width and --fit-steps evaluate refined launches: they need --refine-steps")
-    if not refine_steps:
-        return {}
-    evaluations = {"refined": {"refine_steps": refine_steps}}
-    if residual_width:
-        evaluations["refined_residual"] = {"refine_steps": refine_steps, "residual_width": residual_width}
-    if fit_steps:
-        evaluations["fitted"] = {
-            "refine_steps": refine_steps, "residual_width": residual_width, "fit_steps": fit_steps, "fit_prior": fit_prior
-        }  # fmt: skip
-    return evaluations
+def train_scores(config: TrainConfig, swept: Swept) -> Scored:
+    """The training planes in the sweep's last periodic evaluation and, for a state that holds an
+    estimate, the estimate's errors on them: whether the agent learned planes in general or its own."""
+    miss = -np.asarray(swept.evals["train"])
+    if not config.estimates:
+        return Scored(miss)
+    _, errors = estimates_program(config)(swept.states, swept.fleets[0], run_keys(config).evaluation)
+    return Scored(miss, np.asarray(errors))
 
 
 def add_evaluation_options(p: argparse.ArgumentParser) -> None:
@@ -192,25 +173,14 @@ def add_evaluation_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fit-prior", type=float, default=1.0, help="with --fit-steps: the fit's prior weight")
 
 
-def reach_split(miss: np.ndarray, best: np.ndarray, reach: float = REACH) -> dict:
-    """Per throw, the agent's misses (seeds, E, T) and the best launch's (E, T) on the episodes
-    whose best launch comes within ``reach`` metres (the targets its plane can be seen to reach)
-    and on the rest: an agent that misses targets no launch reaches is told apart from one that
-    misses reachable ones. A split with no episode is None."""
-    reachable = best <= reach  # (E, T)
-
-    def mean_where(x, where):  # (..., E, T), (E, T) -> (T,), None where no episode
-        where = np.broadcast_to(where, x.shape).reshape(-1, x.shape[-1])
-        total, count = np.sum(x.reshape(where.shape) * where, axis=0), np.sum(where, axis=0)
-        return [float(t / c) if c else None for t, c in zip(total, count)]
-
-    return {
-        "reachable_share": reachable.mean(axis=0).tolist(),
-        "agent_mean_miss_reachable": mean_where(miss, reachable),
-        "best_launch_mean_miss_reachable": mean_where(best, reachable),
-        "agent_mean_miss_unreachable": mean_where(miss, ~reachable),
-        "best_launch_mean_miss_unreachable": mean_where(best, ~reachable),
-    }
+def checked_evaluations(args: argparse.Namespace, configs: list[TrainConfig]) -> dict[str, dict]:
+    """``record.evaluations_of`` the options of ``add_evaluation_options``, each checked against
+    every config now (a ConfigError), not after the training."""
+    evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
+    for config in configs:
+        for changes in evaluations.values():
+            dataclasses.replace(config, **changes)
+    return evaluations
 
 
 RUN_KEYS = ("history", "seed", "eval_seed")  # what a row of the results sets by itself, not a change to the learner
@@ -239,11 +209,11 @@ def preset_overrides(config: dict) -> tuple[str, list[str]]:
 
 
 def summary_entry(result: dict, source: Path | None) -> dict:
-    """A results JSON's summary: per evaluation set, the agent's and the best launch's mean miss
-    (the last throw for one-step, every throw for multistep), with what produced them."""
+    """A results record's summary: per evaluation set, the agent's (``record.headline``) and the best
+    launch's mean miss (the last throw for one-step, every throw for multistep), with what produced them."""
     if result["search"] == "none":
         raise ValueError("it was run with --search none: no best launch to summarize")
-    config, sets = result["config"], result["sets"]
+    config, sets = result["config"], headline(result)
     pick = (lambda v: v) if config["setting"] == "multistep" else (lambda v: v[-1])  # the full history
     name, overrides = preset_overrides(config)
     return {
@@ -251,44 +221,49 @@ def summary_entry(result: dict, source: Path | None) -> dict:
         "agent_mean_miss": [pick(s["agent_mean_miss"]) for s in sets],
         "best_launch_mean_miss": [pick(s["best_launch_mean_miss"]) for s in sets],
         "source": str(source) if source else None,
-        "training_seeds": result["seeds"], "search": result["search"], "devices": result["devices"],
+        "training_seeds": result["seeds"], "search": result["search"], "devices": result["device"]["devices"],
         "commit": result["versions"]["commit"],
         "config": {k: config.get(k) for k in ("setting", "history", "identity", "designs", "design_filter", "gradient_steps", "relabel", "critic", "action_frame", "bank_share")},
-        "evaluation": result.get("evaluation", {}),
+        "evaluation": list(result["evaluations"].values())[-1]["changes"] if result["evaluations"] else {},
         "preset": name, "overrides": overrides,
     }  # fmt: skip
 
 
-SAME_RUN = ("seeds", "search", "config", "devices")  # fields that runs joined into one result must share
-
-
 def run_identity(result: dict) -> tuple:
-    """What makes runs one command's: ``SAME_RUN``, the evaluation, the commit, whether the mode was scored."""
-    same = {k: result.get(k) for k in SAME_RUN}
-    return same, result.get("evaluation") or {}, result["versions"]["commit"], "mode_sets" in result
+    """What makes runs one command's: their seeds, search, config, device, commit, the evaluations
+    they made and the training planes' scores (the same agents score the same)."""
+    changes = {name: e["changes"] for name, e in result["evaluations"].items()}
+    same = {k: result[k] for k in ("seeds", "search", "config", "device", "train")}
+    return same, changes, result["versions"]["commit"]
 
 
 def join_results(results: list[dict]) -> dict:
-    """One result from runs of the same command on different ``--eval-seeds``: a run cut short
+    """One record from runs of the same command on different ``--eval-seeds``: a run cut short
     completed by another. They must share ``run_identity``, and a set that two runs both
-    evaluated must be the same to the last digit (so they trained the same agents). The first
-    run's record, every run's sets by evaluation seed, and each run's name, sets and times under
-    ``joined_runs``."""
-    first, sets, modes = results[0], {}, {}
+    evaluated must be the same to the last digit, under every evaluation (so they trained the same
+    agents). The first run's record, every run's sets by evaluation seed, and each run's name, sets
+    and times under ``joined_runs``."""
+    first = results[0]
+    sets = {None: {}, **{name: {} for name in first["evaluations"]}}  # None: the policy's launches
     for r in results:
         if run_identity(r) != run_identity(first):
-            raise ValueError("the runs differ in commit, config, seeds, search, evaluation or devices: not one command")
-        for s, mode in zip(r["sets"], r.get("mode_sets") or [None] * len(r["sets"])):
-            seed = s["eval_seed"]
-            if seed in sets and (sets[seed], modes[seed]) != (s, mode):
-                raise ValueError(f"the runs disagree on eval_seed {seed}: they did not train the same agents")
-            sets[seed], modes[seed] = s, mode
+            raise ValueError(
+                "the runs differ in commit, config, seeds, search, evaluations, device or training planes: not one command"
+            )
+        for name, found in sets.items():
+            for s in r["sets"] if name is None else r["evaluations"][name]["sets"]:
+                seed = s["eval_seed"]
+                if found.setdefault(seed, s) != s:
+                    raise ValueError(f"the runs disagree on eval_seed {seed}: they did not train the same agents")
     runs = [{"name": r.get("name"), "eval_seeds": [s["eval_seed"] for s in r["sets"]],
              **{k: r.get(k) for k in ("train_seconds", "seconds")}} for r in results]  # fmt: skip
+    ordered = {name: [found[k] for k in sorted(found)] for name, found in sets.items()}
     joined = {k: v for k, v in first.items() if k not in ("train_seconds", "seconds")}
-    joined.update(sets=[sets[k] for k in sorted(sets)], joined_runs=runs)
-    if "mode_sets" in first:
-        joined["mode_sets"] = [modes[k] for k in sorted(modes)]
+    joined.update(
+        sets=ordered[None],
+        evaluations={name: {**e, "sets": ordered[name]} for name, e in first["evaluations"].items()},
+        joined_runs=runs,
+    )
     return joined
 
 
@@ -305,14 +280,16 @@ def merge_summary(path: Path, name: str, entry: dict) -> None:
         f.write(json.dumps(summary, indent=2))
 
 
-def print_set(s: dict, mode: dict | None = None) -> None:
-    """One set's line: the agent's and the best launch's miss per throw (and the policy's mode's)."""
+def print_set(result: dict) -> None:
+    """The last set's line: the agent's and the best launch's miss per throw (and the policy's own
+    launches where another evaluation is scored)."""
+    s = headline(result)[-1]
     print(
         f"eval_seed {s['eval_seed']}: agent {np.round(s['agent_mean_miss'], 3).tolist()} m, "
         f"best launch {np.round(s.get('best_launch_mean_miss', []), 3).tolist()} m (per throw)"
     )
-    if mode is not None:
-        print(f"  the policy's mode, unrefined: {np.round(mode['agent_mean_miss'], 3).tolist()} m")
+    if result["evaluations"]:
+        print(f"  the policy's mode, unrefined: {np.round(result['sets'][-1]['agent_mean_miss'], 3).tolist()} m")
     if "reachable_share" in s:  # the last throw on the targets its best launch comes within REACH of
         share, agent, best = (
             s[k][-1] for k in ("reachable_share", "agent_mean_miss_reachable", "best_launch_mean_miss_reachable")
@@ -353,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
         if len(args.from_json) > 1 and not args.json:
             p.error("--from-json with several runs needs --json for the joined result the summary names")
         try:
-            result = join_results([json.loads(path.read_text()) for path in args.from_json])
+            result = join_results([load(path) for path in args.from_json])
             entry = summary_entry(result, args.json or args.from_json[0])
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
             print(
@@ -366,35 +343,26 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         config = configure(args.preset, args.setting, args.overrides + overrides)
-        evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
-        evaluation = list(evaluations.values())[-1] if evaluations else {}  # the most complete
-        evaluated = dataclasses.replace(config, **evaluation)
+        evaluations = checked_evaluations(args, [config])
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(plan(config, args.seeds, args.eval_seeds, args.search, jax.default_backend()), flush=True)
     out = args.out or Path("runs") / f"results-{args.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-    states, _, train_seconds, mesh = run_sweep(config, args.seeds, out)
-    result = {
-        "name": args.name, "seeds": args.seeds, "sets": [], "search": args.search, "evaluation": evaluation,
-        "train_seconds": train_seconds, "devices": [str(d) for d in mesh.devices.flat], "config": to_dict(config),
-        "versions": versions(),
-    }  # fmt: skip
-    if evaluation:  # the policy's own launches beside the evaluated ones, without a search of their own
-        result["mode_sets"] = []
+    started, ran = time.perf_counter(), versions()
+    swept = run_sweep(config, args.seeds, out)
+    train, sets = train_scores(config, swept), {}
     for eval_seed in args.eval_seeds:
         with stage(f"evaluating on the unseen planes of eval_seed={eval_seed}, with their best launches"):
-            unseen = unseen_fleet(dataclasses.replace(config, eval_seed=eval_seed))
-            s = evaluation_set(dataclasses.replace(evaluated, eval_seed=eval_seed), states, SEARCHES[args.search],
-                               args.best_launch_cache, unseen)  # fmt: skip
-            result["sets"].append(s)
-            if evaluation:
-                mode = evaluation_set(dataclasses.replace(config, eval_seed=eval_seed), states, None, unseen=unseen)
-                result["mode_sets"].append(mode)
-        print_set(s, result["mode_sets"][-1] if evaluation else None)
-        result["seconds"] = time.perf_counter() - started
+            sets[eval_seed] = evaluate_set(dataclasses.replace(config, eval_seed=eval_seed), swept.states, evaluations,
+                                           SEARCHES[args.search], args.best_launch_cache)  # fmt: skip
+        result = {"name": args.name, **record(
+            args.seeds, sets, train, changes=evaluations, search=args.search, config=to_dict(config), versions=ran,
+            device=device_of(swept.mesh.devices.flat), train_seconds=swept.seconds,
+            seconds=time.perf_counter() - started,
+        )}  # fmt: skip
+        print_set(result)
         if args.json:  # after every set: a run cut short keeps the sets it finished
             write_json(args.json, result)
     if args.summary and args.search != "none":

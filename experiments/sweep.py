@@ -24,6 +24,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -61,9 +62,22 @@ def seed_mesh(seeds: int, devices: int | None = None) -> Mesh:
     return Mesh(np.array(available[:count]), ("seeds",))
 
 
-def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: int | None = None, progress=True):
-    """Train ``seeds`` together, writing per-seed logs under ``out``; returns the final train states
-    (stacked on a leading seed axis), the last evaluation's rewards, the wall time and the mesh."""
+class Swept(NamedTuple):
+    """What ``run_sweep`` trained: the final train states (stacked on a leading seed axis), the last
+    evaluation's rewards per split (seeds, E, T), the wall time, the mesh, and the training and
+    unseen planes' fleets (for a later evaluation on them, without building them again)."""
+
+    states: object
+    evals: dict[str, np.ndarray]
+    seconds: float
+    mesh: Mesh
+    fleets: tuple
+
+
+def run_sweep(
+    config: TrainConfig, seeds: list[int], out: Path | None, devices: int | None = None, progress=True
+) -> Swept:
+    """Train ``seeds`` together, writing per-seed logs under ``out``."""
     process_zero = jax.process_index() == 0
     fleets = build_fleets(config, progress=process_zero)
     trainer = make_train(config, fleets[0], load_vae(config), practice_source(config, fleets[0], progress=process_zero))
@@ -90,7 +104,7 @@ def run_sweep(config: TrainConfig, seeds: list[int], out: Path | None, devices: 
     finally:
         for log in logs:
             log.close()
-    return states, evals, time.perf_counter() - started, mesh
+    return Swept(states, evals, time.perf_counter() - started, mesh, fleets)
 
 
 def aggregate(config: TrainConfig, seeds: list[int], rewards: np.ndarray) -> dict:
@@ -141,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(to_dict(config), indent=2))
         (out / "versions.json").write_text(json.dumps(versions(), indent=2))
-    states, evals, seconds, mesh = run_sweep(config, args.seeds, out, args.devices, not args.no_progress)
+    states, evals, seconds, mesh, _ = run_sweep(config, args.seeds, out, args.devices, not args.no_progress)
     checkpoint.save(out / "checkpoint", states)  # every seed's final train state, stacked on axis 0
     if jax.process_index() != 0:
         return 0

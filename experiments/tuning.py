@@ -10,26 +10,28 @@ Each variant is the preset plus the command line's overrides plus the variant's 
 its seeds train together (``experiments/sweep.py``'s program) and every seed's final agent is
 evaluated on the unseen planes of each ``eval_seed`` (``experiments/results.py``'s evaluation)
 and on its own training planes, so a variant that memorizes its planes is told apart from one
-that learns planes in general. The JSON is rewritten after every variant, so a run cut short
-keeps what finished. For the best launch on the same planes and targets, run ``results.py``.
+that learns planes in general. Each variant's entry in the JSON is its record
+(``experiments/record.py``: the shape ``results.py`` writes for a run) with its own overrides; the
+JSON is rewritten after every variant, so a run cut short keeps what finished. For the best launch
+on the same planes and targets, run ``results.py``. ``--table`` reads JSONs of either shape
+(``record.load``), the ones under ``docs/tuning/`` written before the record among them.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from results import REACH, add_evaluation_options, estimates_program, evaluation_set, evaluations_of
+from record import device_of, last_throw, load, record, seed_means
+from results import add_evaluation_options, checked_evaluations, evaluate_set, train_scores
 from scipy import stats
 from sweep import run_sweep
 
 from ppt.config import PRESETS, configure, split_overrides, to_dict
-from ppt.host import build_fleets, run_keys, unseen_fleet
 from ppt.learn.config import SETTINGS, ConfigError
 from ppt.report import write_json
 from ppt.versions import versions
@@ -76,16 +78,6 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
-def unseen_misses(sets: list[dict]) -> dict:
-    """The last throw's mean miss per unseen-plane set (pooled and per seed) and every throw's."""
-    return {
-        "unseen_mean_miss": [s["agent_mean_miss"][-1] for s in sets],
-        "unseen_seed_means": [[m[-1] for m in s["agent_seed_means"]] for s in sets],
-        "per_throw_unseen": [s["agent_mean_miss"] for s in sets],
-        f"unseen_within_{REACH}": [s[f"agent_within_{REACH}"][-1] for s in sets],  # the share of last throws that close
-    }
-
-
 def variant_result(
     name: str,
     config,
@@ -95,42 +87,22 @@ def variant_result(
     overrides: list[str] | None = None,
     evaluations: dict[str, dict] | None = None,
 ) -> dict:
-    """Train ``config``'s seeds and evaluate them: per unseen-plane set and on the training planes,
-    the mean miss of the last throw (metres, pooled over seeds and episodes) and each seed's.
-    ``overrides``: the variant's own, for the record (default ``VARIANTS[name]``). ``evaluations``
-    (``evaluations_of``): the same agents again under each, its results under its name."""
-    started = time.perf_counter()
-    states, evals, train_seconds, _ = run_sweep(config, seeds, out / name)
-    unseen = {e: unseen_fleet(dataclasses.replace(config, eval_seed=e)) for e in eval_seeds}  # built once
-    sets = [
-        evaluation_set(dataclasses.replace(config, eval_seed=e), states, None, unseen=unseen[e]) for e in eval_seeds
-    ]
-    refined = {}
-    for key, changes in (evaluations or {}).items():
-        again = dataclasses.replace(config, **changes)
-        runs = [
-            evaluation_set(dataclasses.replace(again, eval_seed=e), states, None, unseen=unseen[e]) for e in eval_seeds
-        ]
-        refined[key] = {**changes, **unseen_misses(runs)}
-    train_miss = -np.asarray(evals["train"])[..., -1]  # (seeds, episodes)
-    estimates = {}
-    if config.estimates:  # how well the history tells unseen planes, and the training planes
-        _, train_errors = estimates_program(config)(states, build_fleets(config)[0], run_keys(config).evaluation)
-        estimates = {
-            "estimate_error_unseen": [s["estimate_error"] for s in sets],
-            "estimate_error_train": np.asarray(train_errors).mean(axis=(0, 1)).tolist(),
-        }
+    """Train ``config``'s seeds and evaluate them on the unseen planes of every ``eval_seeds`` and on
+    their training planes: the record of ``experiments/record.py``, with the variant's own
+    ``overrides`` (default ``VARIANTS[name]``). ``evaluations`` (``record.evaluations_of``): the same
+    agents again under each, its sets under its name."""
+    started, ran = time.perf_counter(), versions()
+    swept = run_sweep(config, seeds, out / name)
+    changes = evaluations or {}
+    sets = {e: evaluate_set(dataclasses.replace(config, eval_seed=e), swept.states, changes) for e in eval_seeds}
     return {
         "overrides": VARIANTS[name] if overrides is None else overrides,
-        **unseen_misses(sets),
-        "train_mean_miss": float(train_miss.mean()),
-        "train_seed_means": train_miss.mean(axis=1).tolist(),
-        **estimates,
-        **refined,
-        "train_seconds": train_seconds,
-        "seconds": time.perf_counter() - started,
-        "config": to_dict(config),
-    }
+        **record(
+            seeds, sets, train_scores(config, swept), changes=changes, search="none", config=to_dict(config),
+            versions=ran, device=device_of(swept.mesh.devices.flat), train_seconds=swept.seconds,
+            seconds=time.perf_counter() - started,
+        ),
+    }  # fmt: skip
 
 
 def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
@@ -143,25 +115,20 @@ def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
     return mean, mean - half, mean + half
 
 
-def seed_means(variant: dict) -> np.ndarray:
-    """(seeds,) each training seed's unseen miss of the last throw, averaged over the unseen-plane sets."""
-    return np.mean(np.asarray(variant["unseen_seed_means"], dtype=float), axis=0)
-
-
 def compare(variants: dict[str, dict], reference: str) -> dict[str, dict]:
     """Per variant: its unseen miss per set and over the sets, the 95% interval over training seeds
     (of the seeds' means over the sets), and its difference to ``reference`` (the seeds paired:
     every variant trains the same seeds), with that difference's 95% interval (NaN while the
     reference has not run)."""
-    base = seed_means(variants[reference]) if reference in variants else None
+    base = seed_means(variants[reference]["sets"]) if reference in variants else None
     out = {}
     for name, v in variants.items():
-        own = seed_means(v)
+        per_set, own = last_throw(v["sets"])[0], seed_means(v["sets"])
         mean, low, high = t_interval(own)
         paired = base is not None and len(own) == len(base)
         diff, d_low, d_high = t_interval(own - base) if paired else (float("nan"),) * 3
         out[name] = {
-            "unseen_mean_miss": v["unseen_mean_miss"], "mean_over_sets": float(np.mean(v["unseen_mean_miss"])),
+            "unseen_mean_miss": per_set.tolist(), "mean_over_sets": float(per_set.mean()),
             "seed_means": own.tolist(), "interval_95": [low, high],
             "difference_to_reference": diff, "difference_interval_95": [d_low, d_high],
         }  # fmt: skip
@@ -175,7 +142,7 @@ def interval_table(paths: list[Path]) -> str:
     rows = ["| study | setting | variant | unseen, per set (m) | mean (95% CI) | vs reference (95% CI) | train s |",
             "| --- | --- | --- | --- | --- | --- | ---: |"]  # fmt: skip
     for path in paths:
-        result = json.loads(path.read_text())
+        result = load(path)
         for name, c in compare(result["variants"], result["reference"]).items():
             low, high = c["interval_95"]
             d_low, d_high = c["difference_interval_95"]
@@ -199,13 +166,13 @@ def table(paths: list[Path]) -> str:
     rows = ["| setting | variant | unseen, per set (m) | mean | seed spread | training planes | train s |",
             "| --- | --- | --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
     for path in paths:
-        result = json.loads(path.read_text())
+        result = load(path)
         for name, v in result["variants"].items():
-            seed_means = np.mean(np.asarray(v["unseen_seed_means"]), axis=0)  # per seed, over sets
+            per_set, seeds = last_throw(v["sets"])[0], seed_means(v["sets"])
             rows.append(
-                f"| {result['setting']} | {name} | {' / '.join(f'{m:.3f}' for m in v['unseen_mean_miss'])} "
-                f"| {np.mean(v['unseen_mean_miss']):.3f} | {seed_means.min():.3f} to {seed_means.max():.3f} "
-                f"| {v['train_mean_miss']:.3f} | {v['train_seconds']:.0f} |"
+                f"| {result['setting']} | {name} | {' / '.join(f'{m:.3f}' for m in per_set)} "
+                f"| {per_set.mean():.3f} | {seeds.min():.3f} to {seeds.max():.3f} "
+                f"| {v['train']['agent_mean_miss'][-1]:.3f} | {v['train_seconds']:.0f} |"
             )
     return "\n".join(rows)
 
@@ -229,31 +196,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         configs = {n: configure(args.preset, args.setting, overrides + VARIANTS[n]) for n in args.variants}
-        evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
-        for config in configs.values():  # refused now, not after the training
-            for changes in evaluations.values():
-                dataclasses.replace(config, **changes)
+        evaluations = checked_evaluations(args, list(configs.values()))
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     out = args.out or Path("runs") / f"tuning-{time.strftime('%Y%m%d-%H%M%S')}"
     result = {"setting": args.setting, "preset": args.preset, "overrides": overrides, "seeds": args.seeds,
-              "eval_seeds": args.eval_seeds, "variants": {}, "versions": versions()}  # fmt: skip
+              "eval_seeds": args.eval_seeds, "variants": {}}  # fmt: skip
     for name, config in configs.items():
-        v = variant_result(
-            name,
-            config,
-            args.seeds,
-            args.eval_seeds,
-            out,
-            evaluations=evaluations,
+        v = result["variants"][name] = variant_result(
+            name, config, args.seeds, args.eval_seeds, out, evaluations=evaluations
         )
-        result["variants"][name] = v
         refined = "".join(
-            f", {key.replace('_', ' ')} {np.round(v[key]['unseen_mean_miss'], 3).tolist()} m" for key in evaluations
+            f", {key.replace('_', ' ')} {np.round(last_throw(e['sets'])[0], 3).tolist()} m"
+            for key, e in v["evaluations"].items()
         )
-        print(f"{name}: unseen {np.round(v['unseen_mean_miss'], 3).tolist()} m{refined}, "
-              f"training planes {v['train_mean_miss']:.3f} m", flush=True)  # fmt: skip
+        print(f"{name}: unseen {np.round(last_throw(v['sets'])[0], 3).tolist()} m{refined}, "
+              f"training planes {v['train']['agent_mean_miss'][-1]:.3f} m", flush=True)  # fmt: skip
         if args.json:
             write_json(args.json, result)
     return 0

@@ -44,6 +44,32 @@ def tiny_sweep(tmp_path_factory):
     return out
 
 
+@pytest.fixture
+def fake_record():
+    """A builder of records (experiments/record.py's ``record``) from made-up misses, no training:
+    on set e every episode and throw misses e + ``shift`` metres (``shift`` one value or one per
+    seed), each of ``changes``' evaluations half that, the best launch e / 10, the training planes
+    ``train``; ``about`` replaces the config, versions, device or search."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import numpy as np
+    import record
+
+    def build(eval_seeds, shift=0.0, seeds=(0, 1, 2), throws=6, changes=None, train=0.5, **about):
+        changes = {} if changes is None else changes
+        offsets = np.broadcast_to(np.asarray(shift, float).reshape(-1, 1, 1), (len(seeds), 2, throws))
+        sets = {}
+        for e in eval_seeds:
+            miss = e + offsets
+            others = {name: record.Scored(miss / 2) for name in changes}
+            sets[e] = record.SetScores(record.Scored(miss), others, np.full((2, throws), e / 10))
+        run = {"search": "medium", "config": {"setting": "onestep", "history": 5}, "versions": {"commit": "abc"},
+               "device": {"platform": "gpu", "kind": "H100", "devices": ["cuda:0"]}, **about}  # fmt: skip
+        trained = record.Scored(np.full((len(seeds), 2, throws), train))
+        return record.record(list(seeds), sets, trained, changes=changes, train_seconds=1.0, seconds=2.0, **run)
+
+    return build
+
+
 def pytest_sessionfinish(session):
     """An xdist worker's last garbage collection, before it reports that it is done. Once it has,
     the controller closes its channel, and execnet sends a worker still busy 5 s later a SIGINT:

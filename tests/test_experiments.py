@@ -77,6 +77,11 @@ def test_results(tmp_path):
         assert len(s["reachable_share"]) == len(s["agent_mean_miss_reachable"]) == 6
         assert all(0 <= share <= 1 for share in s["agent_within_0.1"])
     assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
+    assert result["evaluations"] == {} and result["device"]["platform"] == "cpu"
+    # the training planes: the sweep's last periodic evaluation of them, as its eval.csv logged it
+    rows = np.genfromtxt(tmp_path / "sweep" / "seed_0" / "eval.csv", delimiter=",", names=True)
+    last = rows[(rows["split"] == 0) & (rows["step"] == rows["step"].max())]
+    np.testing.assert_allclose(result["train"]["agent_seed_means"][0], -last["mean"], rtol=1e-5)
 
 
 @pytest.mark.smoke  # a tiny run, its evaluation and a search compiled cold: half a minute (make smoke)
@@ -120,14 +125,14 @@ def test_the_anatomy_splits_the_excess_by_distance_and_tail_and_reads_launches_f
     assert missed["best_launch_median_pitch_speed"] == pytest.approx([21.0, 9.5])
 
 
-def test_runs_of_one_command_on_other_sets_join_into_one_summary_and_must_agree_where_they_overlap(tmp_path):
+def test_runs_of_one_command_on_other_sets_join_into_one_summary_and_must_agree_where_they_overlap(
+    tmp_path, fake_record
+):
     results = script("results")
+    refined = {"refined": {"refine_steps": 10}}
 
-    def run(eval_seeds, shift=0.0, **changes):
-        sets = [{"eval_seed": e, "agent_mean_miss": [e + shift], "best_launch_mean_miss": [e / 10]} for e in eval_seeds]
-        config = {"setting": "onestep", "history": 5, "designs": 10, "design_filter": 0.0, "gradient_steps": 4}
-        return {"seeds": [0, 1, 2], "search": "medium", "devices": ["cuda:0"], "versions": {"commit": "abc"},
-                "config": config, "evaluation": {"refine_steps": 10}, "sets": sets, **changes}  # fmt: skip
+    def run(eval_seeds, **changes):
+        return fake_record(eval_seeds, changes=refined, **changes)
 
     def join(*runs):
         paths = []
@@ -139,21 +144,26 @@ def test_runs_of_one_command_on_other_sets_join_into_one_summary_and_must_agree_
 
     assert join(run([1, 2]), run([3, 1])) == 0  # the second run redid set 1: the same agents
     got = _json(tmp_path / "s.json")["n5"]
-    assert got["eval_seeds"] == [1, 2, 3] and got["agent_mean_miss"] == [1, 2, 3]
+    assert got["eval_seeds"] == [1, 2, 3] and got["agent_mean_miss"] == [0.5, 1.0, 1.5]  # the refined launches
     assert got["best_launch_mean_miss"] == [0.1, 0.2, 0.3] and got["evaluation"] == {"refine_steps": 10}
-    assert [r["eval_seeds"] for r in _json(tmp_path / "joined.json")["joined_runs"]] == [[1, 2], [3, 1]]
+    joined = _json(tmp_path / "joined.json")
+    assert [r["eval_seeds"] for r in joined["joined_runs"]] == [[1, 2], [3, 1]]
+    assert (
+        [s["eval_seed"] for s in joined["sets"]]
+        == [1, 2, 3]
+        == [s["eval_seed"] for s in joined["evaluations"]["refined"]["sets"]]
+    )
     assert join(run([1, 2]), run([3, 1], shift=0.01)) == 2  # set 1 differs: other agents
     with pytest.raises(SystemExit):  # several runs and no --json: the summary would name no one file
         results.main(["--name", "n5", "--from-json", *map(str, tmp_path.glob("run*.json")), "--summary", "s.json"])
-    assert join(run([1, 2]), run([3], evaluation={})) == 2  # another evaluation
+    assert join(run([1, 2]), fake_record([3])) == 2  # another evaluation (none)
     assert join(run([1, 2]), run([3], seeds=[0])) == 2  # other training seeds
     assert join(run([1, 2]), run([3], versions={"commit": "def"})) == 2  # another commit
-    assert join(run([1, 2]), run([3], devices=["cpu:0"])) == 2  # another device
+    assert join(run([1, 2]), run([3], device={"platform": "cpu", "kind": "cpu", "devices": ["cpu:0"]})) == 2
+    assert join(run([1, 2]), run([3], train=0.6)) == 2  # the training planes scored otherwise: other agents
     best_differs = run([3, 1])
-    best_differs["sets"][1]["best_launch_mean_miss"] = [0.2]
+    best_differs["evaluations"]["refined"]["sets"][1]["best_launch_mean_miss"][-1] = 0.2
     assert join(run([1, 2]), best_differs) == 2  # the same agents' misses, another search's
-    with_mode = run([3], mode_sets=[{"eval_seed": 3, "agent_mean_miss": [9.0]}])
-    assert join(run([1, 2]), with_mode) == 2  # the mode scored in one run only
     assert _json(tmp_path / "joined.json")["joined_runs"][1]["eval_seeds"] == [3, 1]  # refusals wrote nothing
 
 
@@ -165,45 +175,29 @@ def test_results_refuses_a_fit_without_refinement_before_training(tmp_path):
     assert not out.exists()
 
 
-def test_the_reach_split_averages_the_agent_and_the_best_launch_over_the_targets_a_launch_comes_close_to():
+def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp_path, fake_record):
     results = script("results")
-    best = np.array([[0.02, 0.5], [0.1, 0.3], [0.4, 0.05]])  # (E=3, T=2); 0.1 m counts as within
-    miss = np.stack([best + 0.1, best + 0.3])  # two seeds
-    split = results.reach_split(miss, best, reach=0.1)
-    np.testing.assert_allclose(split["reachable_share"], [2 / 3, 1 / 3])
-    np.testing.assert_allclose(split["best_launch_mean_miss_reachable"], [0.06, 0.05])
-    np.testing.assert_allclose(split["agent_mean_miss_reachable"], [0.06 + 0.2, 0.05 + 0.2])  # pooled over seeds
-    np.testing.assert_allclose(split["agent_mean_miss_unreachable"], [0.6, 0.6])
-    np.testing.assert_allclose(split["best_launch_mean_miss_unreachable"], [0.4, 0.4])
-    assert results.reach_split(miss, best, reach=0.0)["agent_mean_miss_reachable"] == [None, None]  # no episode
-
-
-def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp_path):
-    results = script("results")
-    sets = [{"eval_seed": e, "agent_mean_miss": [e + 0.5, e + 0.25], "best_launch_mean_miss": [e / 10, e / 20]}
-            for e in (1, 2)]  # fmt: skip
     config = {"setting": "onestep", "history": 1, "designs": 10, "design_filter": 0.0, "gradient_steps": 4}
-    run = {"seeds": [0, 1], "search": "cheap", "devices": ["cpu:0"], "versions": {"commit": "abc"}, "sets": sets}
-    (tmp_path / "one.json").write_text(json.dumps({**run, "config": config}))
+    (tmp_path / "one.json").write_text(json.dumps(fake_record([1, 2], throws=2, config=config)))
     fitted = {"refine_steps": 10, "fit_steps": 3}
-    (tmp_path / "multi.json").write_text(
-        json.dumps({**run, "config": {**config, "setting": "multistep"}, "evaluation": fitted})
-    )
+    multi = fake_record([1, 2], throws=2, config={**config, "setting": "multistep"}, changes={"fitted": fitted})
+    (tmp_path / "multi.json").write_text(json.dumps(multi))
     summary = tmp_path / "summary.json"
     summary.write_text(json.dumps({"kept": {"eval_seeds": [9]}}))
     for name, source in (("one", "one.json"), ("multi", "multi.json")):
         assert results.main(["--name", name, "--from-json", str(tmp_path / source), "--summary", str(summary)]) == 0
     got = _json(summary)
     assert got["kept"] == {"eval_seeds": [9]}
-    assert got["one"]["agent_mean_miss"] == [1.25, 2.25] and got["one"]["best_launch_mean_miss"] == [0.05, 0.1]
-    assert got["multi"]["agent_mean_miss"] == [[1.5, 1.25], [2.5, 2.25]]
+    assert got["one"]["agent_mean_miss"] == [1.0, 2.0] and got["one"]["best_launch_mean_miss"] == [0.1, 0.2]
+    assert got["multi"]["agent_mean_miss"] == [[0.5, 0.5], [1.0, 1.0]]  # every throw, of the fitted launches
     assert got["multi"]["evaluation"] == fitted and got["one"]["evaluation"] == {}  # which launches were scored
     assert (
         got["one"]["eval_seeds"] == [1, 2] and got["one"]["commit"] == "abc" and got["one"]["config"]["relabel"] is None
     )
+    assert got["one"]["devices"] == ["cuda:0"] and got["one"]["training_seeds"] == [0, 1, 2]
     (tmp_path / "bad.json").write_text("{")
     assert results.main(["--name", "x", "--from-json", str(tmp_path / "bad.json"), "--summary", str(summary)]) == 2
-    (tmp_path / "unsearched.json").write_text(json.dumps({**run, "search": "none", "config": config}))
+    (tmp_path / "unsearched.json").write_text(json.dumps(fake_record([1], config=config, search="none")))
     assert (
         results.main(["--name", "x", "--from-json", str(tmp_path / "unsearched.json"), "--summary", str(summary)]) == 2
     )
@@ -303,9 +297,13 @@ def test_bench_train(tmp_path):
 
 def test_tuning_compare_gives_t_intervals_and_paired_differences():
     tuning = script("tuning")
+
+    def sets(*per_set):  # each set's last-throw mean and seed means; the first throw does not count
+        return [{"agent_mean_miss": [9.0, np.mean(m)], "agent_seed_means": [[9.0, x] for x in m]} for m in per_set]
+
     variants = {  # two sets, three seeds: per seed the means over the sets are 1, 3, 2 and 2, 4, 3
-        "ref": {"unseen_mean_miss": [2.0, 2.0], "unseen_seed_means": [[1.0, 3.0, 2.0], [1.0, 3.0, 2.0]]},
-        "other": {"unseen_mean_miss": [3.0, 3.0], "unseen_seed_means": [[1.0, 3.0, 2.0], [3.0, 5.0, 4.0]]},
+        "ref": {"sets": sets([1.0, 3.0, 2.0], [1.0, 3.0, 2.0])},
+        "other": {"sets": sets([1.0, 3.0, 2.0], [3.0, 5.0, 4.0])},
     }
     got = tuning.compare(variants, "ref")
     half = 4.302652729911275 / np.sqrt(3)  # t(0.975, 2) x sd 1 / sqrt(3)
@@ -330,7 +328,7 @@ def test_ablations_reproduce_the_sweep_they_run(tiny_sweep, tmp_path, capsys):
     result = _json(out)
     variant = result["variants"]["vae"]
     swept = [-_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
-    np.testing.assert_allclose(variant["unseen_seed_means"][0], swept, rtol=1e-5)
+    np.testing.assert_allclose([m[-1] for m in variant["sets"][0]["agent_seed_means"]], swept, rtol=1e-5)
     s = result["summary"]["vae"]
     assert s["difference_to_reference"] == 0 and len(s["seed_means"]) == 4
     low, high = s["interval_95"]
@@ -350,8 +348,9 @@ def test_ablations(tmp_path, capsys):
     assert (
         result["study"] == "identity" and result["reference"] == "vae" and list(result["variants"]) == ["vae", "none"]
     )
-    assert result["variants"]["none"]["config"]["identity"] == "none" and result["device"]["platform"] == "cpu"
-    assert result["versions"]["jax"] and result["seconds"] > 0 and result["command"][1] == "identity"
+    none = result["variants"]["none"]
+    assert none["config"]["identity"] == "none" and none["device"]["platform"] == "cpu"
+    assert none["versions"]["jax"] and result["seconds"] > 0 and result["command"][1] == "identity"
     for s in result["summary"].values():
         assert len(s["unseen_mean_miss"]) == 2 and len(s["seed_means"]) == 2
         low, high = s["interval_95"]
@@ -398,14 +397,13 @@ def test_tuning_evaluates_the_same_agents_with_refined_corrected_and_fitted_laun
             "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
     assert script("tuning").main(args) == 0
     variant = _json(out)["variants"]["miss_critic_frame_privileged"]
-    refined, corrected, fitted = variant["refined"], variant["refined_residual"], variant["fitted"]
-    assert refined["refine_steps"] == 3 and len(refined["unseen_mean_miss"]) == 2
-    assert _finite(refined["unseen_mean_miss"]) and refined["unseen_mean_miss"] != variant["unseen_mean_miss"]
-    assert corrected["residual_width"] == 0.3 and _finite(corrected["unseen_mean_miss"])
-    assert (fitted["fit_steps"], fitted["fit_prior"], fitted["residual_width"]) == (2, 5.0, 0.3)
-    for plain, fixed, fit in zip(
-        refined["per_throw_unseen"], corrected["per_throw_unseen"], fitted["per_throw_unseen"]
-    ):
+    refined, corrected, fitted = (variant["evaluations"][k] for k in ("refined", "refined_residual", "fitted"))
+    per_throw = {k: [s["agent_mean_miss"] for s in e["sets"]] for k, e in variant["evaluations"].items()}
+    assert refined["changes"] == {"refine_steps": 3} and len(refined["sets"]) == 2
+    assert _finite(per_throw["refined"]) and per_throw["refined"] != [s["agent_mean_miss"] for s in variant["sets"]]
+    assert corrected["changes"]["residual_width"] == 0.3 and _finite(per_throw["refined_residual"])
+    assert [fitted["changes"][k] for k in ("fit_steps", "fit_prior", "residual_width")] == [2, 5.0, 0.3]
+    for plain, fixed, fit in zip(per_throw["refined"], per_throw["refined_residual"], per_throw["fitted"]):
         assert fixed[0] == plain[0] and fixed[1:] != plain[1:]  # no previous throw before the first
         assert fit[0] == fixed[0] and fit[1:] != fixed[1:]  # nor a plane to fit to it
 
@@ -418,7 +416,8 @@ def test_tuning_records_how_well_an_estimate_tells_unseen_and_training_planes(tm
             "--eval-seeds", "1", "2", "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
     assert tuning.main(args) == 0
     variant = _json(out)["variants"]["identity_estimate"]
-    unseen, train = np.asarray(variant["estimate_error_unseen"]), np.asarray(variant["estimate_error_train"])
+    unseen = np.asarray([s["estimate_error"] for s in variant["sets"]])
+    train = np.asarray(variant["train"]["estimate_error"])
     assert unseen.shape == (2, 6) and train.shape == (6,) and np.all(unseen > 0) and np.all(train > 0)
     assert not np.allclose(unseen[0], unseen[1])  # each set's own planes
 

@@ -65,41 +65,54 @@ def test_paired_takes_each_seeds_last_unseen_evaluation_of_the_last_throw(tmp_pa
     assert paired.main([str(tmp_path / "a"), str(tmp_path / "missing")]) == 2
 
 
-def test_paired_reads_results_and_tuning_jsons_each_seed_averaged_over_the_sets(tmp_path):
+def test_paired_reads_results_and_tuning_records_each_seed_averaged_over_the_sets(tmp_path, fake_record):
     paired = script("paired")
-    results = {"seeds": [0, 1], "sets": [
-        {"eval_seed": 1, "agent_seed_means": [[9.0, 1.0], [9.0, 2.0]]},  # per seed, per throw: the last counts
-        {"eval_seed": 2, "agent_seed_means": [[9.0, 3.0], [9.0, 6.0]]},
-    ]}  # fmt: skip
-    (tmp_path / "results.json").write_text(json.dumps(results))
-    for name, seeds, per_set in (("t0.json", [0], [[1.0], [1.0]]), ("t1.json", [1], [[3.0], [1.0]])):
-        refined = {"unseen_seed_means": [[m[0] / 2] for m in per_set]}  # tuning.py --refine-steps: the same agents
-        variants = {"v": {"unseen_seed_means": per_set, "refined": refined}, "w": {}}
-        (tmp_path / name).write_text(json.dumps({"seeds": seeds, "eval_seeds": [1, 2], "variants": variants}))
+
+    def write(name, data):
+        (tmp_path / name).write_text(json.dumps(data))
+        return tmp_path / name
+
+    results = write("results.json", fake_record([1, 2], shift=[0.5, 2.5], seeds=[0, 1]))  # per seed 2 and 4 m
+    fitted = write("fitted.json", fake_record([1, 2], shift=[0.5, 2.5], seeds=[0, 1], changes={"fitted": {}}))
+    for name, seed, shift in (("t0.json", 0, -0.5), ("t1.json", 1, 0.5)):  # per seed 1 and 2 m, refined half that
+        variant = {**fake_record([1, 2], shift=shift, seeds=[seed], changes={"refined": {}}), "overrides": []}
+        write(name, {"seeds": [seed], "eval_seeds": [1, 2], "variants": {"v": variant}})
     joined = f"{tmp_path / 't0.json'}#v+{tmp_path / 't1.json'}#v"
-    got = paired.paired(joined, tmp_path / "results.json")
+    got = paired.paired(joined, results)
     assert got["seeds"] == ["seed_0", "seed_1"] and got["eval_seeds"] == [1, 2]
     np.testing.assert_allclose(got["b_miss"], [2.0, 4.0])
     np.testing.assert_allclose(got["a_miss"], [1.0, 2.0])
     np.testing.assert_allclose(got["difference"], [-1.0, -2.0])
+    np.testing.assert_allclose(paired.paired(joined, fitted)["b_miss"], [1.0, 2.0])  # the launches its summary scores
     with pytest.raises(ValueError, match="repeats seeds"):
-        paired.paired(f"{tmp_path / 't0.json'}#v+{tmp_path / 't0.json'}#v", tmp_path / "results.json")
+        paired.paired(f"{tmp_path / 't0.json'}#v+{tmp_path / 't0.json'}#v", results)
     refined = paired.paired(f"{tmp_path / 't0.json'}#v/refined+{tmp_path / 't1.json'}#v/refined", joined)
     np.testing.assert_allclose(refined["a_miss"], [0.5, 1.0])
     with pytest.raises(ValueError, match="no 'refined_residual' evaluation"):  # tuning.py without --residual-width
-        paired.paired(f"{tmp_path / 't0.json'}#v/refined_residual", tmp_path / "results.json")
+        paired.paired(f"{tmp_path / 't0.json'}#v/refined_residual", results)
     with pytest.raises(ValueError, match="no variant 'x'"):
-        paired.paired(f"{tmp_path / 't0.json'}#x", tmp_path / "results.json")
-    with pytest.raises(ValueError, match="no 'best' evaluation"):
-        paired.paired(f"{tmp_path / 't0.json'}#v/best", tmp_path / "results.json")
+        paired.paired(f"{tmp_path / 't0.json'}#x", results)
     with pytest.raises(ValueError, match="name a variant"):
-        paired.paired(tmp_path / "t0.json", tmp_path / "results.json")
-    results["sets"][1]["eval_seed"] = 3
-    (tmp_path / "other_sets.json").write_text(json.dumps(results))
+        paired.paired(tmp_path / "t0.json", results)
+    other_sets = write("other_sets.json", fake_record([1, 3], shift=[0.5, 2.5], seeds=[0, 1]))
     with pytest.raises(ValueError, match="different sets"):
-        paired.paired(joined, tmp_path / "other_sets.json")
-    (tmp_path / "other.json").write_text(json.dumps({"sets": [{"eval_seed": 1}]}))
-    assert paired.main([str(tmp_path / "other.json"), str(tmp_path / "results.json")]) == 2
+        paired.paired(joined, other_sets)
+    assert paired.main([str(write("other.json", {"sets": [{"eval_seed": 1}]})), str(results)]) == 2
+
+
+PAIRED = sorted(p.relative_to(ROOT) for p in (ROOT / "docs").rglob("*paired*.json"))
+
+
+@pytest.mark.parametrize("path", PAIRED, ids=str)
+def test_paired_gives_every_committed_pairing_again_from_the_files_it_names(path, monkeypatch):
+    """The notebook's pairings, of sweep folders, results JSONs and tuning variants written before
+    the record (``record.load`` reads them into it), come out as committed."""
+    monkeypatch.chdir(ROOT)  # the files name their runs from the repository's root
+    committed = _json(ROOT / path)
+    got = script("paired").paired(committed["a"], committed["b"])
+    assert got["seeds"] == committed["seeds"] and got["eval_seeds"] == committed.get("eval_seeds")  # older: none
+    for key in ("a_miss", "b_miss", "difference", "difference_95"):
+        np.testing.assert_allclose(got[key], committed[key], rtol=1e-12, err_msg=key)
 
 
 @pytest.mark.xdist_group("tiny_sweep")

@@ -2,6 +2,7 @@
 and every entry traceable to a committed results JSON that holds the same numbers."""
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY = json.loads((ROOT / "docs" / "results_summary.json").read_text())
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from record import headline, load  # noqa: E402
+from results import preset_overrides, summary_entry  # noqa: E402
 
 
 @pytest.mark.parametrize("name", ["onestep_n0", "onestep_n5", "multistep"])
@@ -20,22 +25,30 @@ def test_each_row_holds_one_number_per_evaluation_set_from_its_source(name):
     for key in ("agent_mean_miss", "best_launch_mean_miss"):
         values = np.asarray(entry[key])
         assert values.shape == shape and np.all(np.isfinite(values)) and np.all(values >= 0)
-    source = json.loads((ROOT / entry["source"]).read_text())
-    assert [s["eval_seed"] for s in source["sets"]] == sets and source["versions"]["commit"] == entry["commit"]
+    source = load(ROOT / entry["source"])
+    assert [s["eval_seed"] for s in headline(source)] == sets and source["versions"]["commit"] == entry["commit"]
     pick = (lambda v: v) if name == "multistep" else (lambda v: v[-1])
-    np.testing.assert_allclose([pick(s["agent_mean_miss"]) for s in source["sets"]], entry["agent_mean_miss"])
+    np.testing.assert_allclose([pick(s["agent_mean_miss"]) for s in headline(source)], entry["agent_mean_miss"])
     assert source["config"]["history"] == {"onestep_n0": 0, "onestep_n5": 5, "multistep": 5}[name]
+
+
+@pytest.mark.parametrize("name", sorted(SUMMARY))
+def test_each_row_is_what_from_json_makes_of_its_committed_source_today(name):
+    """``results.py --from-json`` reads the source, written before the record, into the record
+    (``record.load``) and summarizes it into this very row. The preset and its overrides are left
+    out: they are read against today's presets, which the test below holds for the headline rows."""
+    entry = SUMMARY[name]
+    got = summary_entry(load(ROOT / entry["source"]), entry["source"])
+    assert set(got) == set(entry)
+    assert {k: v for k, v in got.items() if k not in ("preset", "overrides")} == {
+        k: v for k, v in entry.items() if k not in ("preset", "overrides")
+    }
 
 
 @pytest.mark.parametrize("name", ["onestep_n0", "onestep_n5", "multistep"])
 def test_the_headline_rows_ran_the_defaults(name):
     """The three headline rows are what a user gets with no overrides beyond the history: their
     sources' recorded configs equal a preset's but for ``RUN_KEYS``, read from the configs themselves."""
-    import sys
-
-    sys.path.insert(0, str(ROOT / "experiments"))
-    from results import preset_overrides
-
     entry = SUMMARY[name]
     assert entry["overrides"] == [] and entry["preset"] in ("fast", "cpu")
     source = json.loads((ROOT / entry["source"]).read_text())
@@ -43,11 +56,6 @@ def test_the_headline_rows_ran_the_defaults(name):
 
 
 def test_a_changed_setting_is_an_override_and_the_history_is_not():
-    import sys
-
-    sys.path.insert(0, str(ROOT / "experiments"))
-    from results import preset_overrides
-
     from ppt.config import override, preset, to_dict
 
     changed = to_dict(override(preset("fast", "onestep"), ["history=0", "relabel=0.5", "sac.hidden=(64, 64)"]))

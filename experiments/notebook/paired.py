@@ -5,7 +5,8 @@ A run is one of:
 - a sweep's folder (``experiments/sweep.py``, ``experiments/results.py --out``): one ``seed_<k>``
   folder per training seed, its miss the last periodic evaluation in ``eval.csv`` (the unseen
   planes of the config's ``eval_seed``);
-- a ``results.py --json`` file: each seed's miss averaged over the file's evaluation sets;
+- a ``results.py --json`` file: each seed's miss averaged over the file's evaluation sets (those of
+  its most complete evaluation, as its summary);
 - ``FILE.json#VARIANT`` of a ``tuning.py`` or ``ablations.py`` JSON: likewise, for that variant;
   ``FILE.json#VARIANT/refined`` for the same agents' refined launches (``tuning.py --refine-steps``),
   ``FILE.json#VARIANT/refined_residual`` for those corrected by previous throws (``--residual-width``),
@@ -21,19 +22,18 @@ number, so both sides must hold the same seeds, and JSON runs the same evaluatio
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/, whose scripts this one imports
-from tuning import seed_means, t_interval  # noqa: E402
+from record import headline, load, seed_means  # noqa: E402
+from tuning import t_interval  # noqa: E402
 
 from ppt.report import write_json  # noqa: E402
 
 UNSEEN = 1  # eval.csv's split column: 0 the training planes, 1 the unseen planes
-EVALUATIONS = ("refined", "refined_residual", "fitted")  # a tuning variant's evaluations of the same agents
 
 
 def final_unseen_miss(run: Path) -> float:
@@ -54,28 +54,26 @@ def sweep_misses(sweep: Path) -> dict[int, float]:
 
 
 def json_misses(path: Path, variant: str | None) -> tuple[dict[int, float], list[int]]:
-    """Each seed's last-throw miss averaged over the evaluation sets of a results JSON, or of
-    ``variant`` in a tuning or ablations JSON; and those sets' ``eval_seed``s."""
-    data = json.loads(path.read_text())
+    """Each seed's last-throw miss averaged over the evaluation sets of a results JSON (the launches
+    its summary scores, ``record.headline``), or of ``variant`` in a tuning or ablations JSON; and
+    those sets' ``eval_seed``s. Either shape, the record or the one before it (``record.load``)."""
+    data = load(path)
     if variant is None:
-        if "sets" not in data:
+        if "variants" in data:
             raise ValueError(f"{path} is no results.py JSON: name a variant as {path}#VARIANT")
-        # A results run in the form of a tuning variant: (sets, seeds) misses of the last throw.
-        run = {"unseen_seed_means": [[seed[-1] for seed in s["agent_seed_means"]] for s in data["sets"]]}
-        eval_seeds = [s["eval_seed"] for s in data["sets"]]
+        sets = headline(data)
     else:
         variant, _, evaluation = variant.partition("/")
         if variant not in data.get("variants", {}):
             raise ValueError(f"{path} has no variant {variant!r}; it has {', '.join(data.get('variants', {}))}")
-        run, eval_seeds = data["variants"][variant], data["eval_seeds"]
-        if evaluation:
-            if evaluation not in EVALUATIONS or evaluation not in run:
-                raise ValueError(
-                    f"{path}#{variant} has no {evaluation!r} evaluation (tuning.py --refine-steps writes 'refined', "
-                    "with --residual-width 'refined_residual', with --fit-steps 'fitted')"
-                )
-            run = run[evaluation]
-    return dict(zip(data["seeds"], seed_means(run).tolist())), eval_seeds
+        run = data["variants"][variant]
+        if evaluation and evaluation not in run["evaluations"]:
+            raise ValueError(
+                f"{path}#{variant} has no {evaluation!r} evaluation (tuning.py --refine-steps writes 'refined', "
+                "with --residual-width 'refined_residual', with --fit-steps 'fitted')"
+            )
+        sets = run["evaluations"][evaluation]["sets"] if evaluation else run["sets"]
+    return dict(zip(data["seeds"], seed_means(sets).tolist())), [s["eval_seed"] for s in sets]
 
 
 def seed_misses(source: str | Path) -> tuple[dict[int, float], list[int] | None]:
