@@ -4,6 +4,7 @@
     python experiments/ablations.py history --setting onestep --json runs/ablations/history_onestep.json
     python experiments/ablations.py identity --preset fast --json runs/ablations/identity.json   # GPU
     python experiments/ablations.py --table runs/ablations/*.json                  # the markdown table
+    python experiments/ablations.py --join part1.json part2.json --json learner.json  # a study run in parts
 
 Studies (``STUDIES``; each variant changes one thing against the preset and the command line's
 overrides, and ``REFERENCES`` names the variant the others are compared with):
@@ -47,7 +48,7 @@ import sys
 import time
 from pathlib import Path
 
-from record import last_throw
+from record import last_throw, load
 from tuning import compare, interval_table, variant_result
 
 from ppt.config import PRESETS, configure, default_preset, split_overrides
@@ -134,6 +135,38 @@ def preset_and_sizes(preset: str, study: str | None = None) -> tuple[str, list[s
     return "tiny", CPU_SIZES + (TINY_LEARNER if study == "learner" else [])
 
 
+JOINED_MUST_AGREE = ("study", "setting", "preset", "sizes", "overrides", "seeds", "eval_seeds")
+
+
+def join(paths: list[Path], reference: str | None = None) -> dict:
+    """One study from runs of its variants split over several calls (each file one run of this
+    program): the variants together and compared with ``reference`` (default: the study's, else
+    the first file's), as one run of them all would have. The runs must agree on what makes them
+    comparable (``JOINED_MUST_AGREE``: the seeds above all, since the comparison pairs them), and
+    each variant comes from one file only."""
+    runs = [load(p) for p in paths]
+    first = runs[0]
+    for path, run in zip(paths[1:], runs[1:]):
+        for key in JOINED_MUST_AGREE:
+            if run.get(key) != first.get(key):
+                raise ConfigError(f"{path} differs from {paths[0]} in {key}: {run.get(key)} against {first.get(key)}")
+    variants = {}
+    for path, run in zip(paths, runs):
+        for name, variant in run["variants"].items():
+            if name in variants:
+                raise ConfigError(f"variant {name!r} is in two of the files joined (again in {path})")
+            variants[name] = variant
+    default = REFERENCES.get(first["study"])
+    reference = reference or (default if default in variants else first["reference"])
+    if reference not in variants:
+        raise ConfigError(f"the reference {reference!r} is not among the joined variants ({', '.join(variants)})")
+    return {
+        **{k: first.get(k) for k in JOINED_MUST_AGREE}, "reference": reference, "variants": variants,
+        "summary": compare(variants, reference), "seconds": sum(r["seconds"] for r in runs),
+        "joined_from": [{"file": str(p), "command": r.get("command")} for p, r in zip(paths, runs)],
+    }  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("study", nargs="?", choices=STUDIES, help="which study to run")
@@ -147,10 +180,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="the sweeps' folder (default runs/ablations-<study>-<time>)")
     p.add_argument("--json", type=Path, help="write the results here (default OUT/ablations.json)")
     p.add_argument("--table", type=Path, nargs="+", help="print the table of these result files and stop")
+    p.add_argument("--join", type=Path, nargs="+", help="join these runs of one study's variants into --json and stop")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
     if args.table:
         print(interval_table(args.table))
+        return 0
+    if args.join:
+        if args.json is None:
+            p.error("--join needs --json, the file the joined study goes to")
+        try:
+            joined = join(args.join, args.reference)
+        except ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(joined, indent=2))
+        print(interval_table([args.json]))
         return 0
     if args.study is None:
         p.error("name a study (or --table FILES)")

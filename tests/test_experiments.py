@@ -467,3 +467,31 @@ def test_the_learner_study_switches_off_one_part_of_the_default_at_a_time(settin
     # on a CPU the study runs the default learner at the tiny preset's sizes
     tiny = configure("tiny", setting, ablations.CPU_SIZES + ablations.TINY_LEARNER)
     assert tiny.identity == "vae+estimate" and tiny.critic == "miss" and tiny.bank_share and tiny.fit_steps
+
+
+def test_a_study_run_in_parts_joins_into_the_study_run_at_once(tmp_path, fake_record, capsys):
+    """--join: variants from several runs, compared with the study's reference as if run together;
+    runs that do not pair (other seeds) or that both hold a variant are refused."""
+    base = {"study": "learner", "setting": "multistep", "preset": "fast", "sizes": [], "overrides": [],
+            "seeds": [0, 1, 2], "eval_seeds": [4, 5], "seconds": 10.0, "command": ["ablations.py"]}  # fmt: skip
+
+    def run(name, variants, **changes):
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({**base, "reference": next(iter(variants)), "variants": variants, **changes}))
+        return str(path)
+
+    together = {"default": fake_record([4, 5]), "no_fit": fake_record([4, 5], shift=[0.1, 0.2, 0.3])}
+    parts = [run("a", {"no_fit": together["no_fit"]}), run("b", {"default": together["default"]})]
+    out = tmp_path / "joined.json"
+    assert script("ablations").main(["--join", *parts, "--json", str(out)]) == 0
+    joined = _json(out)
+    assert joined["reference"] == "default" and set(joined["variants"]) == {"default", "no_fit"}
+    at_once = script("tuning").compare(together, "default")
+    assert joined["summary"]["no_fit"]["difference_to_reference"] == pytest.approx(0.2)
+    assert joined["summary"] == json.loads(json.dumps(at_once)) and joined["seconds"] == 20.0
+    assert "| learner | multistep | no_fit |" in capsys.readouterr().out
+    other_seeds = run("c", {"no_latents": fake_record([4, 5], seeds=(3, 4, 5))}, seeds=[3, 4, 5])
+    twice = run("d", {"default": together["default"]})
+    for files, message in (([parts[1], other_seeds], "differs"), ([parts[1], twice], "two of the files")):
+        assert script("ablations").main(["--join", *files, "--json", str(tmp_path / "x.json")]) == 2
+        assert message in capsys.readouterr().err
