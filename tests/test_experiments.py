@@ -302,6 +302,16 @@ def test_bench_main_runs_the_main_job_cold_then_warm_on_one_cache(tmp_path):
     assert warm["timing"]["compile"] < cold["timing"]["compile"]  # its programs came from the cache
 
 
+@pytest.mark.smoke  # four tiny programs compiled cold (make smoke)
+def test_bench_compile_times_each_program_of_the_main_job(tmp_path):
+    out = tmp_path / "compile.json"
+    assert script("bench_compile").main(["--preset", "tiny", "--json", str(out)]) == 0
+    programs = _json(out)["programs"]
+    assert list(programs) == ["init", "chunk", "evaluate", "best_launch"]
+    for figures in programs.values():
+        assert figures["lower_s"] > 0 and figures["compile_s"] > 0 and figures["lowered_chars"] > 1000
+
+
 def test_bench_main_refuses_a_cache_that_is_not_empty(tmp_path, capsys):
     (tmp_path / "cache").mkdir()
     (tmp_path / "cache" / "entry").write_text("")
