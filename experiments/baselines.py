@@ -170,7 +170,7 @@ def run_ppt(
     clock = Stopwatch()
     phases = {}
     train_designs = sample_plane_sets(config)[0]
-    train_fleet = build_fleet(train_designs, config.physics)
+    train_fleet = build_fleet(train_designs)
     trainer = learner.make_train(config, train_fleet)
     state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(config.seed)))
     phases["setup_s"] = clock.elapsed()

@@ -36,7 +36,7 @@ LAUNCH_HEIGHT = 100.0  # m
 def bench_ppt(batch: int, steps: int, distinct: int, physics: PhysicsConfig, unroll: int, repeats: int) -> dict:
     designs = sample_designs(jax.random.PRNGKey(0), distinct)
     fleet = build_fleet(designs, physics)
-    config = FlightConfig(max_time=steps * physics.timestep, record_points=64, unroll=unroll)
+    config = FlightConfig(max_time=steps * physics.timestep, record_points=64)
     every = config.record_every(physics.timestep)
     total_steps = every * (config.record_points - 1)
     actions = jax.random.uniform(
@@ -49,7 +49,7 @@ def bench_ppt(batch: int, steps: int, distinct: int, physics: PhysicsConfig, unr
 
     @jax.jit
     def run(launch):
-        return throw(fleet.take(index), launch, target, config).min_distance
+        return throw(fleet.take(index), launch, target, config, unroll=unroll).min_distance
 
     t0 = time.perf_counter()
     compiled = run.lower(launch).compile()

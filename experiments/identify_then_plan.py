@@ -75,7 +75,7 @@ _PROGRAMS: dict = {}
 def _program(kind: str, config, *parts, make):
     """One jitted program per kind and setting, shared by every set and condition: sets differ in
     ``eval_seed`` alone, which no program reads (the key holds what they do read)."""
-    key = (kind, repr((config.flight, config.task.bounds, config.ranges, config.physics)), *map(repr, parts))
+    key = (kind, repr((config.flight, config.task.bounds, config.ranges)), *map(repr, parts))
     if key not in _PROGRAMS:
         _PROGRAMS[key] = make()
     return _PROGRAMS[key]
@@ -84,12 +84,12 @@ def _program(kind: str, config, *parts, make):
 def decision_program(config, fit: idf.IdentifyConfig, search: oracle.SearchConfig):
     """The jitted decision of E episodes' throw k: fit the planes to their previous throws, search the
     best launch on the fits; (template, throws, prior, launch, target, rng) -> (Identified, actions (E, 3))."""
-    flight, bounds, paper = config.flight, config.task.bounds, config.physics.paper
+    flight, bounds = config.flight, config.task.bounds
 
     def decide(template, throws, prior, launch, target, rng):
         fit_rng, plan_rng = jax.random.split(rng)
-        fitted = idf.identify(template, throws, config.ranges, prior, flight, fit, fit_rng, paper)
-        fleet = design_fleet(fitted.vertices, template, paper)
+        fitted = idf.identify(template, throws, config.ranges, prior, flight, fit, fit_rng)
+        fleet = design_fleet(fitted.vertices, template)
         found = oracle.best_launch(fleet, jnp.arange(launch.shape[0]), launch, target, bounds, flight, search, plan_rng)
         return fitted, found.action
 
@@ -109,7 +109,7 @@ def landing_program(config):
     """Where planes (N, 10, 3) land from launches (N, m, ...): (template, vertices, launch) -> (N, m, 3)."""
 
     def land(template, vertices, launch):
-        return idf.predicted_landings(template, vertices, launch, config.flight, config.physics.paper)
+        return idf.predicted_landings(template, vertices, launch, config.flight)
 
     return _program("land", config, make=lambda: jax.jit(land))
 
@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         config = configure(args.preset, "multistep", [*overrides, f"eval_seed={seed}"])
         result["config"] = to_dict(config)
         unseen = unseen_fleet(config)
-        template = template_fleet(config.physics)
+        template = template_fleet()
         prior = idf.design_prior(config.ranges, fit.prior_samples)
         rng = run_keys(config).evaluation
         tasks = evaluation.evaluation_tasks(config, unseen.num_designs, rng)
@@ -343,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
             write_json(args.json, result)
     if args.bench_planes:
         config = configure(args.preset, "multistep", overrides)
-        template = template_fleet(config.physics)
+        template = template_fleet()
         prior = idf.design_prior(config.ranges, fit.prior_samples)
         result["bench"] = bench(args.bench_planes, config, template, prior, fit, search)
         print(f"one decision for {args.bench_planes} planes: {result['bench']['median_decision_seconds']:.2f} s",

@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
 
     with stage(f"building the MuJoCo models of {designs_count} designs", progress), clock.phase("designs"):
         designs = sample_designs(run_keys(config).train_designs, designs_count, config.ranges)
-        fleet = build_fleet(designs, config.physics)
+        fleet = build_fleet(designs)
     _, rewards, curves = train_agents(config, fleet, args.seed, clock, progress)
     final = -rewards[..., -1].mean(axis=1)  # (D,)
     best = None

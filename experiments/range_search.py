@@ -11,9 +11,9 @@ targets (median miss below ``--threshold``).
     python experiments/range_search.py [--designs 130] [--targets 64] [--search thorough] [--out runs/range-search] \
         [ranges.winglet_z=(0.04,0.08) task.bounds.speed=(3,16) ...]
 
-Config overrides (``ppt.train``'s keys; ``ranges.*``, ``task.*``, ``physics.*`` and ``flight.*``
-matter here) widen the ranges searched, so the search can find where designs stop flying, or
-change the launch bounds. The JSON holds a map of the fraction of targets within 0.10 m over bins
+Config overrides (``ppt.train``'s keys; ``ranges.*``, ``task.*`` and ``flight.*`` matter here)
+widen the ranges searched, so the search can find where designs stop flying, or change the launch
+bounds. The JSON holds a map of the fraction of targets within 0.10 m over bins
 of wing-tip z (B) and winglet z (C), the two parameters the report names.
 
 Without a GPU the default is a few minutes' search on two cores (``--cpu``: 16 designs, 16
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threshold", type=float, default=0.3, help="median miss (m) of a usable design")
     p.add_argument("--seed", type=int, default=42)
     p.add_argument("--out", type=Path, default=Path("runs/range-search"))
-    p.add_argument("overrides", nargs="*", help="config overrides key=value (ranges.*, task.*, physics.*, flight.*)")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value (ranges.*, task.*, flight.*)")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
     try:
@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     flight = dataclasses.replace(config.flight, record_points=max(config.flight.record_points, 128))
     design_rng, task_rng, search_rng = jax.random.split(jax.random.PRNGKey(args.seed), 3)
     designs = sample_designs(design_rng, batches * args.batch, ranges)
-    every = build_fleet(designs, config.physics)  # once: a fleet built anew would compile the search anew
+    every = build_fleet(designs)  # once: a fleet built anew would compile the search anew
     search = jax.jit(best_launch, static_argnums=(4, 5, 6))
     design = jnp.repeat(jnp.arange(args.batch), targets)
     started, misses = time.perf_counter(), []

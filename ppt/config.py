@@ -237,8 +237,21 @@ def config_keys(config: Any = None) -> dict[str, Any]:
     return flat(to_dict(TrainConfig() if config is None else config), "")
 
 
+# Keys that left the config (docs/notebook/removed-options.md), and where each went.
+REMOVED = {
+    "physics": "every run flies the plane model of docs/physics.md; experiments/glide_polar.py takes physics overrides",
+    "flight.engine": "MJX's step is a check of ppt's (ppt.sim.throw.throw's engine, tests/sim/test_throw.py)",
+    "flight.unroll": "a benchmark's setting (experiments/bench_sim.py --unroll, ppt.sim.throw.throw's unroll)",
+}
+
+
 def _unknown(key: str) -> ConfigError:
-    """An unknown key's error, naming the keys it may have meant: same last part, or close spelling."""
+    """An unknown key's error: where a removed key went (``REMOVED``), or the keys it may have
+    meant (same last part, or close spelling)."""
+    parts = key.split(".")
+    for prefix in (".".join(parts[:i]) for i in range(len(parts), 0, -1)):
+        if prefix in REMOVED:
+            return ConfigError(f"config key {key!r} was removed: {REMOVED[prefix]}")
     keys = list(config_keys())
     leaf = key.rsplit(".", 1)[-1]
     close = [k for k in keys if k.rsplit(".", 1)[-1] == leaf and k != key]

@@ -148,7 +148,7 @@ def sample_plane_set(config: TrainConfig, name: str, progress: bool = False) -> 
     with stage(message, progress, tick=False):  # the filter prints a line per batch
         try:
             designs, seen = oracle.usable_designs(
-                rng, count, config.ranges, config.physics, config.task, config.design_filter,
+                rng, count, config.ranges, config.task, config.design_filter,
                 config.filter_grid, progress=progress,
             )  # fmt: skip
         except ValueError as err:
@@ -166,7 +166,7 @@ def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fl
     """The training and the unseen planes as batched ``mjx.Model`` fleets."""
     train, unseen, _ = sample_plane_sets(config, progress)
     with stage(f"building the MuJoCo models of {config.designs} + {config.eval_designs} planes", progress):
-        return build_fleet(train, config.physics), build_fleet(unseen, config.physics)
+        return build_fleet(train), build_fleet(unseen)
 
 
 def unseen_fleet(config: TrainConfig, progress: bool = False) -> Fleet:
@@ -174,7 +174,7 @@ def unseen_fleet(config: TrainConfig, progress: bool = False) -> Fleet:
     neither the training planes' models nor, with ``design_filter``, their filter's search."""
     designs, _ = sample_plane_set(config, "unseen", progress)
     with stage(f"building the MuJoCo models of {config.eval_designs} unseen planes", progress):
-        return build_fleet(designs, config.physics)
+        return build_fleet(designs)
 
 
 def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
@@ -185,7 +185,7 @@ def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
     if not count:
         return None
     with stage(f"building the MuJoCo models of {count} planes for the estimator to practise on", progress):
-        return build_fleet(sample_designs(run_keys(config).practice_designs, count, config.ranges), config.physics)
+        return build_fleet(sample_designs(run_keys(config).practice_designs, count, config.ranges))
 
 
 def bank_of_throws(
@@ -267,19 +267,19 @@ def best_launch_misses(
 
 def best_launch_key(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig) -> str:
     """A digest of everything the best-launch search reads: the fleet's arrays and static fields,
-    the episodes' designs, launch points and targets, the task's bounds, the flight, the physics and
-    the search, and the kind of device that searches (another rounds differently); a run that
-    differs only in its training shares it."""
+    the episodes' designs, launch points and targets, the task's bounds, the flight and the search,
+    and the kind of device that searches (another rounds differently); a run that differs only in
+    its training shares it. The physics is the code's, as the simulator is (``PhysicsConfig()``)."""
     tasks = evaluation.evaluation_tasks(config, fleet.num_designs, rng)
     digest = hashlib.sha256()
     for leaf in jax.tree.leaves((fleet, tasks)):
         array = np.asarray(leaf)
         digest.update(f"{array.dtype}{array.shape}".encode())
         digest.update(array.tobytes())
-    # the treedef names MJX's static NumPy fields by address: those come from the physics config
+    # the treedef names MJX's static NumPy fields (the physics', the same in every fleet) by address
     structure = re.sub(r" at 0x[0-9a-f]+", "", repr(jax.tree.structure(fleet)))
     device = jax.devices()[0].device_kind
-    digest.update(repr((structure, config.task.bounds, config.flight, config.physics, search, device)).encode())
+    digest.update(repr((structure, config.task.bounds, config.flight, search, device)).encode())
     return digest.hexdigest()[:24]
 
 

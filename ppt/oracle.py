@@ -32,7 +32,7 @@ from flax import struct
 
 from ppt.learn import task
 from ppt.learn.task import TaskConfig
-from ppt.sim.model import Fleet, PhysicsConfig, build_fleet
+from ppt.sim.model import Fleet, build_fleet
 from ppt.sim.plane import DesignRanges, PlaneDesign, sample_designs
 from ppt.sim.throw import ActionBounds, FlightConfig, launch_from_action, throw
 
@@ -289,7 +289,6 @@ def usable_designs(
     rng: jax.Array,
     count: int,
     ranges: DesignRanges,
-    physics: PhysicsConfig,
     task_config: TaskConfig,
     threshold: float,
     grid: tuple[int, int, int],
@@ -319,7 +318,7 @@ def usable_designs(
         batch = sample_designs(draw, candidates, ranges)
         launch = task.sample_launches(l_rng, candidates * targets, task_config)
         goal = task.sample_targets(t_rng, candidates * targets, task_config)
-        _, miss = score(build_fleet(batch, physics), design, launch, goal, task_config.bounds, flight, grid)
+        _, miss = score(build_fleet(batch), design, launch, goal, task_config.bounds, flight, grid)
         median = np.median(np.asarray(miss).reshape(candidates, targets), axis=1)
         medians.extend(median.tolist())
         kept.append(np.asarray(batch.vertices)[median < threshold])

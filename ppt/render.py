@@ -379,7 +379,7 @@ def policy_shots(
     _, flights, _ = jax.jit(functools.partial(evaluation.evaluation_flights, config=config))(state, fleet, tasks)
     last = jax.tree.map(lambda x: np.asarray(x[-1]), flights)
     return [
-        flight_shot(last, e, d, tasks.target[-1, e], config.flight, config.physics.timestep,
+        flight_shot(last, e, d, tasks.target[-1, e], config.flight, fleet.timestep,
                     f"unseen plane {int(d) + 1}, throw {config.history + 1}: miss {float(last.min_distance[e]):.2f} m")
         for e, d in enumerate(np.asarray(tasks.design))
     ]  # fmt: skip

@@ -83,7 +83,7 @@ def test_ppt_gradient_steps_count_from_learning_starts():
 def test_evaluation_scores_actions_as_ppt_evaluates_its_agent():
     # The scorer that SB3's policy is evaluated with gives ppt's agent the misses of ppt's own evaluation.
     config = configure("tiny", "onestep", ["history=0"])
-    unseen = build_fleet(sample_plane_sets(config)[1], config.physics)
+    unseen = build_fleet(sample_plane_sets(config)[1])
     evaluation = baselines.Evaluation(config, unseen)
     assert evaluation.episodes == config.eval_episodes and evaluation.observations.shape == (config.eval_episodes, 6)
     agent = jax.jit(sac.init, static_argnums=(1, 2, 3))(jax.random.PRNGKey(0), 6, relabel.ACTION_DIM, config.sac)

@@ -5,7 +5,18 @@ from pathlib import Path
 
 import pytest
 
-from ppt.config import _convert, configure, from_dict, override, preset, split_overrides, to_dict
+from ppt.config import (
+    REMOVED,
+    _convert,
+    config_keys,
+    configure,
+    from_dict,
+    override,
+    preset,
+    read_config,
+    split_overrides,
+    to_dict,
+)
 from ppt.host import checkpoint_due
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.train import main
@@ -38,7 +49,7 @@ def test_overrides_are_typed_and_nested():
         ("envz=3", "unknown config key 'envz'; did you mean envs?"),
         ("sac.lr=3", "unknown config key 'sac.lr'"),
         ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate or estimator.learning_rate?"),
-        ("flight.engine=mjx", "flight.engine=mjx with physics.integrator=rk4: engine 'mjx' injects"),
+        ("flight.engine=mjx", "config key 'flight.engine' was removed: MJX's step is a check of ppt's"),
         ("checkpoint_seconds=-1", "checkpoint_seconds must be >= 0"),
         ("envs=abc", "envs must be an integer"),
         ("envs=0", "envs must be >= 1"),
@@ -142,8 +153,20 @@ def test_cli_rejects_unknown_preset_and_missing_vae(capsys, tmp_path):
     assert "no checkpoint at" in capsys.readouterr().err
 
 
-def test_mjx_engine_with_euler_is_a_valid_config():
-    assert override(TrainConfig(), ["flight.engine=mjx", "physics.integrator=euler"]).flight.engine == "mjx"
+@pytest.mark.parametrize("key", [*REMOVED, "physics.integrator", "physics.paper.thickness"])
+def test_a_removed_key_says_where_it_went_in_one_line(key):
+    with pytest.raises(ConfigError) as err:
+        override(TrainConfig(), [f"{key}=1"])
+    message = str(err.value)
+    assert message.startswith(f"config key {key!r} was removed: ") and "\n" not in message
+    assert not any(k == key or k.startswith(f"{key}.") for k in config_keys())  # gone, not only refused
+
+
+def test_a_run_folders_config_with_a_removed_key_is_refused_by_name(tmp_path):
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({**to_dict(TrainConfig()), "physics": {"integrator": "rk4"}}))
+    with pytest.raises(ConfigError, match=r"config.json: config key 'physics' was removed: every run flies"):
+        read_config(path)
 
 
 def test_a_union_tries_each_member():
@@ -174,7 +197,8 @@ def test_help_lists_the_config_keys_with_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     out = capsys.readouterr().out
-    assert "sac.learning_rate = 0.0003" in out and "physics.integrator = rk4" in out and "history = 5" in out
+    assert "sac.learning_rate = 0.0003" in out and "flight.max_time = 6.0" in out and "history = 5" in out
+    assert "physics" not in out
 
 
 def test_the_cuda_extra_installs_the_pinned_jax():

@@ -178,7 +178,7 @@ def test_usable_designs_scores_each_design_on_its_own_targets(monkeypatch, capsy
 
     grid_launch = oracle.grid_launch
     monkeypatch.setattr(oracle, "grid_launch", spy)
-    args = (DesignRanges(), PhysicsConfig(), TaskConfig(), 100.0, (2, 2, 2))
+    args = (DesignRanges(), TaskConfig(), 100.0, (2, 2, 2))
     kwargs = {"targets": 4, "candidates": 4, "flight": FLIGHT}
     designs, info = oracle.usable_designs(jax.random.PRNGKey(0), 3, *args, **kwargs)
     design, target = seen[0]
@@ -191,7 +191,7 @@ def test_usable_designs_scores_each_design_on_its_own_targets(monkeypatch, capsy
     np.testing.assert_array_equal(designs.vertices, again.vertices)
     assert capsys.readouterr().err.startswith("design filter: 4/3 accepted of 4 candidates")
     with pytest.raises(ValueError, match="reach the targets"):
-        oracle.usable_designs(jax.random.PRNGKey(0), 1, *args[:3], 1e-6, (2, 2, 2), max_candidates=8, **kwargs)
+        oracle.usable_designs(jax.random.PRNGKey(0), 1, *args[:2], 1e-6, (2, 2, 2), max_candidates=8, **kwargs)
 
 
 def test_episodes_search_every_throw_of_every_episode_on_its_own_plane():

@@ -23,7 +23,7 @@ from ppt.sim.plane import REPORT_WING_TIP_Z, sample_designs, vertex_index  # noq
 
 
 def _fleet(config, count=2):
-    return build_fleet(sample_designs(run_keys(config).train_designs, count, config.ranges), config.physics)
+    return build_fleet(sample_designs(run_keys(config).train_designs, count, config.ranges))
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it

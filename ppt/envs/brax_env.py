@@ -98,8 +98,8 @@ class BraxEnv(Env):
 
     @property
     def backend(self) -> str:
-        """ppt's flight engine (``ppt.sim.dynamics``): ``freebody`` or ``mjx``."""
-        return self.setup.config.flight.engine
+        """ppt's flight engine (``ppt.sim.dynamics``), the one training flies."""
+        return "freebody"
 
 
 register_environment("ppt_onestep", lambda **kwargs: BraxEnv("onestep", **kwargs))

@@ -96,13 +96,13 @@ def make_setup(
     vae: VAEConfig | None = None,
     task: ppt_task.TaskConfig | None = None,
     flight: FlightConfig | None = None,
-    physics: PhysicsConfig | None = None,
+    physics: PhysicsConfig = PhysicsConfig(),
 ) -> Setup:
     """Resolve an environment's settings: ``config`` (default ``TrainConfig()``) with the given ones
     replacing its fields. ``designs``: a count drawn as ppt's runs draw them (``planes="train"``: the
     run's training planes of ``design_seed``; ``"unseen"``: its unseen planes of ``eval_seed``), or
     the designs themselves. A VAE comes from ``vae_state`` or, loaded as ``ppt.host.load_vae`` does,
-    from ``vae_checkpoint``."""
+    from ``vae_checkpoint``. ``physics`` builds the planes' models (a training run's are the default's)."""
     if planes not in PLANES:
         raise ValueError(f"planes must be one of {PLANES}, got {planes!r}")
     given = isinstance(designs, PlaneDesign)
@@ -111,7 +111,7 @@ def make_setup(
         count = {"eval_designs": designs, "eval_episodes": designs} if planes == "unseen" else {"designs": designs}
     fields = {
         "history": history, "design_seed": design_seed, "ranges": ranges, "vae": vae, "task": task,
-        "flight": flight, "physics": physics, **count,
+        "flight": flight, **count,
         "vae_checkpoint": None if vae_checkpoint is None else str(vae_checkpoint),
     }  # fmt: skip
     config = dataclasses.replace(
@@ -120,7 +120,7 @@ def make_setup(
     if not given:
         train, unseen, _ = host.sample_plane_sets(config)
         designs = train if planes == "train" else unseen
-    fleet = build_fleet(designs, config.physics)
+    fleet = build_fleet(designs, physics)
     if given:
         config = dataclasses.replace(config, designs=fleet.num_designs)
     if vae_state is None:

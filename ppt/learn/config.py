@@ -1,9 +1,10 @@
 """The learner's configuration: ``TrainConfig``, one frozen dataclass tree with its validation.
 
-Every setting of a training run lives here (nested: ``sac``, ``vae``, ``task``, ``flight``,
-``physics``, ``ranges``), and every combination that cannot train is refused as it is built, with
-a one-line ``ConfigError``, before anything compiles. The programs around the learner build these
-from presets, ``key=value`` overrides and JSON (``ppt.config``).
+Every setting of a training run lives here (nested: ``sac``, ``vae``, ``estimator``, ``task``,
+``flight``, ``ranges``), and every combination that cannot train is refused as it is built, with
+a one-line ``ConfigError``, before anything compiles. The world's physics is not a setting: every
+run flies the plane model of docs/physics.md (``ppt.sim.model.PhysicsConfig()``). The programs
+around the learner build these from presets, ``key=value`` overrides and JSON (``ppt.config``).
 """
 
 from __future__ import annotations
@@ -17,8 +18,6 @@ from ppt.learn.estimator import EstimatorConfig
 from ppt.learn.sac import SACConfig
 from ppt.learn.task import TaskConfig
 from ppt.learn.vae import VAEConfig
-from ppt.sim.dynamics import step_fn
-from ppt.sim.model import PhysicsConfig
 from ppt.sim.plane import DesignRanges
 from ppt.sim.throw import FlightConfig
 
@@ -147,7 +146,6 @@ class TrainConfig:
     estimator: EstimatorConfig = EstimatorConfig()
     task: TaskConfig = TaskConfig()
     flight: FlightConfig = FlightConfig()
-    physics: PhysicsConfig = PhysicsConfig()
     ranges: DesignRanges = DesignRanges()
 
     def __post_init__(self):
@@ -232,12 +230,6 @@ class TrainConfig:
             raise ConfigError(f"fit_prior must be > 0, got {self.fit_prior}")
         if not (np.isfinite(self.checkpoint_seconds) and self.checkpoint_seconds >= 0):
             raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
-        try:
-            step_fn(self.flight.engine, self.physics.integrator)
-        except ValueError as err:
-            raise ConfigError(
-                f"flight.engine={self.flight.engine} with physics.integrator={self.physics.integrator}: {err}"
-            ) from None
         if self.eval_episodes % self.eval_designs:
             raise ConfigError(
                 f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"

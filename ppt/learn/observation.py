@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from ppt.learn import estimator, task, vae
 from ppt.learn.config import TrainConfig
-from ppt.sim.model import Fleet
+from ppt.sim.model import Fleet, PhysicsConfig
 
 
 def throw_dim(config: TrainConfig) -> int:
@@ -64,7 +64,8 @@ def throw_features(vae_state: vae.VAEState, trajectory, mask, available, config:
     if config.encodes:
         return encode_available(vae_state, trajectory, mask, available, config)
     if config.identity == "summary":
-        interval = config.flight.record_every(config.physics.timestep) * config.physics.timestep
+        dt = PhysicsConfig().timestep  # every run flies the default physics
+        interval = config.flight.record_every(dt) * dt
         return jnp.where(available[..., None], task.throw_summary(trajectory, mask, interval), 0.0)
     return jnp.zeros((*available.shape, 0), jnp.float32)
 

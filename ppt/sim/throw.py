@@ -67,17 +67,12 @@ class FlightConfig:
 
     max_time: float = 6.0  # s
     record_points: int = 64  # trajectory length
-    engine: str = "freebody"  # see ppt.sim.dynamics
-    unroll: int = 1  # physics steps unrolled per loop iteration (speed on GPUs, compile time)
 
     def __post_init__(self):
         if not (0 < self.max_time <= 60):
             raise ValueError(f"max_time must be in (0, 60] s, got {self.max_time}")
         if not (2 <= self.record_points <= 4096):
             raise ValueError(f"record_points must be in [2, 4096], got {self.record_points}")
-        if self.unroll < 1:
-            raise ValueError(f"unroll must be >= 1, got {self.unroll}")
-        step_fn(self.engine, "euler")  # validates the engine name
 
     def record_every(self, timestep: float) -> int:
         """Physics steps between two recorded points, so that the record spans max_time."""
@@ -146,9 +141,9 @@ class _Carry:
     diverged: jax.Array
 
 
-def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConfig) -> Flight:
+def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConfig, engine: str, unroll: int) -> Flight:
     """One plane's flight (vmapped by :func:`throw`)."""
-    step = step_fn(config.engine, world.integrator)
+    step = step_fn(engine, world.integrator)
     dt = world.timestep
     every = config.record_every(dt)
     qpos = jnp.concatenate([launch.position, launch.quat])
@@ -183,7 +178,7 @@ def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConf
     def record(state):
         index, c, points = state
         points = points.at[index].set(jnp.concatenate([c.qpos[:3], c.qvel[:3], c.qpos[3:7]]))
-        c = jax.lax.fori_loop(0, every, physics_step, c, unroll=min(config.unroll, every))
+        c = jax.lax.fori_loop(0, every, physics_step, c, unroll=min(unroll, every))
         return index + 1, c, points
 
     zero = jnp.zeros((), qpos.dtype)
@@ -215,16 +210,29 @@ def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConf
     )
 
 
-def throw(fleet: Fleet, launch: Launch, target: jax.Array, config: FlightConfig = FlightConfig()) -> Flight:
+def throw(
+    fleet: Fleet,
+    launch: Launch,
+    target: jax.Array,
+    config: FlightConfig = FlightConfig(),
+    engine: str = "freebody",
+    unroll: int = 1,
+) -> Flight:
     """Fly world b with design b of ``fleet``, launch b and target (B, 3) b. Pure and jittable.
 
-    The fleet must hold exactly B designs (``fleet.take(design_index)`` picks them).
+    The fleet must hold exactly B designs (``fleet.take(design_index)`` picks them). ``engine``
+    (``ppt.sim.dynamics``): ``mjx`` only to check ppt's step against MJX's; ``unroll``: physics
+    steps unrolled per loop iteration, the same throw faster or slower to compile (benchmarks).
     """
     if fleet.num_designs != launch.position.shape[0]:
         raise ValueError(
             f"fleet has {fleet.num_designs} designs for {launch.position.shape[0]} launches: use fleet.take"
         )
-    fly = jax.vmap(functools.partial(_fly_one, config=config), in_axes=(fleet.in_axes(), 0, 0))
+    if unroll < 1:
+        raise ValueError(f"unroll must be >= 1, got {unroll}")
+    step_fn(engine, fleet.integrator)  # validates the engine, before tracing
+    one = functools.partial(_fly_one, config=config, engine=engine, unroll=unroll)
+    fly = jax.vmap(one, in_axes=(fleet.in_axes(), 0, 0))
     return fly(fleet, launch, jnp.broadcast_to(target, launch.position.shape))
 
 

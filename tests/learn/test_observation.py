@@ -10,6 +10,7 @@ from ppt.learn import estimator, evaluation, observation, relabel, sac, task, up
 from ppt.learn import replay as rb
 from ppt.learn.bank import bank_transitions
 from ppt.learn.learner import make_train
+from ppt.sim.model import PhysicsConfig
 from ppt.sim.throw import Flight
 from tests.learn.helpers import (
     EPISODE_HISTORIES,
@@ -38,7 +39,8 @@ def test_missing_and_overwritten_throws_have_zero_latents():
 def _plain_summary(ids, r, config):
     """NumPy reference: per id its first point's velocity, the x, y of its last valid point and
     valid points x the record interval."""
-    interval = config.flight.record_every(config.physics.timestep) * config.physics.timestep
+    dt = PhysicsConfig().timestep
+    interval = config.flight.record_every(dt) * dt
     out = np.zeros((len(ids), task.SUMMARY_FEATURES), np.float32)
     for j, i in enumerate(ids):
         if i >= 0 and int(r.slot_id[i % r.capacity]) == i:

@@ -1,5 +1,7 @@
 """Whole throws: against MuJoCo C, across time steps, over the action bounds, and as a glider."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,10 +18,11 @@ GLIDES = [[5.0, 0.0, 6.0], [5.0, 0.0, 8.0], [5.0, 0.0, 10.0], [10.0, 15.0, 8.0],
 TARGET = jnp.array([0.0, 8.0, 1.0])
 
 
-def _throw_base(actions, physics=PhysicsConfig(), config=FlightConfig(), position=LAUNCH):
+def _throw_base(actions, physics=PhysicsConfig(), config=FlightConfig(), position=LAUNCH, **options):
     actions = jnp.asarray(actions)
     fleet = build_fleet(base_design(), physics).take(jnp.zeros(len(actions), int))
-    return jax.jit(throw, static_argnums=3)(fleet, launch_from_action(actions, position), TARGET, config)
+    fly = jax.jit(functools.partial(throw, **options), static_argnums=3)
+    return fly(fleet, launch_from_action(actions, position), TARGET, config)
 
 
 def test_throw_lands_where_mujoco_c_lands_in_float64():
@@ -95,7 +98,7 @@ def test_mjx_engine_throws_like_the_freebody_engine():
     physics = PhysicsConfig(integrator="euler", timestep=0.002)
     actions = GLIDES[:2]
     ours = _throw_base(actions, physics)
-    theirs = _throw_base(actions, physics, FlightConfig(engine="mjx"))
+    theirs = _throw_base(actions, physics, engine="mjx")
     assert np.all(ours.landed) and np.all(theirs.landed)
     np.testing.assert_array_equal(theirs.mask, ours.mask)
     np.testing.assert_allclose(theirs.landing_position, ours.landing_position, atol=5e-3)
@@ -115,7 +118,7 @@ def test_a_flight_that_outlasts_max_time_ends_there_unlanded():
 
 def test_unrolled_physics_steps_fly_the_same_throw():
     once = _throw_base(GLIDES)
-    unrolled = _throw_base(GLIDES, config=FlightConfig(unroll=4))
+    unrolled = _throw_base(GLIDES, unroll=4)
     # Unrolling changes only how XLA fuses the steps: float32 rounding over the flight's thousands of
     # steps (up to 1.1e-5 m seen with the tests' XLA flags), where a changed step would move metres.
     for a, b in zip(jax.tree.leaves(once), jax.tree.leaves(unrolled)):
@@ -161,8 +164,11 @@ def test_non_finite_states_are_flagged_and_never_look_valid():
 
 
 def test_bad_flight_configs_are_rejected():
+    fleet, launch = build_fleet(base_design()), launch_from_action(jnp.zeros((1, 3)), LAUNCH)
     with pytest.raises(ValueError, match="engine"):
-        FlightConfig(engine="bullet")
+        throw(fleet, launch, TARGET, engine="bullet")
+    with pytest.raises(ValueError, match="unroll"):
+        throw(fleet, launch, TARGET, unroll=0)
     with pytest.raises(ValueError, match="record_points"):
         FlightConfig(record_points=1)
     with pytest.raises(ValueError, match="pitch"):
