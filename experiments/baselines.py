@@ -108,8 +108,6 @@ def check_config(config: TrainConfig) -> None:
         )
     if config.critic != "reward":
         raise ConfigError("the baselines train Q: leave critic=reward")
-    if config.sac.critics != 2:
-        raise ConfigError("the baselines build SB3's and Brax's networks as theirs: leave sac.critics=2")
     if config.identity == "privileged":
         raise ConfigError(
             "identity=privileged puts the design's parameters in ppt's state, which the environment lacks"

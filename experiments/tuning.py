@@ -43,9 +43,6 @@ VARIANTS: dict[str, list[str]] = {
     "fresh_designs": ["design_draw=fresh", "designs=4096"],  # multistep: a new plane every episode
     "gradient_steps_x4": ["gradient_steps=512"],  # x4 the fast preset's
     "gradient_steps_64": ["gradient_steps=64"],  # x4 the cpu preset's: one gradient step per throw
-    "target_entropy_-6": ["sac.target_entropy=-6"],
-    "target_entropy_-9": ["sac.target_entropy=-9"],
-    "target_entropy_0": ["sac.target_entropy=0"],  # a louder policy: about three times the default's noise
     "learning_rate_3e-4": ["sac.learning_rate=3e-4"],
     "episodes_x2": ["episodes=61440"],
     "history_0": ["history=0"],
@@ -71,8 +68,6 @@ VARIANTS: dict[str, list[str]] = {
     # the critics regress the miss vector, smooth where the miss's cone has its kink
     "miss_critic_frame": ["critic=miss", "action_frame=target"],
     "miss_critic_frame_privileged": ["critic=miss", "action_frame=target", "identity=privileged"],
-    # more critics averaging out their errors
-    "critics_5": ["sac.critics=5"],
 }
 
 

@@ -242,6 +242,8 @@ REMOVED = {
     "physics": "every run flies the plane model of docs/physics.md; experiments/glide_polar.py takes physics overrides",
     "flight.engine": "MJX's step is a check of ppt's (ppt.sim.throw.throw's engine, tests/sim/test_throw.py)",
     "flight.unroll": "a benchmark's setting (experiments/bench_sim.py --unroll, ppt.sim.throw.throw's unroll)",
+    "sac.target_entropy": "it is -|A|, stable-baselines3's: -6, -9 and 0 gained nothing",
+    "sac.critics": "there are two (clipped double Q): five were no better",
 }
 
 

@@ -33,7 +33,6 @@ TINY = ["--preset", "tiny", "--search", "none"]
         (["history=5"], "history=5"),
         (["identity=privileged"], "identity=privileged"),
         (["critic=miss"], "leave critic=reward"),
-        (["sac.critics=5"], "sac.critics=2"),
         (["setting=multistep"], "one-step"),
         (["--budget-seconds", "0"], "must be > 0"),
         (["--max-throws", "0"], "--max-throws"),

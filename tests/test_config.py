@@ -38,9 +38,9 @@ def test_paper_preset_has_the_stable_baselines3_defaults():
 
 def test_overrides_are_typed_and_nested():
     c = override(TrainConfig(), ["envs=32", "sac.learning_rate=1e-3", "sac.hidden=(64, 64)", "setting=onestep",
-                                 "flight.max_time=4", "task.bounds.speed=(2.0, 10.0)", "sac.target_entropy=-2"])  # fmt: skip
+                                 "flight.max_time=4", "task.bounds.speed=(2.0, 10.0)", "sac.initial_temperature=0.2"])  # fmt: skip
     assert c.envs == 32 and c.sac.learning_rate == 1e-3 and c.sac.hidden == (64, 64) and c.setting == "onestep"
-    assert c.flight.max_time == 4.0 and c.task.bounds.speed == (2.0, 10.0) and c.sac.target_entropy == -2.0
+    assert c.flight.max_time == 4.0 and c.task.bounds.speed == (2.0, 10.0) and c.sac.initial_temperature == 0.2
 
 
 @pytest.mark.parametrize(

@@ -29,6 +29,10 @@ from flax import struct
 
 from ppt.learn.networks import Actor, Critics, deterministic_action, sample_tanh_gaussian
 
+# The critics in the ensemble: the Q target and the actor take their minimum (clipped double Q),
+# the outcome critics' prediction their mean. Five were no better for the fitted agent (notebook 07).
+CRITICS = 2
+
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
@@ -40,12 +44,7 @@ class SACConfig:
     tau: float = 0.005
     gamma: float = 0.99
     hidden: tuple[int, ...] = (256, 256)
-    # The critics in the ensemble: the Q target and the actor take their minimum (two: clipped
-    # double Q; more is more pessimistic), the outcome critics' prediction their mean (more average
-    # out more of each one's error).
-    critics: int = 2
     initial_temperature: float = 1.0
-    target_entropy: float | None = None  # None: -action_dim
 
     def __post_init__(self):
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -58,8 +57,6 @@ class SACConfig:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more positive widths, got {self.hidden}")
-        if self.critics < 2:
-            raise ValueError(f"critics must be >= 2 (clipped double Q), got {self.critics}")
         if not (np.isfinite(self.initial_temperature) and self.initial_temperature > 0):
             raise ValueError(f"initial_temperature must be > 0, got {self.initial_temperature}")
 
@@ -89,7 +86,7 @@ class SACState:
 
 
 def _nets(config: SACConfig, action_dim: int, outcome_dim: int | None = None) -> tuple[Actor, Critics]:
-    return Actor(config.hidden, action_dim), Critics(config.hidden, config.critics, outcome_dim)
+    return Actor(config.hidden, action_dim), Critics(config.hidden, CRITICS, outcome_dim)
 
 
 def _optimizer(config: SACConfig) -> optax.GradientTransformation:
@@ -174,10 +171,6 @@ def _weighted_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
     return jnp.sum(x * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
-def _target_entropy(config: SACConfig, action_dim: int) -> float:
-    return -float(action_dim) if config.target_entropy is None else config.target_entropy
-
-
 def _outcome_dim(state: SACState) -> int:
     return jax.tree.leaves(state.critic)[-1].shape[-1]  # the last layer's kernel (count, H, K)
 
@@ -206,7 +199,7 @@ def update(
 
     # Temperature, on the current policy's entropy (as stable-baselines3 does first).
     pi_action, log_prob = policy(state.actor, batch.obs, pi_rng)
-    target_entropy = _target_entropy(config, action_dim)
+    target_entropy = -float(action_dim)  # stable-baselines3's; -6, -9 and 0 gained nothing (notebook 06, 07)
 
     def temperature_loss(log_t):
         return -_weighted_mean(log_t * jax.lax.stop_gradient(log_prob + target_entropy), w)

@@ -79,15 +79,15 @@ def test_terminal_transitions_regress_on_the_reward_alone():
     assert abs(float(open_metrics["critic_loss"]) - by_hand) > 1e-3 * by_hand
 
 
-@pytest.mark.parametrize(("target_entropy", "weights"), [(-1.5, "all"), (None, "one")])
-def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(target_entropy, weights):
+@pytest.mark.parametrize("weights", ["all", "one"])
+def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(weights):
     """Every loss of one update, written out by hand on a non-terminal batch (Haarnoja et al. 2018,
     as stable-baselines3 computes them), with the update's own keys: the critics regress on
     r + gamma (1 - done) (min_i Q'_i(s', a') - alpha log pi(a' | s')), the actor minimizes
     alpha log pi(a | s) - min_i Q_i(s, a) under the updated critics, and the temperature minimizes
-    -log alpha (log pi(a | s) + target entropy), the target -|A| by default. Means are over the
-    transitions of weight 1: all of them, or a single one."""
-    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7, target_entropy=target_entropy)
+    -log alpha (log pi(a | s) + target entropy), the target -|A|. Means are over the transitions
+    of weight 1: all of them, or a single one."""
+    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7)
     state = init(jax.random.PRNGKey(0), 3, 3, config)
     # Targets that differ from the critics (a Polyak step would leave them equal at init).
     state = state.replace(target_critic=jax.tree.map(lambda x: 1.3 * x + 0.05, state.target_critic))
@@ -100,7 +100,7 @@ def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(target
     actor, critics = Actor(config.hidden, 3), Critics(config.hidden)
     pi_rng, next_rng = jax.random.split(rng)
     alpha = config.initial_temperature
-    entropy_target = -3.0 if target_entropy is None else target_entropy
+    entropy_target = -3.0
 
     def mean(x):
         return jnp.sum(x * w) / jnp.sum(w)
@@ -124,21 +124,25 @@ def test_one_update_computes_the_soft_actor_critic_losses_of_the_formulas(target
     np.testing.assert_allclose(metrics["temperature"], alpha, rtol=1e-6)  # the step uses the temperature before it
 
 
-@pytest.mark.parametrize(("target_entropy", "direction"), [(-10.0, -1.0), (10.0, 1.0)])
-def test_the_temperature_falls_while_the_entropy_is_above_its_target_and_rises_below_it(target_entropy, direction):
-    """The temperature's gradient step goes the way of the entropy's gap: Adam's first step moves
-    log alpha by the learning rate against the sign of the gradient of -log alpha (log pi +
-    target), down where the policy's entropy exceeds the target (too random: less bonus), up
-    where it falls short. The reported loss does not tell the direction; the new state does."""
-    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7, target_entropy=target_entropy, learning_rate=1e-3)
+@pytest.mark.parametrize(("log_std", "direction"), [(0.0, -1.0), (-5.0, 1.0)])
+def test_the_temperature_falls_while_the_entropy_is_above_its_target_and_rises_below_it(log_std, direction):
+    """The temperature's gradient step goes the way of the entropy's gap to the target -|A|:
+    Adam's first step moves log alpha by the learning rate against the sign of the gradient of
+    -log alpha (log pi + target), down where the policy's entropy exceeds the target (too random:
+    less bonus), up where it falls short (a policy of log std -5). The reported loss does not tell
+    the direction; the new state does."""
+    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7, learning_rate=1e-3)
     state = init(jax.random.PRNGKey(0), 3, 3, config)
+    last = state.actor["MLP_0"]["Dense_1"]  # the mean's 3 outputs, then the log std's
+    narrowed = {**last, "kernel": last["kernel"].at[:, 3:].set(0.0), "bias": last["bias"].at[3:].set(log_std)}
+    state = state.replace(actor={"MLP_0": {**state.actor["MLP_0"], "Dense_1": narrowed}})
     batch = _bandit_batch(jax.random.PRNGKey(1), 16)
     rng = jax.random.PRNGKey(2)
     new, metrics = update(state, batch, rng, config)
     pi_rng, _ = jax.random.split(rng)
     _, log_prob = sample_tanh_gaussian(pi_rng, *Actor(config.hidden, 3).apply({"params": state.actor}, batch.obs))
     entropy = -float(jnp.mean(log_prob))
-    assert np.sign(target_entropy - entropy) == direction  # the case is as its name says
+    assert np.sign(-3.0 - entropy) == direction  # the case is as its name says
     moved = float(new.log_temperature) - float(state.log_temperature)
     np.testing.assert_allclose(moved, direction * config.learning_rate, rtol=1e-3)
     # The next update acts with the moved temperature.
@@ -220,7 +224,7 @@ def test_defaults_are_stable_baselines3s():
     # The paper trained with stable-baselines3's SAC; its defaults are the documented ones.
     c = sac.SACConfig()
     assert (c.learning_rate, c.batch_size, c.tau, c.gamma, c.hidden) == (3e-4, 256, 0.005, 0.99, (256, 256))
-    assert (c.initial_temperature, c.target_entropy) == (1.0, None)
+    assert c.initial_temperature == 1.0
     with pytest.raises(dataclasses.FrozenInstanceError):  # configs are jit's static arguments: immutable
         c.tau = 0.01  # type: ignore[misc]
 
@@ -229,26 +233,28 @@ def test_defaults_are_stable_baselines3s():
     "kwargs",
     [{"tau": 0.0}, {"tau": 1.5}, {"gamma": 1.0}, {"gamma": -0.5}, {"batch_size": 0}, {"learning_rate": 0.0},
      {"learning_rate": float("nan")}, {"hidden": ()}, {"hidden": (8, 0)}, {"initial_temperature": 0.0},
-     {"initial_temperature": float("inf")}, {"critics": 1}],
+     {"initial_temperature": float("inf")}],
 )  # fmt: skip
 def test_bad_sac_configs_are_rejected(kwargs):
     with pytest.raises(ValueError):
         sac.SACConfig(**kwargs)
 
 
-def test_an_ensemble_of_critics_is_the_configs_and_its_prediction_their_mean():
-    """``critics=3``: three critics, each relu(x W0 + b0) W1 + b1 written out by hand on the
-    concatenated state and action; the outcome prediction the mean of all three (a mean of the
-    first two would differ), the actor climbing the minimum of their values."""
-    config = sac.SACConfig(hidden=(8,), critics=3, initial_temperature=0.7)
+def test_the_ensemble_is_two_critics_and_its_prediction_their_mean():
+    """Two critics, each relu(x W0 + b0) W1 + b1 written out by hand on the concatenated state and
+    action; the outcome prediction the mean of both (either alone would differ), the actor
+    climbing the minimum of their values."""
+    config = sac.SACConfig(hidden=(8,), initial_temperature=0.7)
     state = init(jax.random.PRNGKey(0), 3, 3, config, 3)
     batch = _bandit_batch(jax.random.PRNGKey(1), 16)
     p = state.critic["VmapMLP_0"]
     x = jnp.concatenate([batch.obs, batch.action], axis=-1)
     by_hand = jnp.stack(
         [jax.nn.relu(x @ p["Dense_0"]["kernel"][i] + p["Dense_0"]["bias"][i]) @ p["Dense_1"]["kernel"][i]
-         + p["Dense_1"]["bias"][i] for i in range(3)]
+         + p["Dense_1"]["bias"][i] for i in range(sac.CRITICS)]
     )  # fmt: skip
+    assert sac.CRITICS == 2 and p["Dense_1"]["kernel"].shape[0] == 2
+    assert not np.allclose(by_hand[0], by_hand[1], atol=1e-3)  # so a mean is not either one
     np.testing.assert_allclose(
         sac.predicted_outcome(state, batch.obs, batch.action, config), by_hand.mean(axis=0), rtol=1e-5, atol=1e-6
     )
@@ -259,7 +265,7 @@ def test_an_ensemble_of_critics_is_the_configs_and_its_prediction_their_mean():
     )
     action, log_prob = sample_tanh_gaussian(jax.random.split(rng)[0], *Actor(config.hidden, 3).apply(
         {"params": state.actor}, batch.obs))  # fmt: skip
-    critics = Critics(config.hidden, 3, 3)
+    critics = Critics(config.hidden, 2, 3)
     q_pi = _miss_value(critics.apply({"params": new.critic}, batch.obs, action)).min(axis=0)
     np.testing.assert_allclose(metrics["actor_loss"], jnp.mean(0.7 * log_prob - q_pi), rtol=1e-5, atol=1e-6)
 
