@@ -244,6 +244,10 @@ REMOVED = {
     "flight.unroll": "a benchmark's setting (experiments/bench_sim.py --unroll, ppt.sim.throw.throw's unroll)",
     "sac.target_entropy": "it is -|A|, stable-baselines3's: -6, -9 and 0 gained nothing",
     "sac.critics": "there are two (clipped double Q): five were no better",
+    "estimator.points": "a throw's digest reads 16 points (ppt.learn.estimator.POINTS)",
+    "vae.features": "the VAE reads the simulator's 10 numbers per point, or vae.parts of them",
+    "vae.heads": "the VAE's attention has 2 heads (ppt.learn.vae.HEADS)",
+    "ranges.scale": "set the intervals themselves (ranges.wing_tip_z, ranges.winglet_z, ranges.intervals)",
 }
 
 

@@ -31,6 +31,7 @@ from ppt.learn import vae as vae_lib
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.sim.model import Fleet, build_fleet
 from ppt.sim.plane import PlaneDesign, sample_designs
+from ppt.sim.throw import TRAJECTORY_FEATURES
 
 SPLITS = {"train": 0, "unseen": 1}
 
@@ -284,7 +285,7 @@ def best_launch_key(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: o
 
 
 def _vae_like(config: vae_lib.VAEConfig, points: int) -> Any:
-    dummy = np.zeros((1, points, config.features), np.float32)
+    dummy = np.zeros((1, points, TRAJECTORY_FEATURES), np.float32)
     return jax.eval_shape(lambda: vae_lib.init(jax.random.PRNGKey(0), dummy, np.ones((1, points), bool), config))
 
 
@@ -292,7 +293,7 @@ def _differing_field(config: TrainConfig, stored: checkpoint.Arrays) -> str | No
     """The one ``vae.*`` size (or ``vae.parts``) with which the config would match the stored VAE, as ``key=value``."""
     sizes = sorted({d for shape, _ in stored.values() for d in shape})
     hints = typing.get_type_hints(vae_lib.VAEConfig)
-    fields = sorted(dataclasses.fields(vae_lib.VAEConfig), key=lambda f: f.name != "parts")  # parts before features
+    fields = sorted(dataclasses.fields(vae_lib.VAEConfig), key=lambda f: f.name != "parts")  # parts first
     for field in fields:
         values = vae_lib.PARTS if field.name == "parts" else sizes if hints[field.name] is int else ()
         for value in values:

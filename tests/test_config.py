@@ -87,7 +87,7 @@ def test_overrides_are_typed_and_nested():
             "bank_share mixes the estimator's bank into SAC batches: it needs identity one of",
         ),
         ("fit_prior=-1", "fit_prior must be > 0"),
-        ("estimator.points=1", "points must be >= 2"),
+        ("estimator.throws=0", "throws >= 1"),
     ],
 )
 def test_bad_overrides_give_one_clear_error(assignment, message):

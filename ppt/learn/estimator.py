@@ -9,7 +9,7 @@ trained beside the agent rather than after it). With a squared-error loss the es
 the posterior mean of the parameters given the throws, so it is the prior's mean with no throw
 and sharpens with each one.
 
-A throw is read as a fixed-size digest: ``points`` of its recorded points at equal record
+A throw is read as a fixed-size digest: ``POINTS`` of its recorded points at equal record
 intervals (after touchdown the last valid point held), normalized with statistics fitted when
 the estimator is made, and the fraction of the record window it flew. The first point holds the
 launch (its velocity and attitude), the rest what the plane made of it. The throws of a history
@@ -33,13 +33,14 @@ from flax import struct
 from ppt.learn.networks import MLP
 from ppt.learn.vae import Normalizer
 
+POINTS = 16  # recorded points per throw in its digest
 SOURCES = ("replay", "simulated", "bank")
 
 
 @dataclasses.dataclass(frozen=True)
 class EstimatorConfig:
-    """points: trajectory points per throw in its digest; hidden: the widths of the per-throw
-    network and of the network after the pooling; learning_rate: Adam's.
+    """hidden: the widths of the per-throw network and of the network after the pooling;
+    learning_rate: Adam's.
 
     source: what it learns from. ``replay``: one Adam step per SAC step on that batch's stored
       histories; the replay keeps about a dozen throws per plane, which the estimator learns to
@@ -55,7 +56,6 @@ class EstimatorConfig:
       planes takes thousands: a thousand are learned as a lookup.
     """
 
-    points: int = 16
     hidden: tuple[int, ...] = (128, 128)
     learning_rate: float = 1e-3
     source: str = "replay"
@@ -74,8 +74,6 @@ class EstimatorConfig:
             )
         if self.designs < 0 or self.throws < 1:
             raise ValueError(f"designs must be >= 0 and throws >= 1, got {self.designs}, {self.throws}")
-        if self.points < 2:
-            raise ValueError(f"points must be >= 2, got {self.points}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be one or more positive widths, got {self.hidden}")
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -138,7 +136,7 @@ def init(
     """A fresh estimator of ``parameters`` numbers, its normalization fitted to (a sample of)
     trajectories (N, T, F) with masks (N, T)."""
     normalizer = Normalizer.fit(trajectories, mask)
-    digests = digest(trajectories[:1, None], mask[:1, None], normalizer, config.points)  # (1, 1, D)
+    digests = digest(trajectories[:1, None], mask[:1, None], normalizer, POINTS)  # (1, 1, D)
     params = _module(config, parameters).init(rng, digests, jnp.ones((1, 1), bool))["params"]
     return EstimatorState(params=params, opt_state=_optimizer(config).init(params), normalizer=normalizer)
 
@@ -148,7 +146,7 @@ def _parameters(params) -> int:
 
 
 def _apply(params, normalizer, trajectory, mask, held, config: EstimatorConfig) -> jax.Array:
-    digests = digest(trajectory, mask, normalizer, config.points)
+    digests = digest(trajectory, mask, normalizer, POINTS)
     return _module(config, _parameters(params)).apply({"params": params}, digests, held)
 
 

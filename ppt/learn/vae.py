@@ -39,32 +39,30 @@ from ppt.sim.throw import TRAJECTORY_FEATURES
 MIN_RECON_STD = 1e-2  # normalized units: 1% of the data's spread
 # Which columns of a trajectory point (position 3, velocity 3, quaternion 4) the VAE sees.
 PARTS = {"all": slice(None), "position": slice(0, 3), "velocity": slice(3, 6), "orientation": slice(6, 10)}
+HEADS = 2  # attention heads of the encoder and of the decoder
 
 
 @dataclasses.dataclass(frozen=True)
 class VAEConfig:
-    """features: numbers per trajectory point given to the VAE; parts: which of them it reads
+    """parts: which of a trajectory point's ``TRAJECTORY_FEATURES`` numbers the VAE reads
     (``PARTS``), sliced at its input, so its normalization, its layers, a saved VAE's shapes and
-    every latent agree on them; ``width`` is how many that leaves."""
+    every latent agree on them; ``width`` is how many that leaves. ``hidden`` must be a multiple
+    of ``HEADS``."""
 
-    features: int = TRAJECTORY_FEATURES
     hidden: int = 16
     latent: int = 8
-    heads: int = 2
     beta: float = 1.0
     learning_rate: float = 1e-3
     parts: str = "all"
 
     def __post_init__(self):
-        for name in ("features", "hidden", "latent", "heads"):
+        for name in ("hidden", "latent"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.parts not in PARTS:
             raise ValueError(f"parts must be one of {tuple(PARTS)}, got {self.parts!r}")
-        if self.parts != "all" and self.features != TRAJECTORY_FEATURES:
-            raise ValueError(f"parts={self.parts} needs the simulator's {TRAJECTORY_FEATURES} features per point")
-        if self.hidden % self.heads:
-            raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        if self.hidden % HEADS:
+            raise ValueError(f"hidden ({self.hidden}) must be divisible by the {HEADS} attention heads")
         if not self.beta >= 0:
             raise ValueError(f"beta must be >= 0, got {self.beta}")
         if not self.learning_rate > 0:
@@ -73,7 +71,7 @@ class VAEConfig:
     @property
     def width(self) -> int:
         """Features per point that the VAE's layers see."""
-        return len(range(self.features)[PARTS[self.parts]])
+        return len(range(TRAJECTORY_FEATURES)[PARTS[self.parts]])
 
 
 def select(trajectories: jax.Array, config: VAEConfig) -> jax.Array:
@@ -121,7 +119,7 @@ class Encoder(nn.Module):
         c = self.config
         h = x + sinusoidal_encoding(x.shape[-2], x.shape[-1])
         h = nn.relu(nn.Dense(c.hidden)(h))
-        h = nn.MultiHeadDotProductAttention(num_heads=c.heads, qkv_features=c.hidden)(h, h, mask=_attention_mask(mask))
+        h = nn.MultiHeadDotProductAttention(num_heads=HEADS, qkv_features=c.hidden)(h, h, mask=_attention_mask(mask))
         h = nn.relu(nn.Dense(c.hidden)(h))
         w = mask[..., None].astype(h.dtype)
         pooled = (h * w).sum(-2) / jnp.maximum(w.sum(-2), 1.0)
@@ -138,7 +136,7 @@ class Decoder(nn.Module):
         length = mask.shape[-1]
         h = nn.Dense(c.hidden)(z)[..., None, :]
         h = jnp.broadcast_to(h, (*h.shape[:-2], length, c.hidden)) + sinusoidal_encoding(length, c.hidden)
-        h = nn.MultiHeadDotProductAttention(num_heads=c.heads, qkv_features=c.hidden)(h, h, mask=_attention_mask(mask))
+        h = nn.MultiHeadDotProductAttention(num_heads=HEADS, qkv_features=c.hidden)(h, h, mask=_attention_mask(mask))
         h = nn.RNN(nn.OptimizedLSTMCell(c.hidden))(h)
         free = self.param("log_var", nn.initializers.zeros, (c.width,))
         return nn.Dense(c.width)(h), jnp.logaddexp(free, 2 * jnp.log(MIN_RECON_STD))
@@ -170,10 +168,10 @@ class VAEState:
     normalizer: Normalizer
 
 
-def _check(trajectories: jax.Array, mask: jax.Array, config: VAEConfig) -> None:
-    if trajectories.shape[-1] != config.features:
+def _check(trajectories: jax.Array, mask: jax.Array) -> None:
+    if trajectories.shape[-1] != TRAJECTORY_FEATURES:
         raise ValueError(
-            f"trajectories have {trajectories.shape[-1]} features per point, the VAE expects {config.features}"
+            f"trajectories have {trajectories.shape[-1]} features per point, the VAE expects {TRAJECTORY_FEATURES}"
         )
     if trajectories.shape[:-1] != mask.shape:
         raise ValueError(f"mask shape {mask.shape} does not match trajectories {trajectories.shape[:-1]}")
@@ -185,7 +183,7 @@ def optimizer(config: VAEConfig) -> optax.GradientTransformation:
 
 def init(rng: jax.Array, trajectories: jax.Array, mask: jax.Array, config: VAEConfig = VAEConfig()) -> VAEState:
     """Fresh parameters; normalization fitted to (a sample of) the given trajectories (N, T, F)."""
-    _check(trajectories, mask, config)
+    _check(trajectories, mask)
     trajectories = select(trajectories, config)
     init_rng, sample_rng = jax.random.split(rng)
     params = TrajectoryVAE(config).init(init_rng, trajectories[:1], mask[:1], sample_rng)["params"]
@@ -196,7 +194,7 @@ def init(rng: jax.Array, trajectories: jax.Array, mask: jax.Array, config: VAECo
 
 def encode(state: VAEState, trajectories: jax.Array, mask: jax.Array, config: VAEConfig = VAEConfig()):
     """Latent mean and log-variance (..., latent) of trajectories (..., T, F); no decoder runs."""
-    _check(trajectories, mask, config)
+    _check(trajectories, mask)
     x = state.normalizer(select(trajectories, config))
     return TrajectoryVAE(config).apply({"params": state.params}, x, mask, method=TrajectoryVAE.encode)
 
@@ -234,7 +232,7 @@ def loss(params, normalizer: Normalizer, trajectories, mask, rng, config: VAECon
 
 def update(state: VAEState, trajectories, mask, rng, config: VAEConfig = VAEConfig()):
     """One Adam step on a batch (N, T, F): pure and jittable, for fusing into a training step."""
-    _check(trajectories, mask, config)
+    _check(trajectories, mask)
     (total, parts), grads = jax.value_and_grad(loss, has_aux=True)(
         state.params, state.normalizer, trajectories, mask, rng, config
     )

@@ -147,15 +147,13 @@ class DesignRanges:
     below, and all 9 inside these defaults; B, C x and y within 5 mm of the base; M, M'
     within 1 cm (x) and 2 cm (y). The z of M and M' is not free (they stay on the wing).
     ``wing_tip_z`` and ``winglet_z``, the two parameters the report names, replace the z intervals
-    of B, B' and C, C' (so they can be set from the command line); ``scale`` shrinks (< 1) or widens
-    (> 1) every interval about its midpoint, for parameter-range searches (``scale=0`` draws the
-    midpoints; a collapsed interval gets no asymmetry).
+    of B, B' and C, C' (so they can be set from the command line); a collapsed interval gets no
+    asymmetry.
     """
 
     intervals: Mapping[str, tuple[tuple[float, float], ...]] = dataclasses.field(default_factory=_default_intervals)
     wing_tip_z: tuple[float, float] = (0.045, 0.05)
     winglet_z: tuple[float, float] = (0.055, 0.062)
-    scale: float = 1.0
     mode: str = "folded"
     asymmetry: float = 0.0005
 
@@ -172,8 +170,6 @@ class DesignRanges:
         for name, (lo, hi) in (("wing_tip_z", self.wing_tip_z), ("winglet_z", self.winglet_z)):
             if not (np.isfinite(lo) and np.isfinite(hi) and 0.02 <= lo <= hi <= 0.08):
                 raise ValueError(f"{name} must satisfy 0.02 <= low <= high <= 0.08 m, got ({lo}, {hi})")
-        if not (np.isfinite(self.scale) and 0 <= self.scale <= 3):
-            raise ValueError(f"scale must be in [0, 3], got {self.scale}")
         if self.mode not in RANGE_MODES:
             raise ValueError(f"mode must be one of {RANGE_MODES}, got {self.mode!r}")
         if not (np.isfinite(self.asymmetry) and 0 <= self.asymmetry <= 0.01):
@@ -189,8 +185,7 @@ class DesignRanges:
         for names, (z_lo, z_hi) in ((("B", "B'"), self.wing_tip_z), (("C", "C'"), self.winglet_z)):
             for name in names:
                 lo[vertex_index(name), 2], hi[vertex_index(name), 2] = z_lo, z_hi
-        mid, half = (lo + hi) / 2, (hi - lo) / 2 * self.scale
-        return mid - half, mid + half
+        return lo, hi
 
 
 def sample_designs(rng: jax.Array, count: int, ranges: DesignRanges = DesignRanges()) -> PlaneDesign:

@@ -10,7 +10,7 @@ from ppt.learn.estimator import EstimatorConfig
 from ppt.learn.vae import Normalizer
 
 T, F, P = 12, 10, 4
-CONFIG = EstimatorConfig(points=4, hidden=(32, 32), learning_rate=3e-3)
+CONFIG = EstimatorConfig(hidden=(32, 32), learning_rate=3e-3)
 
 
 def _throws(rng, shape):
@@ -91,7 +91,7 @@ def test_a_history_of_weight_zero_does_not_move_the_estimator():
 
 @pytest.mark.parametrize(
     ("field", "value", "message"),
-    [("points", 1, "points"), ("hidden", (), "hidden"), ("learning_rate", 0.0, "learning_rate")],
+    [("hidden", (), "hidden"), ("learning_rate", 0.0, "learning_rate"), ("throws", 0, "throws")],
 )
 def test_impossible_estimator_settings_are_refused(field, value, message):
     with pytest.raises(ValueError, match=message):

@@ -57,16 +57,17 @@ def test_loss_decreases_on_a_small_batch():
     assert np.mean(errors[-10:]) < 0.6 * np.mean(errors[:10])
 
 
-TINY = vae.VAEConfig(features=3, hidden=4, latent=2, heads=1)
+TINY = vae.VAEConfig(hidden=4, latent=2, parts="position")  # 3 numbers per point
 _loss = jax.jit(vae.loss, static_argnums=5)
 _forward = jax.jit(lambda params, x, mask, rng: vae.TrajectoryVAE(TINY).apply({"params": params}, x, mask, rng))
 
 
 def _tiny_case():
-    """Three trajectories of 5 points, 3 features, 5 / 3 / 1 valid; decoder variances moved off 1."""
+    """Three trajectories of 5 points, the 3 position features, 5 / 3 / 1 valid; decoder variances
+    moved off 1. ``init`` takes whole points; ``loss`` and the network read the 3 alike."""
     x = jax.random.normal(jax.random.PRNGKey(20), (3, 5, 3)) * 2 + 1
     mask = jnp.arange(5)[None] < jnp.array([5, 3, 1])[:, None]
-    state = vae.init(jax.random.PRNGKey(21), x, mask, TINY)
+    state = vae.init(jax.random.PRNGKey(21), jnp.pad(x, ((0, 0), (0, 0), (0, 7))), mask, TINY)
     params = {**state.params, "decoder": {**state.params["decoder"], "log_var": jnp.array([-1.0, 0.5, 2.0])}}
     return params, state.normalizer, x, mask
 
@@ -155,8 +156,8 @@ def test_wrong_feature_size_is_a_clear_error():
     state = vae.init(jax.random.PRNGKey(11), x, mask, CONFIG)
     with pytest.raises(ValueError, match="trajectories have 7 features per point, the VAE expects 10"):
         vae.encode(state, x[..., :7], mask)
-    with pytest.raises(ValueError, match="divisible"):
-        vae.VAEConfig(hidden=15, heads=2)
+    with pytest.raises(ValueError, match="divisible by the 2 attention heads"):
+        vae.VAEConfig(hidden=15)
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):

@@ -8,7 +8,7 @@ import pytest
 
 from ppt.sim.design_model import DESIGN_FIELDS, design_fleet, mat_to_quat, template_fleet
 from ppt.sim.model import PhysicsConfig, build_fleet
-from ppt.sim.plane import DesignRanges, sample_designs
+from ppt.sim.plane import REPORT_WING_TIP_Z, REPORT_WINGLET_Z, DesignRanges, sample_designs
 from ppt.sim.rotation import quat_to_mat
 from ppt.sim.throw import FlightConfig, launch_from_action, throw
 
@@ -27,7 +27,8 @@ def test_every_design_leaf_equals_the_compiled_model_on_50_designs(mode):
     principal axes up to a half turn about one of them (eigenvectors' signs), and the inertia
     tensor they make exactly."""
     with jax.enable_x64(True):
-        ranges = DesignRanges(mode=mode, scale=1.5 if mode == "independent" else 1.0)
+        wide = {"wing_tip_z": REPORT_WING_TIP_Z, "winglet_z": REPORT_WINGLET_Z} if mode == "independent" else {}
+        ranges = DesignRanges(mode=mode, **wide)
         designs = sample_designs(jax.random.key(3), 50, ranges)
         ref = build_fleet(designs)
         mine = jax.jit(design_fleet)(designs.vertices, template_fleet())

@@ -108,12 +108,22 @@ def test_mass_points_are_projected_alike_in_numpy_and_in_jax_and_nothing_else_mo
     assert moved[:, [vertex_index("M"), vertex_index("M'")], 2].all() and moved.sum() == 2 * len(raw)
 
 
-def test_scale_zero_draws_the_midpoint_design_whose_winglets_sit_below_the_base():
+def test_collapsed_intervals_draw_their_midpoint_design_without_asymmetry():
+    lo, hi = DesignRanges().bounds()
+    mid = (lo + hi) / 2
+
+    def point(name, axis):
+        return float(mid[vertex_index(name), axis]), float(mid[vertex_index(name), axis])
+
+    collapsed = DesignRanges(
+        intervals={n: tuple(point(n, axis) for axis in range(3)) for n in DesignRanges().intervals},
+        wing_tip_z=point("B", 2), winglet_z=point("C", 2),
+    )  # fmt: skip
+    midpoint = np.asarray(project_mass_points(jnp.asarray(mid, jnp.float32)))
     for mode in ("folded", "independent"):
-        ranges = DesignRanges(scale=0.0, mode=mode)
-        designs = np.asarray(sample_designs(jax.random.PRNGKey(2), 4, ranges).vertices)
-        lo, hi = DesignRanges().bounds()
-        midpoint = np.asarray(project_mass_points(jnp.asarray((lo + hi) / 2, jnp.float32)))
+        designs = np.asarray(
+            sample_designs(jax.random.PRNGKey(2), 4, dataclasses.replace(collapsed, mode=mode)).vertices
+        )
         np.testing.assert_allclose(designs, np.broadcast_to(midpoint, designs.shape), atol=1e-7)  # no noise left
     base = np.asarray(base_design().vertices)
     # The midpoint is not the base design: the default winglet range is centred 3.5 mm lower.
@@ -129,7 +139,6 @@ def test_scale_zero_draws_the_midpoint_design_whose_winglets_sit_below_the_base(
         ({"intervals": {"Q": ((0, 1), (0, 1), (0, 1))}}, "unknown vertex"),
         ({"intervals": {"B": ((0.1, 0.0), (0, 0), (0, 0))}}, "low <= high"),
         ({"intervals": {"B": ((0, 0.2), (0, 0), (0, 0))}}, "inside out"),
-        ({"scale": -1.0}, "scale"),
         ({"mode": "mirror"}, "mode"),
         ({"asymmetry": -0.001}, "asymmetry"),
     ],
