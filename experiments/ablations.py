@@ -58,8 +58,7 @@ CPU_SIZES = ["episodes=32"]  # on top of the tiny preset: a few rounds of traini
 # the default learner at the tiny preset's sizes, for the learner study on a CPU
 TINY_LEARNER = [
     "identity=vae+estimate", "designs=3", "relabel=0.9", "action_frame=target", "critic=miss", "bank_share=0.25",
-    "refine_steps=2", "residual_width=0.25", "fit_steps=2", "fit_prior=10", "estimator.source=bank",
-    "estimator.designs=8", "estimator.throws=6", "estimator.histories=8", "estimator.pretrain=2",
+    "refine_steps=2", "residual_width=0.25", "fit_steps=2", "fit_prior=10", "estimator.designs=8", "estimator.throws=6", "estimator.histories=8", "estimator.pretrain=2",
 ]  # fmt: skip
 REFERENCES = {
     "parts": "all", "history": "n_0", "identity": "vae", "kl": "beta_1", "designs": "store_10", "learner": "default",

@@ -7,7 +7,7 @@ For each pool size P, P designs are drawn from the config's ranges (``ppt.host.p
 a key of their own, apart from the training and unseen planes), each thrown ``estimator.throws``
 times with uniform random actions (``ppt.host.bank_of_throws``), and the estimator of
 ``identity=estimate`` (``ppt.learn.estimator``, the config's ``estimator`` sizes) practises on
-that bank as ``estimator.source=bank`` would (``ppt.learn.bank.estimator_practice``): every
+that bank as a training run's would (``ppt.learn.bank.estimator_practice``): every
 Adam step takes ``--batch`` designs, n = ``history`` of their throws in a random order and the
 first k held, k uniform in 0..n. It is then read on
 histories it never saw: fresh throws of the unseen planes of each ``eval_seed`` and of the first
@@ -42,7 +42,7 @@ from ppt.versions import versions
 def fit(reader, bank, rng, steps: int, config: TrainConfig):
     """The estimator after ``steps`` practice steps on ``bank`` (``ppt.learn.bank.estimator_practice``,
     ``estimator.histories`` histories each), in 20 jitted runs of steps; and their mean losses (20,)."""
-    practise = jax.jit(functools.partial(estimator_practice, replay=None, updates=max(1, steps // 20), config=config))
+    practise = jax.jit(functools.partial(estimator_practice, updates=max(1, steps // 20), config=config))
     losses = []
     for i in range(20):
         reader, loss = practise(reader, bank, rng=jax.random.fold_in(rng, i))
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
         config = configure(
             args.preset,
             args.setting,
-            [*overrides, "identity=estimate", "estimator.source=bank", f"estimator.histories={args.batch}"],
+            [*overrides, "identity=estimate", f"estimator.histories={args.batch}"],
         )
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -55,7 +55,7 @@ LEARNER = {
     "identity": "vae+estimate", "designs": 1000, "relabel": 0.9, "action_frame": "target", "critic": "miss",
     "bank_share": 0.25, "refine_steps": 10, "residual_width": 0.25, "fit_steps": 3, "fit_prior": 10.0,
     "estimator": {
-        "source": "bank", "designs": 4096, "throws": 10, "histories": 256, "updates": 8, "pretrain": 3000,
+        "designs": 4096, "throws": 10, "histories": 256, "updates": 8, "pretrain": 3000,
     },
 }  # fmt: skip
 
@@ -244,6 +244,7 @@ REMOVED = {
     "flight.unroll": "a benchmark's setting (experiments/bench_sim.py --unroll, ppt.sim.throw.throw's unroll)",
     "sac.target_entropy": "it is -|A|, stable-baselines3's: -6, -9 and 0 gained nothing",
     "sac.critics": "there are two (clipped double Q): five were no better",
+    "estimator.source": "the estimator practises on its bank (estimator.throws, estimator.designs): the replay lost",
     "estimator.points": "a throw's digest reads 16 points (ppt.learn.estimator.POINTS)",
     "vae.features": "the VAE reads the simulator's 10 numbers per point, or vae.parts of them",
     "vae.heads": "the VAE's attention has 2 heads (ppt.learn.vae.HEADS)",

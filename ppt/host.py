@@ -181,7 +181,7 @@ def unseen_fleet(config: TrainConfig, progress: bool = False) -> Fleet:
 def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
     """The ``estimator.designs`` planes the estimator alone practises on, drawn from the ranges
     (no reachability filter: it learns to read planes, not to throw them), or None where there are
-    none (``ppt.learn.learner.make_train``'s ``practice``)."""
+    none (its bank is then of the training planes: ``practice_source``)."""
     count = config.estimator.designs if config.estimates else 0
     if not count:
         return None
@@ -213,13 +213,13 @@ def bank_of_throws(
     )
 
 
-def practice_source(config: TrainConfig, train_fleet: Fleet, progress: bool = False):
-    """What the estimator practises on (``learner.make_train``'s ``practice``): its own planes
-    (``practice_fleet``) or none, or with ``estimator.source=bank`` a bank of ``estimator.throws``
-    throws of each of them (of the training planes where it has none of its own)."""
+def practice_source(config: TrainConfig, train_fleet: Fleet, progress: bool = False) -> bank.PracticeBank | None:
+    """The estimator's bank (``learner.make_train``'s ``practice``): ``estimator.throws`` throws of
+    each of its own planes (``practice_fleet``), or of the training planes where it has none of its
+    own; None where the state holds no estimate."""
+    if not config.estimates:
+        return None
     fleet = practice_fleet(config, progress)
-    if not config.estimates or config.estimator.source != "bank":
-        return fleet
     planes = train_fleet if fleet is None else fleet
     message = f"simulating {config.estimator.throws} throws of each of {planes.num_designs} planes for the estimator"
     with stage(message, progress):

@@ -416,7 +416,7 @@ def load_run(run_dir: Path) -> tuple[TrainConfig, updates.TrainState, Fleet]:
     if not found:
         raise ConfigError(f"{run_dir} has no checkpoint to film")
     train_fleet, unseen = build_fleets(config, progress=True)
-    practice = practice_source(config, train_fleet, progress=True)  # the estimator's planes or bank, as trained
+    practice = practice_source(config, train_fleet, progress=True)  # the estimator's bank, as trained
     like = jax.eval_shape(learner.make_train(config, train_fleet, practice=practice).init, jax.random.PRNGKey(0))
     return config, checkpoint.load(found[-1][1], like), unseen
 

@@ -102,24 +102,23 @@ def test_an_estimate_reads_the_throws_held_and_with_none_is_the_prior():
         assert (
             override(TrainConfig(), [f"identity={identity}", "history=0"]).history == 0
         )  # n = 0: the prior's estimate
-    banked = ["identity=estimate", "estimator.source=bank", "history=5"]
+    banked = ["identity=estimate", "history=5"]
     assert override(TrainConfig(), [*banked, "estimator.throws=5"]).estimator.throws == 5
     with pytest.raises(ConfigError, match=r"estimator.throws \(4\) must be at least history \(5\)"):
         override(TrainConfig(), [*banked, "estimator.throws=4"])
-    with pytest.raises(ConfigError, match="estimator.designs needs estimator.source=simulated or bank"):
-        override(TrainConfig(), ["identity=estimate", "estimator.designs=100"])
-    for bad in ("estimator.source=memory", "estimator.histories=0", "estimator.throws=0", "estimator.designs=-1"):
+    assert override(TrainConfig(), ["identity=vae", "history=5", "estimator.throws=4"]).history == 5  # no bank
+    for bad in ("estimator.histories=0", "estimator.throws=0", "estimator.designs=-1"):
         with pytest.raises(ConfigError):
             override(TrainConfig(), ["identity=estimate", bad])
 
 
 def test_banked_sac_rows_need_a_one_step_bank_estimator_with_throws_beyond_the_history():
-    banked = ["setting=onestep", "identity=estimate", "estimator.source=bank", "history=5", "bank_share=0.25"]
+    banked = ["setting=onestep", "identity=estimate", "history=5", "bank_share=0.25"]
     assert override(TrainConfig(), [*banked, "estimator.throws=6"]).bank_share == 0.25
     with pytest.raises(ConfigError, match=r"bank_share needs estimator.throws \(5\) > history \(5\)"):
         override(TrainConfig(), [*banked, "estimator.throws=5"])
     with pytest.raises(ConfigError, match="bank_share mixes the estimator's bank"):
-        override(TrainConfig(), [*banked, "estimator.throws=6", "estimator.source=simulated"])
+        override(TrainConfig(), [*banked, "estimator.throws=6", "identity=privileged"])
     # multistep: each banked throw is scored by its own miss, so only beside a miss critic
     with pytest.raises(ConfigError, match="bank_share with a multistep critic of Q"):
         override(TrainConfig(), [*banked, "estimator.throws=6", "setting=multistep"])

@@ -205,10 +205,10 @@ def test_a_bank_estimators_run_folder_loads_as_its_last_checkpoint(tmp_path):
     from ppt import train
 
     run = tmp_path / "run"
-    bank = ["identity=estimate", "estimator.source=bank", "estimator.histories=8", "estimator.throws=6"]
+    bank = ["identity=estimate", "estimator.histories=8", "estimator.throws=6"]
     quiet = ["--no-progress", "--no-clip", "--no-best-launch"]
     assert train.main(["--preset", "tiny", *quiet, "episodes=4", "--run-dir", str(run), *bank]) == 0
     config, state, unseen = render.load_run(run)
     step, _ = train.checkpoints(run)[-1]
-    assert config.estimator.source == "bank" and int(state.step) == step > 0
+    assert config.estimates and int(state.step) == step > 0
     assert unseen.num_designs == config.eval_designs and state.estimator is not None

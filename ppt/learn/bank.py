@@ -1,7 +1,6 @@
-"""What the estimator learns from: the histories behind stored throws (``estimator_update``, one
-Adam step per SAC step), or throws of known planes simulated for it each step or once, in a bank
-(``estimator_practice``). The bank also gives the critics launches the policy never tries
-(``bank_transitions``, with ``bank_share``).
+"""What the estimator learns from: throws of known planes simulated once, in a bank
+(``simulated_histories``, ``estimator_practice``). The bank also gives the critics launches the
+policy never tries (``bank_transitions``, with ``bank_share``).
 """
 
 from __future__ import annotations
@@ -11,43 +10,14 @@ import jax.numpy as jnp
 from flax import struct
 
 from ppt.learn import estimator, observation, relabel, sac, task, vae
-from ppt.learn import replay as rb
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
 from ppt.sim.throw import headed_points
 
 
-def fresh_weight(history: jax.Array, available: jax.Array) -> jax.Array:
-    """(N,) 1 where every throw a state refers to is still held, 0 where the replay overwrote one.
-
-    history: (N, n) ids (MISSING where the agent saw no throw); available: (N, n) from ``rb.lookup``.
-    """
-    return jnp.all(available | (history == rb.MISSING), axis=-1).astype(jnp.float32)
-
-
-def estimator_update(
-    estimator_state: estimator.EstimatorState, replay: rb.Replay, ids: jax.Array, config: TrainConfig
-) -> tuple[estimator.EstimatorState, jax.Array]:
-    """One Adam step of the estimator on the histories behind throws ``ids`` (N,), each against its
-    design's stored parameters; a history the replay overwrote in part weighs 0. Returns the loss too."""
-    slots = ids % replay.capacity
-    history = replay.history[slots]
-    trajectory, mask, available = rb.lookup(replay, history)
-    target = replay.task[slots, task.TASK_FEATURES :]
-    weight = fresh_weight(history, available)
-    new, m = estimator.update(estimator_state, trajectory, mask, available, target, weight, config.estimator)
-    return new, m["loss"]
-
-
-def practices_estimator(config: TrainConfig) -> bool:
-    """Whether the estimator learns from throws simulated for it (``estimator_practice``) rather
-    than from the SAC batches' stored histories (``estimator_update``)."""
-    return config.estimates and config.estimator.source != "replay"
-
-
 @struct.dataclass
 class PracticeBank:
-    """Throws of known planes simulated once with random launches (``estimator.source=bank``): the
+    """Throws of known planes simulated once with random launches (``ppt.host.bank_of_throws``): the
     estimator's practice and, with ``bank_share``, part of every SAC batch (``bank_transitions``)."""
 
     trajectory: jax.Array  # (P, K, T, F) K throws of each of P planes
@@ -115,45 +85,21 @@ def bank_transitions(
     )  # fmt: skip
 
 
-def replayed_actions(replay: rb.Replay, rng: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-    """(*shape, 3) actions drawn from those the replay holds, so simulated throws follow the
-    agent's own launches; uniform random ones while it holds none."""
-    a_rng, u_rng = jax.random.split(rng)
-    held = jnp.minimum(replay.count, replay.capacity)
-    stored = replay.action[jax.random.randint(a_rng, shape, 0, jnp.maximum(held, 1))]
-    uniform = jax.random.uniform(u_rng, (*shape, relabel.ACTION_DIM), minval=-1.0, maxval=1.0)
-    return jnp.where(held > 0, stored, uniform)
-
-
 def estimator_practice(
-    estimator_state: estimator.EstimatorState,
-    practice: Fleet | PracticeBank,
-    replay: rb.Replay | None,
-    rng: jax.Array,
-    updates: int,
-    config: TrainConfig,
+    estimator_state: estimator.EstimatorState, practice: PracticeBank, rng: jax.Array, updates: int, config: TrainConfig
 ) -> tuple[estimator.EstimatorState, jax.Array]:
-    """``updates`` Adam steps of the estimator, each on ``estimator.histories`` histories of known
-    planes, the first k of their n throws held, k uniform in 0..n (``held_prefix``): of random
-    designs of the fleet ``practice`` thrown afresh with actions the replay holds
-    (``replayed_actions``), so that no history comes twice and each step's loss is its error on
-    histories it never saw; or drawn from the bank ``practice`` (``bank_histories``; ``replay``
-    unused). Returns the mean loss too."""
+    """``updates`` Adam steps of the estimator, each on ``estimator.histories`` histories drawn
+    from the bank ``practice`` (``bank_histories``), the first k of their n throws held, k uniform
+    in 0..n (``held_prefix``). Returns the mean loss too."""
     H, n = config.estimator.histories, config.history
 
     def one(reader, key):
-        d_rng, a_rng, h_rng, s_rng = jax.random.split(key, 4)
-        if isinstance(practice, PracticeBank):
-            picked = bank_histories(practice, d_rng, H, n)
-            trajectory, mask, target = picked.trajectory, picked.mask, picked.target
-        else:
-            design = jax.random.randint(d_rng, (H,), 0, practice.num_designs)
-            action = replayed_actions(replay, a_rng, (H, n))
-            trajectory, mask = simulated_histories(practice, design, action, s_rng, config)
-            target = task.design_parameters(practice.vertices[design], config.ranges)
+        d_rng, _, h_rng, _ = jax.random.split(key, 4)  # in four, as when it could fly throws: the draws measured
+        picked = bank_histories(practice, d_rng, H, n)
         reader, m = estimator.update(
-            reader, trajectory, mask, held_prefix(h_rng, H, n), target, jnp.ones(H, jnp.float32), config.estimator
-        )
+            reader, picked.trajectory, picked.mask, held_prefix(h_rng, H, n), picked.target,
+            jnp.ones(H, jnp.float32), config.estimator,
+        )  # fmt: skip
         return reader, m["loss"]
 
     reader, losses = jax.lax.scan(one, estimator_state, jax.random.split(rng, updates))
@@ -164,8 +110,8 @@ def simulated_histories(
     fleet: Fleet, design: jax.Array, action: jax.Array, rng: jax.Array, config: TrainConfig
 ) -> tuple[jax.Array, jax.Array]:
     """Trajectories (N, n, T, F) and masks (N, n, T) of n throws of each design ``design`` (N,) of
-    ``fleet`` with actions (N, n, 3), from launch heights of the task's distribution: histories of
-    known planes, as many as wanted, for the estimator (the targets drawn do not change a flight)."""
+    ``fleet`` with actions (N, n, 3), from launch heights of the task's distribution: a bank's
+    throws of known planes (the targets drawn do not change a flight)."""
     N, n = action.shape[:2]
     l_rng, t_rng = jax.random.split(rng)
     launch = task.sample_launches(l_rng, N * n, config.task)

@@ -50,8 +50,8 @@ class TrainConfig:
       velocity, its last valid point's x and y and its flight time, from the stored trajectory), ``privileged`` (the
       plane's true design parameters, ``ppt.learn.task.design_parameters``; the history goes
       unused), ``estimate`` (those parameters as estimated from the n previous throws by a network
-      that learns, beside the agent, to regress known planes' parameters from their histories,
-      stored or simulated for it, and the fraction of the n throws held; ``ppt.learn.estimator``,
+      that learns, beside the agent, to regress known planes' parameters from histories of a bank
+      of their throws, and the fraction of the n throws held; ``ppt.learn.estimator``,
       set by ``estimator``) or ``none`` (the task features alone). The history still sets a multistep episode's
       length, so ``none`` and ``privileged`` throw the same episodes as ``vae``.
     envs: planes thrown in parallel per training step; ``episodes`` in all, rounded up to whole
@@ -76,7 +76,7 @@ class TrainConfig:
       each throw by its own miss: the agent aims every throw as well as its history allows,
       rather than valuing what a throw will tell the ones after it.
     bank_share: the share of every SAC batch made of the estimator's bank of random launches
-      (``estimator.source=bank``; ``ppt.learn.bank.bank_transitions``; in multistep with ``critic=miss``), each aimed at
+      (``ppt.learn.bank.bank_transitions``; in multistep with ``critic=miss``), each aimed at
       a target of the task's distribution with a uniform yaw, its state read from other throws of
       its plane: the critics learn launches across the whole action box, not only the policy's,
       so that a search on them (``refine_steps``, ``fit_steps``) meets fewer launches they never
@@ -157,11 +157,7 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.identity not in IDENTITIES:
             raise ConfigError(f"identity must be one of {IDENTITIES}, got {self.identity!r}")
-        if self.estimates and self.estimator.source == "replay" and self.estimator.designs:
-            raise ConfigError(
-                "estimator.designs needs estimator.source=simulated or bank: the replay holds only the training planes"
-            )
-        if self.estimates and self.estimator.source == "bank" and self.estimator.throws < self.history:
+        if self.estimates and self.estimator.throws < self.history:
             raise ConfigError(
                 f"estimator.throws ({self.estimator.throws}) must be at least history ({self.history}):"
                 " a banked history is n throws of one plane"
@@ -197,10 +193,9 @@ class TrainConfig:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
         if not (0.0 <= self.bank_share < 1.0):
             raise ConfigError(f"bank_share must be a fraction in [0, 1), got {self.bank_share}")
-        if self.bank_share and not (self.estimates and self.estimator.source == "bank"):
+        if self.bank_share and not self.estimates:
             raise ConfigError(
-                "bank_share mixes the estimator's bank into SAC batches: it needs identity one of"
-                f" {ESTIMATED_IDENTITIES} and estimator.source=bank"
+                f"bank_share mixes the estimator's bank into SAC batches: it needs identity one of {ESTIMATED_IDENTITIES}"
             )
         if self.bank_share and self.critic != "miss" and self.setting != "onestep":
             raise ConfigError(

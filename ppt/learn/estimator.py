@@ -34,7 +34,6 @@ from ppt.learn.networks import MLP
 from ppt.learn.vae import Normalizer
 
 POINTS = 16  # recorded points per throw in its digest
-SOURCES = ("replay", "simulated", "bank")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,23 +41,18 @@ class EstimatorConfig:
     """hidden: the widths of the per-throw network and of the network after the pooling;
     learning_rate: Adam's.
 
-    source: what it learns from. ``replay``: one Adam step per SAC step on that batch's stored
-      histories; the replay keeps about a dozen throws per plane, which the estimator learns to
-      recognize rather than to read. ``simulated``: ``updates`` Adam steps per training step, each
-      on ``histories`` histories of the training planes thrown afresh with the agent's stored
-      actions, so no history is seen twice; ``pretrain`` such steps with random actions come before
-      the first training step. ``bank``: the same steps on histories drawn from ``throws`` throws
-      of each plane with random actions, simulated once before training (``ppt.host.practice_source``):
-      n of a plane's throws in a random order, so many histories per plane for few flights (cheap
-      on a CPU), though not the agent's launches.
-    designs: the planes it practises on: 0, the training planes; more, that many drawn from the
-      ranges for it alone (``ppt.host.practice_fleet``), never thrown by the agent. Telling unseen
-      planes takes thousands: a thousand are learned as a lookup.
+    It practises on a bank: ``throws`` throws of each of its planes with random actions, simulated
+    once before training (``ppt.host.practice_source``). ``pretrain`` Adam steps come before the
+    first training step and ``updates`` in each, every one on ``histories`` histories drawn from
+    the bank, n of a plane's throws in a random order: many histories per plane for few flights
+    (cheap on a CPU), though not the agent's launches.
+    designs: the planes of the bank: 0, the training planes; more, that many drawn from the ranges
+      for it alone (``ppt.host.practice_fleet``), never thrown by the agent. Telling unseen planes
+      takes thousands: a thousand are learned as a lookup.
     """
 
     hidden: tuple[int, ...] = (128, 128)
     learning_rate: float = 1e-3
-    source: str = "replay"
     histories: int = 128
     updates: int = 1
     pretrain: int = 0
@@ -66,8 +60,6 @@ class EstimatorConfig:
     throws: int = 10
 
     def __post_init__(self):
-        if self.source not in SOURCES:
-            raise ValueError(f"source must be one of {SOURCES}, got {self.source!r}")
         if self.histories < 1 or self.updates < 1 or self.pretrain < 0:
             raise ValueError(
                 f"histories and updates must be >= 1 and pretrain >= 0, got {self.histories}, {self.updates}, {self.pretrain}"

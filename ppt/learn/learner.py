@@ -38,16 +38,16 @@ class Trainer(NamedTuple):
 
 
 def train_step(
-    state: updates.TrainState, fleet: Fleet, config: TrainConfig, practice: Fleet | bank.PracticeBank
+    state: updates.TrainState, fleet: Fleet, config: TrainConfig, practice: bank.PracticeBank | None
 ) -> tuple[updates.TrainState, dict]:
     """One fused training step: throw and store, then SAC and VAE updates on the new replay; where
-    the estimator practises (``practices_estimator``) it does so on ``practice`` first."""
+    the state holds an estimate the estimator practises on the bank ``practice`` first."""
     rng, env_rng, sac_rng, vae_rng = jax.random.split(state.rng, 4)
     state, metrics = updates.env_step(state.replace(rng=rng), fleet, env_rng, config)
-    if bank.practices_estimator(config):  # before SAC, which reads its states with the estimator
+    if config.estimates:  # before SAC, which reads its states with the estimator
         key = jax.random.fold_in(sac_rng, 1)
         reader, metrics["estimator_loss"] = bank.estimator_practice(
-            state.estimator, practice, state.replay, key, config.estimator.updates, config
+            state.estimator, practice, key, config.estimator.updates, config
         )
         state = state.replace(estimator=reader)
     state, sac_metrics = updates.sac_updates(state, sac_rng, config, practice)
@@ -62,11 +62,11 @@ def init_state(
     config: TrainConfig,
     vae_init: vae.VAEState | None = None,
     *,
-    practice: Fleet | bank.PracticeBank,
+    practice: bank.PracticeBank | None,
 ) -> updates.TrainState:
     """A fresh run. Without ``vae_init`` the VAE starts fresh, its normalization fitted to a first
     batch of random throws of the training designs; so is the estimator's (``identity=estimate``),
-    which then takes ``estimator.pretrain`` practice steps on ``practice``."""
+    which then takes ``estimator.pretrain`` practice steps on the bank ``practice``."""
     sac_rng, vae_rng, env_rng, probe_rng, action_rng, state_rng = jax.random.split(rng, 6)
     estimates = config.estimates
     if vae_init is None or estimates:
@@ -76,13 +76,13 @@ def init_state(
     vae_state = vae.init(vae_rng, flight.trajectory, flight.mask, config.vae) if vae_init is None else vae_init
     reader = None
     if estimates:
-        design = observation.task_dim(config) - task.TASK_FEATURES
+        design = task.design_slice(config.ranges).stop - task.TASK_FEATURES
         reader = estimator.init(jax.random.fold_in(rng, 1), flight.trajectory, flight.mask, design, config.estimator)
     n = config.history
     replay = updates.new_replay(config.replay_capacity, config)
-    if estimates and config.estimator.pretrain:  # the empty replay: random actions
+    if estimates and config.estimator.pretrain:
         key = jax.random.fold_in(rng, 2)
-        reader, _ = bank.estimator_practice(reader, practice, replay, key, config.estimator.pretrain, config)
+        reader, _ = bank.estimator_practice(reader, practice, key, config.estimator.pretrain, config)
     return updates.TrainState(
         sac=sac.init(
             sac_rng,
@@ -103,7 +103,7 @@ def init_state(
 
 
 def run_chunk(
-    state: updates.TrainState, fleet: Fleet, config: TrainConfig, practice: Fleet | bank.PracticeBank
+    state: updates.TrainState, fleet: Fleet, config: TrainConfig, practice: bank.PracticeBank | None
 ) -> tuple[updates.TrainState, dict]:
     """``log_every`` training steps; metrics (log_every,) each."""
     return jax.lax.scan(lambda s, _: train_step(s, fleet, config, practice), state, None, length=config.log_every)
@@ -113,26 +113,24 @@ def make_train(
     config: TrainConfig,
     fleet: Fleet,
     vae_init: vae.VAEState | None = None,
-    practice: Fleet | bank.PracticeBank | None = None,
+    practice: bank.PracticeBank | None = None,
 ) -> Trainer:
     """The pure training functions of ``config`` on the training designs ``fleet``.
 
     vae_init: a pretrained VAE; without one the VAE starts fresh (see ``init_state``).
-    practice: what the estimator practises on (``ppt.host.practice_source``): the ``estimator.designs``
-      planes of its own, or (``estimator.source=bank``) a bank of throws of them or of the training
-      planes; None where it practises on ``fleet`` or not at all.
+    practice: the estimator's bank (``ppt.host.practice_source``): throws of its ``estimator.designs``
+      planes of its own, or of the training planes; None where the state holds no estimate.
     """
     if fleet.num_designs != config.designs:
         raise ValueError(f"the fleet has {fleet.num_designs} designs, the config {config.designs}")
-    estimates, banked = config.estimates, config.estimator.source == "bank"
-    wanted = (config.estimator.designs or (config.designs if banked else 0)) if estimates else 0
-    have = practice.num_designs if practice is not None else 0
-    if have != wanted or (wanted and isinstance(practice, bank.PracticeBank) != banked):
-        kind = "bank" if isinstance(practice, bank.PracticeBank) else "fleet"
-        got = "none" if practice is None else f"a {kind} of {have} planes"
-        want = f"a {'bank' if banked else 'fleet'} of {wanted}" if wanted else "none"
-        raise ValueError(f"practice: got {got}, estimator.source and estimator.designs ask for {want}")
-    practice = fleet if practice is None else practice  # where it practises on the training planes
+    if not isinstance(practice, bank.PracticeBank | None):
+        raise ValueError(f"practice must be the estimator's bank (a PracticeBank), got a {type(practice).__name__}")
+    wanted = (config.estimator.designs or config.designs) if config.estimates else 0
+    have = 0 if practice is None else practice.num_designs
+    if have != wanted:
+        got = "none" if practice is None else f"a bank of {have} planes"
+        want = f"a bank of {wanted} planes" if wanted else "none"
+        raise ValueError(f"practice: got {got}, identity and estimator.designs ask for {want}")
     init = functools.partial(init_state, fleet=fleet, config=config, vae_init=vae_init, practice=practice)
     chunk = functools.partial(run_chunk, fleet=fleet, config=config, practice=practice)
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from ppt.learn import estimator, task, vae
-from ppt.learn.config import TrainConfig
+from ppt.learn.config import FITTED_IDENTITIES, TrainConfig
 from ppt.sim.model import Fleet, PhysicsConfig
 
 
@@ -30,9 +30,8 @@ def reads_history(config: TrainConfig) -> bool:
 
 
 def stores_design(config: TrainConfig) -> bool:
-    """Whether the replay keeps each state's design parameters: as the state (privileged) or as
-    the estimator's regression target (estimate)."""
-    return config.identity == "privileged" or config.estimates
+    """Whether the replay keeps each state's design parameters: the state of ``privileged``."""
+    return config.identity == "privileged"
 
 
 def task_dim(config: TrainConfig) -> int:
@@ -41,10 +40,11 @@ def task_dim(config: TrainConfig) -> int:
 
 
 def obs_dim(config: TrainConfig) -> int:
-    """Numbers in the agent's state; where it ``estimates`` the estimate replaces the stored
-    parameters and one number, the fraction of the history held, follows (then the latents of
-    ``vae+estimate``)."""
-    return task_dim(config) + config.estimates + config.history * throw_dim(config)
+    """Numbers in the agent's state: the task features, the design's parameters where it holds
+    them (true, or where it ``estimates`` estimated, then one number: the fraction of the history
+    held), then each previous throw's ``throw_dim``."""
+    design = task.design_slice(config.ranges).stop - task.TASK_FEATURES if config.identity in FITTED_IDENTITIES else 0
+    return task.TASK_FEATURES + design + config.estimates + config.history * throw_dim(config)
 
 
 def encode_available(vae_state: vae.VAEState, trajectory, mask, available, config: TrainConfig) -> jax.Array:
@@ -73,13 +73,13 @@ def throw_features(vae_state: vae.VAEState, trajectory, mask, available, config:
 def estimated_state(
     estimator_state: estimator.EstimatorState, features, trajectory, mask, available, config: TrainConfig
 ) -> jax.Array:
-    """(N, ``obs_dim``) an ``identity=estimate`` state: the task features of ``features`` (N, task_dim),
+    """(N, ``obs_dim``) an ``identity=estimate`` state: the task features ``features`` (N, task_dim),
     the design estimated from the n throws (N, n, T, F) of its history, held where ``available``
     (N, n), and the fraction held. The agent does not train the estimator: no gradient flows back.
     With ``vae+estimate`` the state's latents (``throw_features``) come after these."""
     guess = jax.lax.stop_gradient(estimator.estimate(estimator_state, trajectory, mask, available, config.estimator))
     held = jnp.sum(available.astype(jnp.float32), axis=-1, keepdims=True) / max(available.shape[-1], 1)  # n = 0: 0
-    return jnp.concatenate([features[..., : task.TASK_FEATURES], guess, held], axis=-1)
+    return jnp.concatenate([features, guess, held], axis=-1)
 
 
 def observe(vae_state, estimator_state, features, trajectory, mask, available, config: TrainConfig) -> jax.Array:

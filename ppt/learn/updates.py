@@ -80,6 +80,14 @@ def acting_history(state: TrainState, config: TrainConfig) -> jax.Array:
     return state.plane_store[state.envs.design] if config.setting == "onestep" else state.envs.history
 
 
+def fresh_weight(history: jax.Array, available: jax.Array) -> jax.Array:
+    """(N,) 1 where every throw a state refers to is still held, 0 where the replay overwrote one.
+
+    history: (N, n) ids (MISSING where the agent saw no throw); available: (N, n) from ``rb.lookup``.
+    """
+    return jnp.all(available | (history == rb.MISSING), axis=-1).astype(jnp.float32)
+
+
 def transition_histories(history: jax.Array, ids: jax.Array, setting: str) -> tuple[jax.Array, jax.Array]:
     """The throw ids behind a stored transition's state and next state, (N, n) each.
 
@@ -166,7 +174,7 @@ def sac_batch(
         obs=obs, action=action, next_obs=next_obs,
         reward=reward,
         done=replay.done[slots],
-        weight=bank.fresh_weight(history, available[:, :n]) if observation.reads_history(config) else jnp.ones(ids.shape, jnp.float32),
+        weight=fresh_weight(history, available[:, :n]) if observation.reads_history(config) else jnp.ones(ids.shape, jnp.float32),
         outcome=outcome,
     )  # fmt: skip
 
@@ -189,11 +197,6 @@ def _nan_metrics(keys) -> dict:
     return {k: jnp.full((), jnp.nan, jnp.float32) for k in keys}
 
 
-def update_metrics(config: TrainConfig) -> tuple[str, ...]:
-    """What ``sac_updates`` reports: SAC's metrics, and the estimator's loss where it learns there."""
-    return SAC_METRICS + (("estimator_loss",) if config.estimates and not bank.practices_estimator(config) else ())
-
-
 def bank_rows(config: TrainConfig) -> int:
     """How many of each SAC batch's rows are the bank's random launches (``bank_share``): never
     all of them."""
@@ -201,26 +204,25 @@ def bank_rows(config: TrainConfig) -> int:
 
 
 def sac_updates(
-    state: TrainState, rng: jax.Array, config: TrainConfig, practice: Fleet | bank.PracticeBank | None = None
+    state: TrainState, rng: jax.Array, config: TrainConfig, practice: bank.PracticeBank | None = None
 ) -> tuple[TrainState, dict]:
     """The state after G SAC gradient steps on uniform replay samples, once ``learning_starts``
     throws are held; their histories' latents come from one ``latent_table`` where that encodes
-    less. With ``identity=estimate`` each step's batch also gives the estimator an Adam step
-    (``estimator_update``), after the agent's states were read with the estimator before it.
-    With ``bank_share``, ``bank_rows`` of each batch are transitions of the bank ``practice``
+    less. With ``bank_share``, ``bank_rows`` of each batch are transitions of the bank ``practice``
     (``bank_transitions``) in place of replay samples.
 
-    Metrics (``update_metrics``) are the means over the G steps, NaN when no step ran.
+    Metrics (``SAC_METRICS``) are the means over the G steps, NaN when no step ran.
     """
     banked = bank_rows(config)
     if banked and not isinstance(practice, bank.PracticeBank):
         raise ValueError("bank_share draws SAC rows from the estimator's bank: pass it as practice")
 
-    def run(learners):
+    reader = state.estimator
+
+    def run(agent):
         table = latent_table(state.vae, state.replay, config) if uses_latent_table(config) else None
 
-        def one(learners, key):
-            agent, reader = learners
+        def one(agent, key):
             s_rng, u_rng = jax.random.split(key)
             ids = rb.sample(state.replay, s_rng, config.sac.batch_size - banked)
             # folded, not split: without relabelling every other draw stays what it was
@@ -228,23 +230,19 @@ def sac_updates(
             if banked:
                 extra = bank.bank_transitions(practice, reader, jax.random.fold_in(key, 3), banked, config, state.vae)
                 batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch, extra)
-            agent, m = sac.update(agent, batch, u_rng, config.sac, critic_value(config))
-            if reader is not None and not bank.practices_estimator(config):
-                reader, m["estimator_loss"] = bank.estimator_update(reader, state.replay, ids, config)
-            return (agent, reader), m
+            return sac.update(agent, batch, u_rng, config.sac, critic_value(config))
 
-        learners, m = jax.lax.scan(one, learners, jax.random.split(rng, config.gradient_steps))
-        return learners, jax.tree.map(jnp.mean, m)
+        agent, m = jax.lax.scan(one, agent, jax.random.split(rng, config.gradient_steps))
+        return agent, jax.tree.map(jnp.mean, m)
 
-    def skip(learners):
-        return learners, _nan_metrics(update_metrics(config))
+    def skip(agent):
+        return agent, _nan_metrics(SAC_METRICS)
 
-    learners = (state.sac, state.estimator)
     if config.gradient_steps:
-        learners, metrics = jax.lax.cond(state.replay.count >= config.learning_starts, run, skip, learners)
+        agent, metrics = jax.lax.cond(state.replay.count >= config.learning_starts, run, skip, state.sac)
     else:
-        learners, metrics = skip(learners)
-    return state.replace(sac=learners[0], estimator=learners[1]), metrics
+        agent, metrics = skip(state.sac)
+    return state.replace(sac=agent), metrics
 
 
 def vae_update_ids(count: jax.Array, envs: int, every: int) -> tuple[jax.Array, jax.Array]:

@@ -19,9 +19,11 @@ POINTS, LATENT = 8, 4
 
 @functools.cache
 def tiny(setting: str, *overrides: str):
+    from ppt.host import practice_source
+
     config = override(preset("tiny", setting), list(overrides))
     fleets = build_fleets(config)
-    return config, fleets, make_train(config, fleets[0])
+    return config, fleets, make_train(config, fleets[0], practice=practice_source(config, fleets[0]))
 
 
 def run(trainer, config, key=0):
@@ -102,7 +104,7 @@ def _plain_parameters(vertices, config):
 
 # ppt.config.LEARNER at tiny sizes
 LEARNER = (
-    "identity=vae+estimate", "estimator.source=bank", "estimator.histories=8", "estimator.throws=6",
+    "identity=vae+estimate", "estimator.histories=8", "estimator.throws=6",
     "critic=miss", "action_frame=target", "bank_share=0.25", "relabel=0.9",
     "refine_steps=2", "residual_width=0.25", "fit_steps=2", "fit_prior=10",
 )  # fmt: skip

@@ -1,5 +1,5 @@
-"""``ppt.learn.bank``: the estimator's regression on stored histories, its practice on simulated
-throws of known planes and on a bank of them, and the bank's transitions in the SAC batches."""
+"""``ppt.learn.bank``: the estimator's practice on a bank of simulated throws of known planes, and
+the bank's transitions in the SAC batches."""
 
 import functools
 
@@ -12,59 +12,39 @@ import pytest
 from ppt.config import override, preset
 from ppt.host import build_fleets
 from ppt.learn import estimator, observation, relabel, sac, task, updates
-from ppt.learn import replay as rb
 from ppt.learn.bank import (
     PracticeBank,
     bank_histories,
     bank_transitions,
     estimator_practice,
-    estimator_update,
-    fresh_weight,
     held_prefix,
-    replayed_actions,
     simulated_histories,
 )
 from ppt.learn.learner import make_train
 from ppt.sim.throw import TRAJECTORY_FEATURES
-from tests.learn.helpers import _config, _plain_parameters, reads_run, tiny, trained
+from tests.learn.helpers import _plain_parameters, reads_run, tiny, trained
+
+BANKED = ("identity=estimate", "estimator.histories=8", "estimator.throws=6", "estimator.updates=2")
 
 
-def test_fresh_weight_needs_every_referenced_throw():
-    history = jnp.array([[-1, -1], [-1, 7], [3, 7], [3, 7]])
-    available = jnp.array([[False, False], [False, True], [True, True], [False, True]])
-    np.testing.assert_array_equal(fresh_weight(history, available), [1, 1, 1, 0])
-
-
-@reads_run("onestep", "identity=estimate")
-def test_the_estimator_learns_each_sac_step_from_the_stored_designs():
-    """Each of the G gradient steps gives the estimator one Adam step, on the sampled states'
-    histories against their designs."""
-    config, _, _ = tiny("onestep", "identity=estimate")
-    state, metrics = trained("onestep", "identity=estimate")
+@reads_run("onestep", *BANKED)
+def test_each_training_step_practises_the_estimator_on_the_bank_and_sac_leaves_it_alone():
+    """``estimator.updates`` practice steps in every training step, from the first one, whether
+    SAC stepped or not; the SAC steps give the estimator none."""
+    config, _, _ = tiny("onestep", *BANKED)
+    state, metrics = trained("onestep", *BANKED)
     adam_steps = lambda s: int(optax.tree_utils.tree_get(s.estimator.opt_state, "count"))  # noqa: E731
-    updated = np.sum(np.isfinite(metrics["critic_loss"])) * config.gradient_steps
-    assert adam_steps(state) == updated > 0
-    np.testing.assert_array_equal(np.isnan(metrics["estimator_loss"]), np.isnan(metrics["critic_loss"]))
+    assert 0 < np.sum(np.isfinite(metrics["critic_loss"])) < config.steps  # SAC stepped, not from the first step
+    assert adam_steps(state) == config.steps * config.estimator.updates
+    assert np.all(np.isfinite(metrics["estimator_loss"]))
     after, m = jax.jit(functools.partial(updates.sac_updates, config=config))(state, jax.random.PRNGKey(1))
-    assert adam_steps(after) == adam_steps(state) + config.gradient_steps and np.isfinite(float(m["estimator_loss"]))
-
-    ids = jnp.arange(8, dtype=jnp.int32)
-    new, loss = estimator_update(state.estimator, state.replay, ids, config)
-    history = state.replay.history[ids]
-    trajectory, mask, held = rb.lookup(state.replay, history)
-    true = state.replay.task[ids, task.TASK_FEATURES :]  # each state's design (the test above)
-    weight = fresh_weight(history, held)
-    want, m = estimator.update(state.estimator, trajectory, mask, held, true, weight, config.estimator)
-    np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
-
-
-SIMULATED = ("identity=estimate", "estimator.source=simulated", "estimator.histories=8", "estimator.updates=2")
+    assert adam_steps(after) == adam_steps(state) and set(m) == set(updates.SAC_METRICS)
+    for a, b in zip(jax.tree.leaves(after.estimator), jax.tree.leaves(state.estimator)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_simulated_histories_are_the_throws_fly_makes():
-    config, fleets, _ = tiny("onestep", "identity=estimate")
+    config, fleets, _ = tiny("onestep", *BANKED)
     design = jnp.array([0, 1, 1], jnp.int32)
     action = jax.random.uniform(jax.random.PRNGKey(0), (3, config.history, 3), minval=-1, maxval=1)
     rng = jax.random.PRNGKey(1)
@@ -87,80 +67,38 @@ def test_held_prefix_holds_the_first_k_throws_for_every_k():
     assert np.all(np.abs(np.bincount(k) / 4000 - 1 / 6) < 0.03)
 
 
-def test_replayed_actions_are_the_agents_once_it_has_thrown():
-    config = _config("onestep")
-    empty = updates.new_replay(16, config)
-    uniform = np.asarray(replayed_actions(empty, jax.random.PRNGKey(0), (500, 2)))
-    assert uniform.shape == (500, 2, 3) and np.all(np.abs(uniform) <= 1) and uniform.std() > 0.5
-    stored = jnp.array([[0.1, 0.2, 0.3], [-0.4, 0.5, -0.6], [0.7, -0.8, 0.9]], jnp.float32)
-    held = empty.replace(action=empty.action.at[:3].set(stored), count=jnp.asarray(3, empty.count.dtype))
-    drawn = np.asarray(replayed_actions(held, jax.random.PRNGKey(0), (500, 2))).reshape(-1, 3)
-    picked = np.argmin(np.abs(drawn[:, None] - np.asarray(stored)[None]).sum(-1), axis=1)
-    np.testing.assert_allclose(drawn, np.asarray(stored)[picked])  # only held actions
-    assert set(picked) == {0, 1, 2}
-
-
-@pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
-def test_estimator_practice_regresses_the_designs_of_new_throws():
-    """Each practice step simulates new histories of random training designs and takes one Adam
-    step against those designs' parameters; with ``source=simulated`` a training step practises
-    ``updates`` times and the SAC steps leave the estimator alone."""
-    config, fleets, _ = tiny("onestep", *SIMULATED)
-    state, metrics = trained("onestep", *SIMULATED)
-    adam_steps = int(optax.tree_utils.tree_get(state.estimator.opt_state, "count"))
-    assert np.sum(np.isfinite(metrics["critic_loss"])) > 0  # SAC stepped, and gave the estimator no step:
-    assert adam_steps == config.steps * config.estimator.updates  # from the first step, SAC or not
-    assert np.all(np.isfinite(metrics["estimator_loss"])) and "estimator_loss" not in updates.update_metrics(config)
-
-    rng, H, n = jax.random.PRNGKey(3), config.estimator.histories, config.history
-
-    def rebuilt(reader, replay):
-        d_rng, a_rng, h_rng, s_rng = jax.random.split(jax.random.split(rng, 1)[0], 4)
-        design = jax.random.randint(d_rng, (H,), 0, fleets[0].num_designs)
-        action = replayed_actions(replay, a_rng, (H, n))
-        trajectory, mask = simulated_histories(fleets[0], design, action, s_rng, config)
-        held = held_prefix(h_rng, H, n)
-        true = task.design_parameters(fleets[0].vertices[design], config.ranges)
-        return design, true, estimator.update(reader, trajectory, mask, held, true, jnp.ones(H), config.estimator)
-
-    practise = functools.partial(estimator_practice, practice=fleets[0], updates=1, config=config)
-    new, loss = jax.jit(lambda r, b: practise(r, replay=b, rng=rng))(state.estimator, state.replay)
-    design, true, (want, m) = jax.jit(rebuilt)(state.estimator, state.replay)
-    np.testing.assert_allclose(true, _plain_parameters(fleets[0].vertices[np.asarray(design)], config), rtol=1e-5)
-    np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-4)
-    for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
-    assert not np.array_equal(jax.tree.leaves(new.params)[0], jax.tree.leaves(state.estimator.params)[0])
-
-
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_the_estimator_practises_on_planes_of_its_own_before_the_first_throw():
     """``estimator.pretrain`` practice steps in ``init``, deterministic in its key; with
-    ``estimator.designs`` > 0 on a fleet drawn for the estimator alone (``ppt.host.practice_fleet``),
-    which ``make_train`` insists on."""
-    from ppt.host import practice_fleet
+    ``estimator.designs`` > 0 on a bank of planes drawn for the estimator alone
+    (``ppt.host.practice_fleet``), which ``make_train`` insists on."""
+    from ppt.host import practice_fleet, practice_source
 
-    config = override(preset("tiny", "onestep"), [*SIMULATED, "estimator.pretrain=1", "estimator.designs=3"])
-    fleets = tiny("onestep", *SIMULATED)[1]
-    practice = practice_fleet(config)
-    assert practice.num_designs == 3
+    config = override(preset("tiny", "onestep"), [*BANKED, "estimator.pretrain=1", "estimator.designs=4"])
+    fleets = tiny("onestep", *BANKED)[1]
+    assert practice_fleet(config).num_designs == 4 != config.designs
     assert practice_fleet(override(config, ["identity=vae"])) is None
+    own = practice_source(config, fleets[0])
+    trained_planes = practice_source(override(config, ["estimator.designs=0"]), fleets[0])
+    assert own.num_designs == 4 and trained_planes.num_designs == config.designs
     with pytest.raises(ValueError, match="got none"):
         make_train(config, fleets[0])
+    with pytest.raises(ValueError, match="ask for a bank of 4 planes"):
+        make_train(config, fleets[0], practice=trained_planes)
     with pytest.raises(ValueError, match="ask for none"):
-        make_train(override(config, ["estimator.designs=0"]), fleets[0], practice=practice)
+        make_train(override(config, ["identity=vae"]), fleets[0], practice=own)
     count = lambda reader: int(optax.tree_utils.tree_get(reader.opt_state, "count"))  # noqa: E731
-    init = jax.jit(make_train(config, fleets[0], practice=practice).init)
+    init = jax.jit(make_train(config, fleets[0], practice=own).init)
     pretrained, again = init(jax.random.PRNGKey(0)).estimator, init(jax.random.PRNGKey(0)).estimator
     for a, b in zip(jax.tree.leaves(pretrained), jax.tree.leaves(again)):
         np.testing.assert_array_equal(a, b)
     unpractised = override(config, ["estimator.pretrain=0"])
-    start = jax.jit(make_train(unpractised, fleets[0], practice=practice).init)(jax.random.PRNGKey(0))
+    start = jax.jit(make_train(unpractised, fleets[0], practice=own).init)(jax.random.PRNGKey(0))
     assert count(pretrained) == 1 and count(start.estimator) == 0
     key = jax.random.fold_in(jax.random.PRNGKey(0), 2)
     practise = jax.jit(functools.partial(estimator_practice, updates=1, config=config))
-    for planes, same in ((practice, True), (fleets[0], False)):
-        want, _ = practise(start.estimator, planes, start.replay, key)
+    for bank, same in ((own, True), (trained_planes, False)):
+        want, _ = practise(start.estimator, bank, key)
         close = np.concatenate([
             np.isclose(a, b, rtol=1e-4, atol=1e-6).ravel()
             for a, b in zip(jax.tree.leaves(pretrained.params), jax.tree.leaves(want.params))
@@ -168,9 +106,6 @@ def test_the_estimator_practises_on_planes_of_its_own_before_the_first_throw():
         # Adam's first step is +-lr wherever the gradient is not nearly 0, so the two programs'
         # rounding flips the odd parameter whose gradient is (one in 10,000 on one CPU, none on another)
         assert (close.mean() > 0.999) == same, close.mean()
-
-
-BANKED = ("identity=estimate", "estimator.source=bank", "estimator.histories=8", "estimator.throws=6")
 
 
 def test_bank_histories_are_throws_of_one_plane_without_repeats():
@@ -196,30 +131,27 @@ def test_bank_histories_are_throws_of_one_plane_without_repeats():
 
 
 def test_the_estimator_practises_on_a_bank_of_throws():
-    """``estimator.source=bank``: ``practice_source`` simulates ``estimator.throws`` random throws of
-    each training plane once, and every practice step, from ``init``'s on, draws its histories from
-    that bank."""
+    """``practice_source`` simulates ``estimator.throws`` random throws of each training plane once,
+    and every practice step, from ``init``'s on, draws its histories from that bank."""
     from ppt.host import practice_source
 
     config = override(preset("tiny", "onestep"), list(BANKED))
-    fleets = tiny("onestep", *SIMULATED)[1]
+    fleets = tiny("onestep", *BANKED)[1]
     bank = practice_source(config, fleets[0])
     assert isinstance(bank, PracticeBank) and bank.trajectory.shape[:2] == (config.designs, 6)
     np.testing.assert_allclose(bank.target, _plain_parameters(fleets[0].vertices, config), rtol=1e-5)
     assert not np.allclose(bank.trajectory[0, 0], bank.trajectory[0, 1])  # six throws, not one six times
     with pytest.raises(ValueError, match="ask for a bank of"):
         make_train(config, fleets[0])
-    with pytest.raises(ValueError, match="got a fleet"):
+    with pytest.raises(ValueError, match="must be the estimator's bank"):
         make_train(config, fleets[0], practice=fleets[0])
-    # the training step practises as with source=simulated (test above); here the bank in init
+    # the training step practises on it (the first test); here the bank in init
     state = jax.jit(make_train(override(config, ["estimator.pretrain=2"]), fleets[0], practice=bank).init)(
         jax.random.PRNGKey(0)
     )
     assert int(optax.tree_utils.tree_get(state.estimator.opt_state, "count")) == 2
     rng = jax.random.PRNGKey(4)
-    new, loss = jax.jit(functools.partial(estimator_practice, updates=1, config=config))(
-        state.estimator, bank, state.replay, rng
-    )
+    new, loss = jax.jit(functools.partial(estimator_practice, updates=1, config=config))(state.estimator, bank, rng)
     d_rng, _, h_rng, _ = jax.random.split(jax.random.split(rng, 1)[0], 4)
     picked = bank_histories(bank, d_rng, config.estimator.histories, config.history)
     trajectory, mask, target = picked.trajectory, picked.mask, picked.target

@@ -235,7 +235,7 @@ def test_the_presets_users_run_are_the_default_learner_and_paper_the_papers(sett
         for key, value in DEFAULT.items():
             if key != "estimator":
                 assert getattr(config, key) == value, (name, key)
-        assert config.estimates and updates.trains_vae(config) and config.estimator.source == "bank"
+        assert config.estimates and updates.trains_vae(config) and config.estimator.designs > 0  # planes of its own
     paper = preset("paper", setting)
     assert (paper.identity, paper.critic, paper.action_frame, paper.relabel, paper.bank_share) == (
         "vae", "reward", "world", 0.0, 0.0

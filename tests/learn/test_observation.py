@@ -125,18 +125,19 @@ def test_privileged_states_carry_the_design_parameters_in_training_and_evaluatio
 )  # fmt: skip
 def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_evaluation(setting, monkeypatch):
     """The agent sees the task, the estimator's reading of the throws it refers to and the share of
-    them held: when it acts, when it evaluates and when SAC learns; the replay keeps the true design
-    for the estimator to learn from, and none of it reaches the agent."""
+    them held: when it acts, when it evaluates and when SAC learns; the replay keeps the task
+    features alone (the estimator learns from its bank), so the true design cannot reach the agent."""
     config, fleets, trainer = tiny(setting, "identity=estimate")
     state, _ = trained(setting, "identity=estimate")
-    P = observation.task_dim(config) - task.TASK_FEATURES
+    P = task.design_slice(config.ranges).stop - task.TASK_FEATURES
     assert P == 16 and observation.obs_dim(config) == task.TASK_FEATURES + P + 1
+    assert observation.task_dim(config) == task.TASK_FEATURES == state.replay.task.shape[-1]
 
     def expected(reader, replay, features, history):
         trajectory, mask, held = rb.lookup(replay, history)
         guess = estimator.estimate(reader, trajectory, mask, held, config.estimator)
         share = np.asarray(held).mean(-1, keepdims=True)
-        return np.concatenate([np.asarray(features)[:, : task.TASK_FEATURES], np.asarray(guess), share], -1)
+        return np.concatenate([np.asarray(features), np.asarray(guess), share], -1)
 
     seen = []
 
@@ -155,8 +156,6 @@ def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_eva
     assert obs[:, -1].mean() > 0 and np.abs(obs[:, task.TASK_FEATURES : -1]).max() > 0
     true = _plain_parameters(fleets[0].vertices[np.asarray(state.envs.design)], config)
     assert not np.allclose(obs[:, task.TASK_FEATURES : -1], true, atol=0.05)  # an estimate, not the design
-    slots = (np.asarray(state.replay.count) + np.arange(config.envs)) % config.replay_capacity
-    np.testing.assert_allclose(np.asarray(after.replay.task)[slots, task.TASK_FEATURES :], true, rtol=1e-5, atol=1e-6)
 
     ids = jnp.arange(config.envs, dtype=jnp.int32) + after.replay.count - config.envs
     batch = jax.jit(lambda s: updates.sac_batch(s.vae, s.replay, ids, config, estimator_state=s.estimator))(after)

@@ -127,10 +127,10 @@ def test_a_step_of_the_planes_fit_solves_the_ridge_regression_of_the_held_throws
     """One Gauss-Newton step: the plane moves by -(J'J + prior I)^-1 J'r, J and r the held throws'
     Jacobian and residuals of the critics' predictions in the plane; nothing else in the state moves."""
     config, part, agent, obs, tried, actual, available = _fit_case()
-    for identity in FITTED_IDENTITIES:  # the design parameters the replay stores, after the task features
-        stored = override(config, [f"identity={identity}"])
-        assert part == slice(task.TASK_FEATURES, observation.task_dim(stored))
-        assert part.stop - part.start == task.design_parameters(jnp.zeros((10, 3)), stored.ranges).shape[-1]
+    for identity in FITTED_IDENTITIES:  # the design parameters in the state, after the task features
+        holds = override(config, [f"identity={identity}"])
+        assert part.start == task.TASK_FEATURES and part.stop <= observation.obs_dim(holds)
+        assert part.stop - part.start == task.design_parameters(jnp.zeros((10, 3)), holds.ranges).shape[-1]
     config = override(config, ["fit_prior=0.3"])
     got = np.asarray(residual.fit_plane(agent, obs, tried, actual, available, config))
     others = np.setdiff1d(np.arange(obs.shape[-1]), np.arange(part.start, part.stop))

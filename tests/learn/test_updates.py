@@ -28,6 +28,12 @@ from tests.learn.helpers import (
 )
 
 
+def test_fresh_weight_needs_every_referenced_throw():
+    history = jnp.array([[-1, -1], [-1, 7], [3, 7], [3, 7]])
+    available = jnp.array([[False, False], [False, True], [True, True], [False, True]])
+    np.testing.assert_array_equal(updates.fresh_weight(history, available), [1, 1, 1, 0])
+
+
 def _table(v, r, config, use):
     return updates.latent_table(v, r, config) if use else None
 
