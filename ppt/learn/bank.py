@@ -94,7 +94,8 @@ def estimator_practice(
     H, n = config.estimator.histories, config.history
 
     def one(reader, key):
-        d_rng, _, h_rng, _ = jax.random.split(key, 4)  # in four, as when it could fly throws: the draws measured
+        # four keys, as when fleets practised too, so that the bank's draws stay those measured
+        d_rng, _, h_rng, _ = jax.random.split(key, 4)
         picked = bank_histories(practice, d_rng, H, n)
         reader, m = estimator.update(
             reader, picked.trajectory, picked.mask, held_prefix(h_rng, H, n), picked.target,
