@@ -108,8 +108,6 @@ def check_config(config: TrainConfig) -> None:
         )
     if config.critic != "reward":
         raise ConfigError("the baselines train Q: leave critic=reward")
-    if config.sac.critics != 2:
-        raise ConfigError("the baselines build SB3's and Brax's networks as theirs: leave sac.critics=2")
     if config.identity == "privileged":
         raise ConfigError(
             "identity=privileged puts the design's parameters in ppt's state, which the environment lacks"
@@ -170,7 +168,7 @@ def run_ppt(
     clock = Stopwatch()
     phases = {}
     train_designs = sample_plane_sets(config)[0]
-    train_fleet = build_fleet(train_designs, config.physics)
+    train_fleet = build_fleet(train_designs)
     trainer = learner.make_train(config, train_fleet)
     state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(config.seed), trainer.data))
     phases["setup_s"] = clock.elapsed()

@@ -55,7 +55,7 @@ LEARNER = {
     "identity": "vae+estimate", "designs": 1000, "relabel": 0.9, "action_frame": "target", "critic": "miss",
     "bank_share": 0.25, "refine_steps": 10, "residual_width": 0.25, "fit_steps": 3, "fit_prior": 10.0,
     "estimator": {
-        "source": "bank", "designs": 4096, "throws": 10, "histories": 256, "updates": 8, "pretrain": 3000,
+        "designs": 4096, "throws": 10, "histories": 256, "updates": 8, "pretrain": 3000,
     },
 }  # fmt: skip
 
@@ -237,8 +237,28 @@ def config_keys(config: Any = None) -> dict[str, Any]:
     return flat(to_dict(TrainConfig() if config is None else config), "")
 
 
+# Keys that left the config (docs/notebook/removed-options.md), and where each went.
+REMOVED = {
+    "physics": "every run flies the plane model of docs/physics.md; experiments/glide_polar.py takes physics overrides",
+    "flight.engine": "MJX's step is a check of ppt's (ppt.sim.throw.throw's engine, tests/sim/test_throw.py)",
+    "flight.unroll": "a benchmark's setting (experiments/bench_sim.py --unroll, ppt.sim.throw.throw's unroll)",
+    "sac.target_entropy": "it is -|A|, stable-baselines3's: -6, -9 and 0 gained nothing",
+    "sac.critics": "there are two (clipped double Q): five were no better",
+    "estimator.source": "the estimator practises on its bank (estimator.throws, estimator.designs): the replay lost",
+    "estimator.points": "a throw's digest reads 16 points (ppt.learn.estimator.POINTS)",
+    "vae.features": "the VAE reads the simulator's 10 numbers per point, or vae.parts of them",
+    "vae.heads": "the VAE's attention has 2 heads (ppt.learn.vae.HEADS)",
+    "ranges.scale": "set the intervals themselves (ranges.wing_tip_z, ranges.winglet_z, ranges.intervals)",
+}
+
+
 def _unknown(key: str) -> ConfigError:
-    """An unknown key's error, naming the keys it may have meant: same last part, or close spelling."""
+    """An unknown key's error: where a removed key went (``REMOVED``), or the keys it may have
+    meant (same last part, or close spelling)."""
+    parts = key.split(".")
+    for prefix in (".".join(parts[:i]) for i in range(len(parts), 0, -1)):
+        if prefix in REMOVED:
+            return ConfigError(f"config key {key!r} was removed: {REMOVED[prefix]}")
     keys = list(config_keys())
     leaf = key.rsplit(".", 1)[-1]
     close = [k for k in keys if k.rsplit(".", 1)[-1] == leaf and k != key]

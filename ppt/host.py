@@ -32,6 +32,7 @@ from ppt.learn.config import ConfigError, TrainConfig
 from ppt.sim.design_model import design_fleet, template_fleet
 from ppt.sim.model import Fleet, build_fleet
 from ppt.sim.plane import PlaneDesign, sample_designs
+from ppt.sim.throw import TRAJECTORY_FEATURES
 
 SPLITS = {"train": 0, "unseen": 1}
 
@@ -149,7 +150,7 @@ def sample_plane_set(config: TrainConfig, name: str, progress: bool = False) -> 
     with stage(message, progress, tick=False):  # the filter prints a line per batch
         try:
             designs, seen = oracle.usable_designs(
-                rng, count, config.ranges, config.physics, config.task, config.design_filter,
+                rng, count, config.ranges, config.task, config.design_filter,
                 config.filter_grid, progress=progress,
             )  # fmt: skip
         except ValueError as err:
@@ -167,7 +168,7 @@ def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fl
     """The training and the unseen planes as batched ``mjx.Model`` fleets."""
     train, unseen, _ = sample_plane_sets(config, progress)
     with stage(f"building the MuJoCo models of {config.designs} + {config.eval_designs} planes", progress):
-        return build_fleet(train, config.physics), build_fleet(unseen, config.physics)
+        return build_fleet(train), build_fleet(unseen)
 
 
 def unseen_fleet(config: TrainConfig, progress: bool = False) -> Fleet:
@@ -175,20 +176,20 @@ def unseen_fleet(config: TrainConfig, progress: bool = False) -> Fleet:
     neither the training planes' models nor, with ``design_filter``, their filter's search."""
     designs, _ = sample_plane_set(config, "unseen", progress)
     with stage(f"building the MuJoCo models of {config.eval_designs} unseen planes", progress):
-        return build_fleet(designs, config.physics)
+        return build_fleet(designs)
 
 
 def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
     """The ``estimator.designs`` planes the estimator alone practises on, drawn from the ranges
     (no reachability filter: it learns to read planes, not to throw them), or None where there are
-    none (``ppt.learn.learner.make_train``'s ``practice``). Built in JAX (``design_fleet``): the
-    fast preset's 4,096 planes took seconds through MuJoCo's compiler, one plane at a time."""
+    none (its bank is then of the training planes: ``practice_source``). Built in JAX
+    (``design_fleet``): the fast preset's 4,096 planes took seconds through MuJoCo's compiler, one
+    plane at a time."""
     count = config.estimator.designs if config.estimates else 0
     if not count:
         return None
     designs = sample_designs(run_keys(config).practice_designs, count, config.ranges)
-    build = jax.jit(functools.partial(design_fleet, paper=config.physics.paper))
-    return build(designs.vertices, template_fleet(config.physics))
+    return jax.jit(design_fleet)(designs.vertices, template_fleet())
 
 
 def bank_of_throws(
@@ -215,13 +216,13 @@ def bank_of_throws(
     )
 
 
-def practice_source(config: TrainConfig, train_fleet: Fleet, progress: bool = False):
-    """What the estimator practises on (``learner.make_train``'s ``practice``): its own planes
-    (``practice_fleet``) or none, or with ``estimator.source=bank`` a bank of ``estimator.throws``
-    throws of each of them (of the training planes where it has none of its own)."""
+def practice_source(config: TrainConfig, train_fleet: Fleet, progress: bool = False) -> bank.PracticeBank | None:
+    """The estimator's bank (``learner.make_train``'s ``practice``): ``estimator.throws`` throws of
+    each of its own planes (``practice_fleet``), or of the training planes where it has none of its
+    own; None where the state holds no estimate."""
+    if not config.estimates:
+        return None
     fleet = practice_fleet(config, progress)
-    if not config.estimates or config.estimator.source != "bank":
-        return fleet
     planes = train_fleet if fleet is None else fleet
     message = f"simulating {config.estimator.throws} throws of each of {planes.num_designs} planes for the estimator"
     with stage(message, progress):
@@ -271,24 +272,24 @@ def best_launch_misses(
 
 def best_launch_key(config: TrainConfig, fleet: Fleet, rng: jax.Array, search: oracle.SearchConfig) -> str:
     """A digest of everything the best-launch search reads: the fleet's arrays and static fields,
-    the episodes' designs, launch points and targets, the task's bounds, the flight, the physics and
-    the search, and the kind of device that searches (another rounds differently); a run that
-    differs only in its training shares it."""
+    the episodes' designs, launch points and targets, the task's bounds, the flight and the search,
+    and the kind of device that searches (another rounds differently); a run that differs only in
+    its training shares it. The physics is the code's, as the simulator is (``PhysicsConfig()``)."""
     tasks = evaluation.evaluation_tasks(config, fleet.num_designs, rng)
     digest = hashlib.sha256()
     for leaf in jax.tree.leaves((fleet, tasks)):
         array = np.asarray(leaf)
         digest.update(f"{array.dtype}{array.shape}".encode())
         digest.update(array.tobytes())
-    # the treedef names MJX's static NumPy fields by address: those come from the physics config
+    # the treedef names MJX's static NumPy fields (the physics', the same in every fleet) by address
     structure = re.sub(r" at 0x[0-9a-f]+", "", repr(jax.tree.structure(fleet)))
     device = jax.devices()[0].device_kind
-    digest.update(repr((structure, config.task.bounds, config.flight, config.physics, search, device)).encode())
+    digest.update(repr((structure, config.task.bounds, config.flight, search, device)).encode())
     return digest.hexdigest()[:24]
 
 
 def _vae_like(config: vae_lib.VAEConfig, points: int) -> Any:
-    dummy = np.zeros((1, points, config.features), np.float32)
+    dummy = np.zeros((1, points, TRAJECTORY_FEATURES), np.float32)
     return jax.eval_shape(lambda: vae_lib.init(jax.random.PRNGKey(0), dummy, np.ones((1, points), bool), config))
 
 
@@ -296,7 +297,7 @@ def _differing_field(config: TrainConfig, stored: checkpoint.Arrays) -> str | No
     """The one ``vae.*`` size (or ``vae.parts``) with which the config would match the stored VAE, as ``key=value``."""
     sizes = sorted({d for shape, _ in stored.values() for d in shape})
     hints = typing.get_type_hints(vae_lib.VAEConfig)
-    fields = sorted(dataclasses.fields(vae_lib.VAEConfig), key=lambda f: f.name != "parts")  # parts before features
+    fields = sorted(dataclasses.fields(vae_lib.VAEConfig), key=lambda f: f.name != "parts")  # parts first
     for field in fields:
         values = vae_lib.PARTS if field.name == "parts" else sizes if hints[field.name] is int else ()
         for value in values:

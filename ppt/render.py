@@ -379,7 +379,7 @@ def policy_shots(
     _, flights, _ = jax.jit(functools.partial(evaluation.evaluation_flights, config=config))(state, fleet, tasks)
     last = jax.tree.map(lambda x: np.asarray(x[-1]), flights)
     return [
-        flight_shot(last, e, d, tasks.target[-1, e], config.flight, config.physics.timestep,
+        flight_shot(last, e, d, tasks.target[-1, e], config.flight, fleet.timestep,
                     f"unseen plane {int(d) + 1}, throw {config.history + 1}: miss {float(last.min_distance[e]):.2f} m")
         for e, d in enumerate(np.asarray(tasks.design))
     ]  # fmt: skip
@@ -416,7 +416,7 @@ def load_run(run_dir: Path) -> tuple[TrainConfig, updates.TrainState, Fleet]:
     if not found:
         raise ConfigError(f"{run_dir} has no checkpoint to film")
     train_fleet, unseen = build_fleets(config, progress=True)
-    practice = practice_source(config, train_fleet, progress=True)  # the estimator's planes or bank, as trained
+    practice = practice_source(config, train_fleet, progress=True)  # the estimator's bank, as trained
     trainer = learner.make_train(config, train_fleet, practice=practice)
     like = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), trainer.data)
     return config, checkpoint.load(found[-1][1], like), unseen

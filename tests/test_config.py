@@ -5,7 +5,18 @@ from pathlib import Path
 
 import pytest
 
-from ppt.config import _convert, configure, from_dict, override, preset, split_overrides, to_dict
+from ppt.config import (
+    REMOVED,
+    _convert,
+    config_keys,
+    configure,
+    from_dict,
+    override,
+    preset,
+    read_config,
+    split_overrides,
+    to_dict,
+)
 from ppt.host import checkpoint_due
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.train import main
@@ -27,9 +38,9 @@ def test_paper_preset_has_the_stable_baselines3_defaults():
 
 def test_overrides_are_typed_and_nested():
     c = override(TrainConfig(), ["envs=32", "sac.learning_rate=1e-3", "sac.hidden=(64, 64)", "setting=onestep",
-                                 "flight.max_time=4", "task.bounds.speed=(2.0, 10.0)", "sac.target_entropy=-2"])  # fmt: skip
+                                 "flight.max_time=4", "task.bounds.speed=(2.0, 10.0)", "sac.initial_temperature=0.2"])  # fmt: skip
     assert c.envs == 32 and c.sac.learning_rate == 1e-3 and c.sac.hidden == (64, 64) and c.setting == "onestep"
-    assert c.flight.max_time == 4.0 and c.task.bounds.speed == (2.0, 10.0) and c.sac.target_entropy == -2.0
+    assert c.flight.max_time == 4.0 and c.task.bounds.speed == (2.0, 10.0) and c.sac.initial_temperature == 0.2
 
 
 @pytest.mark.parametrize(
@@ -38,7 +49,7 @@ def test_overrides_are_typed_and_nested():
         ("envz=3", "unknown config key 'envz'; did you mean envs?"),
         ("sac.lr=3", "unknown config key 'sac.lr'"),
         ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate or estimator.learning_rate?"),
-        ("flight.engine=mjx", "flight.engine=mjx with physics.integrator=rk4: engine 'mjx' injects"),
+        ("flight.engine=mjx", "config key 'flight.engine' was removed: MJX's step is a check of ppt's"),
         ("checkpoint_seconds=-1", "checkpoint_seconds must be >= 0"),
         ("envs=abc", "envs must be an integer"),
         ("envs=0", "envs must be >= 1"),
@@ -76,7 +87,7 @@ def test_overrides_are_typed_and_nested():
             "bank_share mixes the estimator's bank into SAC batches: it needs identity one of",
         ),
         ("fit_prior=-1", "fit_prior must be > 0"),
-        ("estimator.points=1", "points must be >= 2"),
+        ("estimator.throws=0", "throws >= 1"),
     ],
 )
 def test_bad_overrides_give_one_clear_error(assignment, message):
@@ -91,24 +102,23 @@ def test_an_estimate_reads_the_throws_held_and_with_none_is_the_prior():
         assert (
             override(TrainConfig(), [f"identity={identity}", "history=0"]).history == 0
         )  # n = 0: the prior's estimate
-    banked = ["identity=estimate", "estimator.source=bank", "history=5"]
+    banked = ["identity=estimate", "history=5"]
     assert override(TrainConfig(), [*banked, "estimator.throws=5"]).estimator.throws == 5
     with pytest.raises(ConfigError, match=r"estimator.throws \(4\) must be at least history \(5\)"):
         override(TrainConfig(), [*banked, "estimator.throws=4"])
-    with pytest.raises(ConfigError, match="estimator.designs needs estimator.source=simulated or bank"):
-        override(TrainConfig(), ["identity=estimate", "estimator.designs=100"])
-    for bad in ("estimator.source=memory", "estimator.histories=0", "estimator.throws=0", "estimator.designs=-1"):
+    assert override(TrainConfig(), ["identity=vae", "history=5", "estimator.throws=4"]).history == 5  # no bank
+    for bad in ("estimator.histories=0", "estimator.throws=0", "estimator.designs=-1"):
         with pytest.raises(ConfigError):
             override(TrainConfig(), ["identity=estimate", bad])
 
 
 def test_banked_sac_rows_need_a_one_step_bank_estimator_with_throws_beyond_the_history():
-    banked = ["setting=onestep", "identity=estimate", "estimator.source=bank", "history=5", "bank_share=0.25"]
+    banked = ["setting=onestep", "identity=estimate", "history=5", "bank_share=0.25"]
     assert override(TrainConfig(), [*banked, "estimator.throws=6"]).bank_share == 0.25
     with pytest.raises(ConfigError, match=r"bank_share needs estimator.throws \(5\) > history \(5\)"):
         override(TrainConfig(), [*banked, "estimator.throws=5"])
     with pytest.raises(ConfigError, match="bank_share mixes the estimator's bank"):
-        override(TrainConfig(), [*banked, "estimator.throws=6", "estimator.source=simulated"])
+        override(TrainConfig(), [*banked, "estimator.throws=6", "identity=privileged"])
     # multistep: each banked throw is scored by its own miss, so only beside a miss critic
     with pytest.raises(ConfigError, match="bank_share with a multistep critic of Q"):
         override(TrainConfig(), [*banked, "estimator.throws=6", "setting=multistep"])
@@ -142,8 +152,20 @@ def test_cli_rejects_unknown_preset_and_missing_vae(capsys, tmp_path):
     assert "no checkpoint at" in capsys.readouterr().err
 
 
-def test_mjx_engine_with_euler_is_a_valid_config():
-    assert override(TrainConfig(), ["flight.engine=mjx", "physics.integrator=euler"]).flight.engine == "mjx"
+@pytest.mark.parametrize("key", [*REMOVED, "physics.integrator", "physics.paper.thickness"])
+def test_a_removed_key_says_where_it_went_in_one_line(key):
+    with pytest.raises(ConfigError) as err:
+        override(TrainConfig(), [f"{key}=1"])
+    message = str(err.value)
+    assert message.startswith(f"config key {key!r} was removed: ") and "\n" not in message
+    assert not any(k == key or k.startswith(f"{key}.") for k in config_keys())  # gone, not only refused
+
+
+def test_a_run_folders_config_with_a_removed_key_is_refused_by_name(tmp_path):
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({**to_dict(TrainConfig()), "physics": {"integrator": "rk4"}}))
+    with pytest.raises(ConfigError, match=r"config.json: config key 'physics' was removed: every run flies"):
+        read_config(path)
 
 
 def test_a_union_tries_each_member():
@@ -174,7 +196,8 @@ def test_help_lists_the_config_keys_with_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     out = capsys.readouterr().out
-    assert "sac.learning_rate = 0.0003" in out and "physics.integrator = rk4" in out and "history = 5" in out
+    assert "sac.learning_rate = 0.0003" in out and "flight.max_time = 6.0" in out and "history = 5" in out
+    assert "physics" not in out
 
 
 def test_the_cuda_extra_installs_the_pinned_jax():

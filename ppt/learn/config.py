@@ -1,9 +1,10 @@
 """The learner's configuration: ``TrainConfig``, one frozen dataclass tree with its validation.
 
-Every setting of a training run lives here (nested: ``sac``, ``vae``, ``task``, ``flight``,
-``physics``, ``ranges``), and every combination that cannot train is refused as it is built, with
-a one-line ``ConfigError``, before anything compiles. The programs around the learner build these
-from presets, ``key=value`` overrides and JSON (``ppt.config``).
+Every setting of a training run lives here (nested: ``sac``, ``vae``, ``estimator``, ``task``,
+``flight``, ``ranges``), and every combination that cannot train is refused as it is built, with
+a one-line ``ConfigError``, before anything compiles. The world's physics is not a setting: every
+run flies the plane model of docs/physics.md (``ppt.sim.model.PhysicsConfig()``). The programs
+around the learner build these from presets, ``key=value`` overrides and JSON (``ppt.config``).
 """
 
 from __future__ import annotations
@@ -17,8 +18,6 @@ from ppt.learn.estimator import EstimatorConfig
 from ppt.learn.sac import SACConfig
 from ppt.learn.task import TaskConfig
 from ppt.learn.vae import VAEConfig
-from ppt.sim.dynamics import step_fn
-from ppt.sim.model import PhysicsConfig
 from ppt.sim.plane import DesignRanges
 from ppt.sim.throw import FlightConfig
 
@@ -51,8 +50,8 @@ class TrainConfig:
       velocity, its last valid point's x and y and its flight time, from the stored trajectory), ``privileged`` (the
       plane's true design parameters, ``ppt.learn.task.design_parameters``; the history goes
       unused), ``estimate`` (those parameters as estimated from the n previous throws by a network
-      that learns, beside the agent, to regress known planes' parameters from their histories,
-      stored or simulated for it, and the fraction of the n throws held; ``ppt.learn.estimator``,
+      that learns, beside the agent, to regress known planes' parameters from histories of a bank
+      of their throws, and the fraction of the n throws held; ``ppt.learn.estimator``,
       set by ``estimator``) or ``none`` (the task features alone). The history still sets a multistep episode's
       length, so ``none`` and ``privileged`` throw the same episodes as ``vae``.
     envs: planes thrown in parallel per training step; ``episodes`` in all, rounded up to whole
@@ -77,7 +76,7 @@ class TrainConfig:
       each throw by its own miss: the agent aims every throw as well as its history allows,
       rather than valuing what a throw will tell the ones after it.
     bank_share: the share of every SAC batch made of the estimator's bank of random launches
-      (``estimator.source=bank``; ``ppt.learn.bank.bank_transitions``; in multistep with ``critic=miss``), each aimed at
+      (``ppt.learn.bank.bank_transitions``; in multistep with ``critic=miss``), each aimed at
       a target of the task's distribution with a uniform yaw, its state read from other throws of
       its plane: the critics learn launches across the whole action box, not only the policy's,
       so that a search on them (``refine_steps``, ``fit_steps``) meets fewer launches they never
@@ -147,7 +146,6 @@ class TrainConfig:
     estimator: EstimatorConfig = EstimatorConfig()
     task: TaskConfig = TaskConfig()
     flight: FlightConfig = FlightConfig()
-    physics: PhysicsConfig = PhysicsConfig()
     ranges: DesignRanges = DesignRanges()
 
     def __post_init__(self):
@@ -159,11 +157,7 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.identity not in IDENTITIES:
             raise ConfigError(f"identity must be one of {IDENTITIES}, got {self.identity!r}")
-        if self.estimates and self.estimator.source == "replay" and self.estimator.designs:
-            raise ConfigError(
-                "estimator.designs needs estimator.source=simulated or bank: the replay holds only the training planes"
-            )
-        if self.estimates and self.estimator.source == "bank" and self.estimator.throws < self.history:
+        if self.estimates and self.estimator.throws < self.history:
             raise ConfigError(
                 f"estimator.throws ({self.estimator.throws}) must be at least history ({self.history}):"
                 " a banked history is n throws of one plane"
@@ -199,10 +193,9 @@ class TrainConfig:
             raise ConfigError(f"critic must be one of {CRITICS}, got {self.critic!r}")
         if not (0.0 <= self.bank_share < 1.0):
             raise ConfigError(f"bank_share must be a fraction in [0, 1), got {self.bank_share}")
-        if self.bank_share and not (self.estimates and self.estimator.source == "bank"):
+        if self.bank_share and not self.estimates:
             raise ConfigError(
-                "bank_share mixes the estimator's bank into SAC batches: it needs identity one of"
-                f" {ESTIMATED_IDENTITIES} and estimator.source=bank"
+                f"bank_share mixes the estimator's bank into SAC batches: it needs identity one of {ESTIMATED_IDENTITIES}"
             )
         if self.bank_share and self.critic != "miss" and self.setting != "onestep":
             raise ConfigError(
@@ -232,12 +225,6 @@ class TrainConfig:
             raise ConfigError(f"fit_prior must be > 0, got {self.fit_prior}")
         if not (np.isfinite(self.checkpoint_seconds) and self.checkpoint_seconds >= 0):
             raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
-        try:
-            step_fn(self.flight.engine, self.physics.integrator)
-        except ValueError as err:
-            raise ConfigError(
-                f"flight.engine={self.flight.engine} with physics.integrator={self.physics.integrator}: {err}"
-            ) from None
         if self.eval_episodes % self.eval_designs:
             raise ConfigError(
                 f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"
