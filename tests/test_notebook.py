@@ -31,6 +31,7 @@ def _json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
+@pytest.mark.smoke  # a Python start and a JAX import per script (make smoke)
 @pytest.mark.parametrize("name", sorted(p.name for p in NOTEBOOK.glob("*.py")))
 def test_each_notebook_script_runs_as_a_script_from_the_root(name):
     run = subprocess.run([sys.executable, str(NOTEBOOK / name), "--help"], cwd=ROOT, capture_output=True, text=True)
