@@ -3,48 +3,32 @@ compilation cache): each writes its artefact, and the artefact holds finite numb
 expected keys. What the numbers mean is tested in the library's own tests; these catch a script
 that no longer runs or writes something else."""
 
-import importlib
 import json
-import math
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))  # as when run as a script: results.py imports sweep
+from tests.scripts import finite, read_json, script
+
 TINY = ["--preset", "tiny", "episodes=8"]  # multistep: 8 episodes of 6 throws, 4 planes a step
-
-
-def script(name: str):
-    return importlib.import_module(name)
-
-
-def _finite(*values) -> bool:
-    return all(math.isfinite(x) for v in values for x in np.asarray(v, dtype=float).ravel())
-
-
-def _json(path: Path) -> dict:
-    assert path.is_file(), path
-    return json.loads(path.read_text())
 
 
 @pytest.mark.xdist_group("tiny_sweep")
 def test_sweep(tiny_sweep):
     # conftest's in-process sweep: 4 seeds on 1 device (tests/test_sweep.py shards the same over 4).
     sweep_dir = tiny_sweep
-    result = _json(sweep_dir / "aggregate.json")
+    result = read_json(sweep_dir / "aggregate.json")
     assert result["seeds"] == [0, 1, 2, 3] and len(result["devices"]) == 1
     assert sorted(result["per_throw"], key=int) == [str(t) for t in range(1, 7)]
     for row in result["per_throw"].values():
-        assert len(row["seed_means"]) == 4 and _finite(row["seed_means"], row["pooled_mean"], row["pooled_std"])
+        assert len(row["seed_means"]) == 4 and finite(row["seed_means"], row["pooled_mean"], row["pooled_std"])
         assert row["mean_over_seeds"] <= 0  # rewards are negative misses
     assert "paper" in (sweep_dir / "aggregate.md").read_text()
-    assert (sweep_dir / "checkpoint").is_dir() and _json(sweep_dir / "config.json")["setting"] == "multistep"
+    assert (sweep_dir / "checkpoint").is_dir() and read_json(sweep_dir / "config.json")["setting"] == "multistep"
     for seed in range(4):
         folder = sweep_dir / f"seed_{seed}"
-        assert set(_json(folder / "evaluation.json")) == {"train", "unseen"}
+        assert set(read_json(folder / "evaluation.json")) == {"train", "unseen"}
         assert len((folder / "metrics.csv").read_text().splitlines()) == 1 + 12  # header, 12 steps
         assert (folder / "figures" / "learning_curve.png").stat().st_size > 0
 
@@ -68,15 +52,15 @@ def test_results(tmp_path):
             "--best-launch-cache", str(tmp_path / "best")]  # fmt: skip
     assert script("results").main(args) == 0
     assert len(list((tmp_path / "best").glob("*.npy"))) == 2  # one search per set, kept for the next run
-    result = _json(out)
+    result = read_json(out)
     assert result["seeds"] == [0, 1, 2, 3] and [s["eval_seed"] for s in result["sets"]] == [1, 2]
     for s in result["sets"]:
         assert len(s["agent_mean_miss"]) == 6 and np.shape(s["agent_seed_means"]) == (4, 6)
-        assert _finite(s["agent_mean_miss"], s["best_launch_mean_miss"], s["best_launch_within_0.1"])
+        assert finite(s["agent_mean_miss"], s["best_launch_mean_miss"], s["best_launch_within_0.1"])
         assert min(s["agent_mean_miss"]) >= 0 and min(s["best_launch_mean_miss"]) >= 0
         assert len(s["reachable_share"]) == len(s["agent_mean_miss_reachable"]) == 6
         assert all(0 <= share <= 1 for share in s["agent_within_0.1"])
-    assert np.shape(_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
+    assert np.shape(read_json(summary)["smoke"]["best_launch_mean_miss"]) == (2, 6)  # multistep: a list per throw
     assert result["evaluations"] == {} and result["device"]["platform"] == "cpu"
     # the training planes: the sweep's last periodic evaluation of them, as its eval.csv logged it
     rows = np.genfromtxt(tmp_path / "sweep" / "seed_0" / "eval.csv", delimiter=",", names=True)
@@ -90,9 +74,9 @@ def test_miss_anatomy(tmp_path):
     args = [*TINY, "--setting", "onestep", "history=2", "--eval-seeds", "1", "--search", "cheap",
             "--out", str(tmp_path / "run"), "--json", str(out)]  # fmt: skip
     assert script("miss_anatomy").main(args) == 0
-    result = _json(out)
+    result = read_json(out)
     assert result["episodes"] == sum(b["episodes"] for b in result["by_radius"]) > 0
-    assert _finite(result["agent_mean_miss"], result["best_launch_mean_miss"], result["per_set"][0]["agent_mean_miss"])
+    assert finite(result["agent_mean_miss"], result["best_launch_mean_miss"], result["per_set"][0]["agent_mean_miss"])
 
 
 def test_miss_anatomy_refuses_what_it_cannot_read(tmp_path):
@@ -143,10 +127,10 @@ def test_runs_of_one_command_on_other_sets_join_into_one_summary_and_must_agree_
         return results.main([*args, "--json", str(tmp_path / "joined.json")])
 
     assert join(run([1, 2]), run([3, 1])) == 0  # the second run redid set 1: the same agents
-    got = _json(tmp_path / "s.json")["n5"]
+    got = read_json(tmp_path / "s.json")["n5"]
     assert got["eval_seeds"] == [1, 2, 3] and got["agent_mean_miss"] == [0.5, 1.0, 1.5]  # the refined launches
     assert got["best_launch_mean_miss"] == [0.1, 0.2, 0.3] and got["evaluation"] == {"refine_steps": 10}
-    joined = _json(tmp_path / "joined.json")
+    joined = read_json(tmp_path / "joined.json")
     assert [r["eval_seeds"] for r in joined["joined_runs"]] == [[1, 2], [3, 1]]
     assert (
         [s["eval_seed"] for s in joined["sets"]]
@@ -164,7 +148,7 @@ def test_runs_of_one_command_on_other_sets_join_into_one_summary_and_must_agree_
     best_differs = run([3, 1])
     best_differs["evaluations"]["refined"]["sets"][1]["best_launch_mean_miss"][-1] = 0.2
     assert join(run([1, 2]), best_differs) == 2  # the same agents' misses, another search's
-    assert _json(tmp_path / "joined.json")["joined_runs"][1]["eval_seeds"] == [3, 1]  # refusals wrote nothing
+    assert read_json(tmp_path / "joined.json")["joined_runs"][1]["eval_seeds"] == [3, 1]  # refusals wrote nothing
 
 
 def test_results_refuses_a_fit_without_refinement_before_training(tmp_path):
@@ -186,7 +170,7 @@ def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp
     summary.write_text(json.dumps({"kept": {"eval_seeds": [9]}}))
     for name, source in (("one", "one.json"), ("multi", "multi.json")):
         assert results.main(["--name", name, "--from-json", str(tmp_path / source), "--summary", str(summary)]) == 0
-    got = _json(summary)
+    got = read_json(summary)
     assert got["kept"] == {"eval_seeds": [9]}
     assert got["one"]["agent_mean_miss"] == [1.0, 2.0] and got["one"]["best_launch_mean_miss"] == [0.1, 0.2]
     assert got["multi"]["agent_mean_miss"] == [[0.5, 0.5], [1.0, 1.0]]  # every throw, of the fitted launches
@@ -201,18 +185,18 @@ def test_a_results_json_merges_into_the_summary_later_last_throw_for_onestep(tmp
     assert (
         results.main(["--name", "x", "--from-json", str(tmp_path / "unsearched.json"), "--summary", str(summary)]) == 2
     )
-    assert "x" not in _json(summary)
+    assert "x" not in read_json(summary)
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_oracle_eval(tmp_path):
     out = tmp_path / "oracle.json"
     assert script("oracle_eval").main(["--preset", "tiny", "--search", "cheap", "--json", str(out)]) == 0
-    result = _json(out)
+    result = read_json(out)
     assert result["setting"] == "onestep" and result["search"] == "cheap" and result["episodes"] == 4
     best, grid = result["mean_best_launch_miss"], result["mean_grid_miss"]
     assert len(best) == result["throws"] == 6  # one-step, n = 5: the evaluation's six throws per plane
-    assert _finite(best, grid, result["mean_cem_miss"]) and np.all(np.asarray(best) <= np.asarray(grid))
+    assert finite(best, grid, result["mean_cem_miss"]) and np.all(np.asarray(best) <= np.asarray(grid))
     assert 0 <= result["fraction_within_0.10m"] <= 1
 
 
@@ -220,9 +204,9 @@ def test_oracle_eval(tmp_path):
 def test_range_search(tmp_path):
     args = ["--cpu", "--designs", "2", "--targets", "2", "--batch", "2", "--search", "cheap", "--out", str(tmp_path)]
     assert script("range_search").main(args) == 0
-    result = _json(tmp_path / "range_search.json")
+    result = read_json(tmp_path / "range_search.json")
     assert result["designs"] == 2 and len(result["per_design"]["median_best_launch_miss"]) == 2
-    assert _finite(result["median_best_launch_miss_all"], result["per_design"]["median_best_launch_miss"])
+    assert finite(result["median_best_launch_miss_all"], result["per_design"]["median_best_launch_miss"])
     assert 0 <= result["fraction_usable"] <= 1 and len(result["winglet_bins"]) == 10
     assert (tmp_path / "range_search.png").stat().st_size > 0
 
@@ -230,9 +214,9 @@ def test_range_search(tmp_path):
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_sensitivity(tmp_path):
     assert script("sensitivity").main(["--levels", "2", "--out", str(tmp_path)]) == 0
-    result = _json(tmp_path / "sensitivity.json")
+    result = read_json(tmp_path / "sensitivity.json")
     assert result["levels"] == 2 and len(result["parameters"]) == 8
-    assert all(_finite(p["max_ssd"], p["range_mm"]) and p["max_ssd"] >= 0 for p in result["parameters"].values())
+    assert all(finite(p["max_ssd"], p["range_mm"]) and p["max_ssd"] >= 0 for p in result["parameters"].values())
     assert (tmp_path / "sensitivity.png").stat().st_size > 0
 
 
@@ -251,9 +235,9 @@ def test_glide_polar(tmp_path):
     args = ["--designs", "0", "--grid", "1", "1", "1", "--glide-time", "2", "--window", "1", "--json", str(out),
             "--out", str(tmp_path)]  # fmt: skip
     assert script("glide_polar").main(args) == 0
-    result = _json(out)
+    result = read_json(out)
     keys = ("steady_glide_ratio", "trim_angle_deg", "ld_at_trim", "ld_max", "ld_max_alpha_deg")
-    assert _finite(*(result[k] for k in keys), *result["ranges_from_3m"].values())
+    assert finite(*(result[k] for k in keys), *result["ranges_from_3m"].values())
     assert set(result["upright_fraction"]) == {"base"} and 0 <= result["upright_fraction"]["base"] <= 1
     assert (tmp_path / "glide_polar.png").stat().st_size > 0
 
@@ -265,11 +249,11 @@ def test_pretrain_vae(tmp_path, monkeypatch):
             "--batch", "4", "--out", str(out)]  # fmt: skip
     monkeypatch.setattr(sys, "argv", ["pretrain_vae.py", *argv])  # its main() reads sys.argv
     script("pretrain_vae").main()
-    report = _json(out / "metrics.json")["beta_1"]
+    report = read_json(out / "metrics.json")["beta_1"]
     heldout, probes = report["heldout"], report["probes"]
-    assert _finite(heldout["nll_per_trajectory"], heldout["kl_per_trajectory"], *heldout["mse"].values())
+    assert finite(heldout["nll_per_trajectory"], heldout["kl_per_trajectory"], *heldout["mse"].values())
     assert 0 <= probes["latent"]["knn_design_accuracy"] <= 1 and probes["chance_accuracy"] == 0.5
-    assert len(report["history"]) == 1 and _finite(report["history"][0]["loss"])
+    assert len(report["history"]) == 1 and finite(report["history"][0]["loss"])
     assert (out / "vae").is_dir() and (out / "reconstructions.png").stat().st_size > 0
 
 
@@ -279,9 +263,9 @@ def test_bench_sim(tmp_path, monkeypatch):
     argv = ["--batches", "2", "--steps", "20", "--distinct", "2", "--repeats", "1", "--json", str(out)]
     monkeypatch.setattr(sys, "argv", ["bench_sim.py", *argv])  # its main() reads sys.argv
     script("bench_sim").main()
-    (row,) = _json(out)["rows"]
+    (row,) = read_json(out)["rows"]
     assert row["batch"] == 2 and row["steps"] >= 20 and row["mujoco_c"]["steps"] == 20  # ppt's: whole records
-    assert _finite(row["plane_steps_per_s"], row["ratio_vs_mujoco_c"], row["mujoco_c"]["plane_steps_per_s"])
+    assert finite(row["plane_steps_per_s"], row["ratio_vs_mujoco_c"], row["mujoco_c"]["plane_steps_per_s"])
     assert row["plane_steps_per_s"] > 0
 
 
@@ -293,11 +277,11 @@ def test_bench_main_runs_the_main_job_cold_then_warm_on_one_cache(tmp_path):
         script("bench_main").main(["--json", str(out), "--cache", str(cache), "--out", str(tmp_path), "--", *train])
         == 0
     )
-    cold, warm = _json(out)["runs"]
+    cold, warm = read_json(out)["runs"]
     assert (cold["cache"], warm["cache"]) == ("cold", "warm") and any(cache.iterdir())
     for run in (cold, warm):
         assert set(run["unseen_miss_per_throw"]) == {str(t) for t in range(1, 7)}
-        assert _finite(run["wall_s"], *run["timing"].values(), *run["unseen_miss_per_throw"].values())
+        assert finite(run["wall_s"], *run["timing"].values(), *run["unseen_miss_per_throw"].values())
     assert warm["unseen_miss_per_throw"] == cold["unseen_miss_per_throw"]  # the same seed: the same run
     assert warm["timing"]["compile"] < cold["timing"]["compile"]  # its programs came from the cache
 
@@ -306,7 +290,7 @@ def test_bench_main_runs_the_main_job_cold_then_warm_on_one_cache(tmp_path):
 def test_bench_compile_times_each_program_of_the_main_job(tmp_path):
     out = tmp_path / "compile.json"
     assert script("bench_compile").main(["--preset", "tiny", "--json", str(out)]) == 0
-    programs = _json(out)["programs"]
+    programs = read_json(out)["programs"]
     assert list(programs) == ["init", "chunk", "evaluate", "best_launch"]
     for figures in programs.values():
         assert figures["lower_s"] > 0 and figures["compile_s"] > 0 and figures["lowered_chars"] > 1000
@@ -324,10 +308,10 @@ def test_bench_main_refuses_a_cache_that_is_not_empty(tmp_path, capsys):
 def test_bench_train(tmp_path):
     out = tmp_path / "bench.json"
     assert script("bench_train").main(["--preset", "tiny", "--seeds", "2", "episodes=8", "--json", str(out)]) == 0
-    result = _json(out)
+    result = read_json(out)
     assert result["steps_per_run"] == 12 and result["many_seeds"]["seeds"] == 2
     for part in ("fused_step", "one_seed", "many_seeds"):
-        assert all(_finite(v) and v >= 0 for k, v in result[part].items() if k != "seeds"), part
+        assert all(finite(v) and v >= 0 for k, v in result[part].items() if k != "seeds"), part
 
 
 def test_tuning_compare_gives_t_intervals_and_paired_differences():
@@ -360,9 +344,9 @@ def test_ablations_reproduce_the_sweep_they_run(tiny_sweep, tmp_path, capsys):
     args = ["identity", *TINY, "--variants", "vae", "--seeds", "0", "1", "2", "3", "--eval-seeds", "1",
             "--out", str(tmp_path / "runs"), "--json", str(out)]  # fmt: skip
     assert script("ablations").main(args) == 0
-    result = _json(out)
+    result = read_json(out)
     variant = result["variants"]["vae"]
-    swept = [-_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
+    swept = [-read_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
     np.testing.assert_allclose([m[-1] for m in variant["sets"][0]["agent_seed_means"]], swept, rtol=1e-5)
     s = result["summary"]["vae"]
     assert s["difference_to_reference"] == 0 and len(s["seed_means"]) == 4
@@ -379,7 +363,7 @@ def test_ablations(tmp_path, capsys):
     args = ["identity", *TINY, "--variants", "vae", "none", "--seeds", "0", "1", "--eval-seeds", "1", "2",
             "--out", str(tmp_path / "runs"), "--json", str(out)]  # fmt: skip
     assert script("ablations").main(args) == 0
-    result = _json(out)
+    result = read_json(out)
     assert (
         result["study"] == "identity" and result["reference"] == "vae" and list(result["variants"]) == ["vae", "none"]
     )
@@ -389,10 +373,10 @@ def test_ablations(tmp_path, capsys):
     for s in result["summary"].values():
         assert len(s["unseen_mean_miss"]) == 2 and len(s["seed_means"]) == 2
         low, high = s["interval_95"]
-        assert _finite(s["mean_over_sets"], low, high) and low <= s["mean_over_sets"] <= high
+        assert finite(s["mean_over_sets"], low, high) and low <= s["mean_over_sets"] <= high
         np.testing.assert_allclose(np.mean(s["seed_means"]), s["mean_over_sets"], rtol=1e-6)  # equal episodes per seed
     assert result["summary"]["vae"]["difference_to_reference"] == 0
-    assert _finite(
+    assert finite(
         result["summary"]["none"]["difference_to_reference"], *result["summary"]["none"]["difference_interval_95"]
     )
     capsys.readouterr()
@@ -431,12 +415,12 @@ def test_tuning_evaluates_the_same_agents_with_refined_corrected_and_fitted_laun
             "--refine-steps", "3", "--residual-width", "0.3", "--fit-steps", "2", "--fit-prior", "5",
             "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
     assert script("tuning").main(args) == 0
-    variant = _json(out)["variants"]["miss_critic_frame_privileged"]
+    variant = read_json(out)["variants"]["miss_critic_frame_privileged"]
     refined, corrected, fitted = (variant["evaluations"][k] for k in ("refined", "refined_residual", "fitted"))
     per_throw = {k: [s["agent_mean_miss"] for s in e["sets"]] for k, e in variant["evaluations"].items()}
     assert refined["changes"] == {"refine_steps": 3} and len(refined["sets"]) == 2
-    assert _finite(per_throw["refined"]) and per_throw["refined"] != [s["agent_mean_miss"] for s in variant["sets"]]
-    assert corrected["changes"]["residual_width"] == 0.3 and _finite(per_throw["refined_residual"])
+    assert finite(per_throw["refined"]) and per_throw["refined"] != [s["agent_mean_miss"] for s in variant["sets"]]
+    assert corrected["changes"]["residual_width"] == 0.3 and finite(per_throw["refined_residual"])
     assert [fitted["changes"][k] for k in ("fit_steps", "fit_prior", "residual_width")] == [2, 5.0, 0.3]
     for plain, fixed, fit in zip(per_throw["refined"], per_throw["refined_residual"], per_throw["fitted"]):
         assert fixed[0] == plain[0] and fixed[1:] != plain[1:]  # no previous throw before the first
@@ -450,7 +434,7 @@ def test_tuning_records_how_well_an_estimate_tells_unseen_and_training_planes(tm
     args = ["--preset", "tiny", "--setting", "onestep", "--variants", "identity_estimate", "--seeds", "0",
             "--eval-seeds", "1", "2", "--out", str(tmp_path / "sweeps"), "--json", str(out)]  # fmt: skip
     assert tuning.main(args) == 0
-    variant = _json(out)["variants"]["identity_estimate"]
+    variant = read_json(out)["variants"]["identity_estimate"]
     unseen = np.asarray([s["estimate_error"] for s in variant["sets"]])
     train = np.asarray(variant["train"]["estimate_error"])
     assert unseen.shape == (2, 6) and train.shape == (6,) and np.all(unseen > 0) and np.all(train > 0)
@@ -494,7 +478,7 @@ def test_a_study_run_in_parts_joins_into_the_study_run_at_once(tmp_path, fake_re
     parts = [run("a", {"no_fit": together["no_fit"]}), run("b", {"default": together["default"]})]
     out = tmp_path / "joined.json"
     assert script("ablations").main(["--join", *parts, "--json", str(out)]) == 0
-    joined = _json(out)
+    joined = read_json(out)
     assert joined["reference"] == "default" and set(joined["variants"]) == {"default", "no_fit"}
     at_once = script("tuning").compare(together, "default")
     assert joined["summary"]["no_fit"]["difference_to_reference"] == pytest.approx(0.2)

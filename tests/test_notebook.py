@@ -2,9 +2,7 @@
 still runs as a script from the repository's root, importing the experiments/ scripts it needs, and
 reads the JSONs and sweep folders the notebook quotes."""
 
-import importlib
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -12,23 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.scripts import finite, read_json, script
+
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "experiments" / "notebook"
-sys.path.insert(0, str(ROOT / "experiments"))  # as when run as a script: paired.py imports tuning
 sys.path.insert(0, str(NOTEBOOK))
-
-
-def script(name: str):
-    return importlib.import_module(name)
-
-
-def _finite(*values) -> bool:
-    return all(math.isfinite(x) for v in values for x in np.asarray(v, dtype=float).ravel())
-
-
-def _json(path: Path) -> dict:
-    assert path.is_file(), path
-    return json.loads(path.read_text())
 
 
 @pytest.mark.smoke  # a Python start and a JAX import per script (make smoke)
@@ -109,7 +95,7 @@ def test_paired_gives_every_committed_pairing_again_from_the_files_it_names(path
     """The notebook's pairings, of sweep folders, results JSONs and tuning variants written before
     the record (``record.load`` reads them into it), come out as committed."""
     monkeypatch.chdir(ROOT)  # the files name their runs from the repository's root
-    committed = _json(ROOT / path)
+    committed = read_json(ROOT / path)
     got = script("paired").paired(committed["a"], committed["b"])
     assert got["seeds"] == committed["seeds"] and got["eval_seeds"] == committed.get("eval_seeds")  # older: none
     for key in ("a_miss", "b_miss", "difference", "difference_95"):
@@ -121,8 +107,8 @@ def test_paired_reads_a_sweeps_own_evaluations(tiny_sweep, tmp_path):
     paired = script("paired")
     out = tmp_path / "paired.json"
     assert paired.main([str(tiny_sweep), str(tiny_sweep), "--json", str(out)]) == 0
-    got = _json(out)
-    swept = [-_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
+    got = read_json(out)
+    swept = [-read_json(tiny_sweep / f"seed_{s}" / "evaluation.json")["unseen"]["6"]["mean"] for s in range(4)]
     np.testing.assert_allclose(got["a_miss"], swept, rtol=1e-5)
     assert got["difference"] == [0.0] * 4
 
@@ -132,8 +118,8 @@ def test_identification(tmp_path):
     out = tmp_path / "identification.json"
     args = ["--preset", "tiny", "--pools", "4", "estimator.throws=6", "--steps", "20", "--batch", "8", "--repeats", "1"]
     assert script("identification").main([*args, "--eval-seeds", "1", "2", "--json", str(out)]) == 0
-    (row,) = _json(out)["rows"]
+    (row,) = read_json(out)["rows"]
     assert row["pool"] == 4 and sorted(row["error_unseen"]) == ["1", "2"]
     assert len(row["error_unseen_mean"]) == len(row["error_pool_fresh"]) == 6  # 0..5 throws held (tiny: n = 5)
     assert len(row["unseen_explained_per_parameter"]) == 16
-    assert _finite(row["final_loss"], row["error_unseen_mean"], row["error_pool_fresh"])
+    assert finite(row["final_loss"], row["error_unseen_mean"], row["error_pool_fresh"])
