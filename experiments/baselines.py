@@ -64,7 +64,7 @@ import numpy as np
 
 from ppt import oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
-from ppt.host import best_launch_misses, run_keys, sample_plane_sets, unseen_fleet
+from ppt.host import best_launch_misses, compiled_chunk, run_keys, sample_plane_sets, unseen_fleet
 from ppt.learn import learner, relabel, task
 from ppt.learn.config import ConfigError, TrainConfig
 from ppt.learn.evaluation import evaluation_tasks
@@ -172,8 +172,7 @@ def run_ppt(
     trainer = learner.make_train(config, train_fleet)
     state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(config.seed), trainer.data))
     phases["setup_s"] = clock.elapsed()
-    compiled = jax.jit(trainer.chunk, donate_argnums=0).lower(state, trainer.data).compile()
-    chunk = lambda s: compiled(s, trainer.data)  # noqa: E731 (a compiled program takes no keywords)
+    chunk = compiled_chunk(trainer.chunk, state, trainer.data)
     phases["compile_s"] = clock.elapsed() - phases["setup_s"]
     with clock.paused():
         evaluate = jax.jit(trainer.evaluate).lower(state, evaluation.fleet, evaluation.rng).compile()

@@ -32,7 +32,18 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ppt import checkpoint, report
 from ppt.config import PRESETS, configure, keys_help, split_overrides, to_dict
-from ppt.host import SPLITS, RunLog, build_fleets, load_vae, practice_source, run_chunks, run_keys, stage, to_host
+from ppt.host import (
+    SPLITS,
+    RunLog,
+    build_fleets,
+    compiled_chunk,
+    load_vae,
+    practice_source,
+    run_chunks,
+    run_keys,
+    stage,
+    to_host,
+)
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
 from ppt.learn.learner import make_train
 from ppt.versions import versions
@@ -90,9 +101,7 @@ def run_sweep(
     with stage("compiling the training step and the evaluation (cached after the first time)", process_zero):
         data = jax.device_put(trainer.data, NamedSharding(mesh, PartitionSpec()))
         states = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)), out_shardings=sharded)(keys, data)
-        chunk = jax.jit(jax.vmap(trainer.chunk, in_axes=(0, None)), out_shardings=sharded, donate_argnums=0)
-        compiled = chunk.lower(states, data).compile()
-        chunk = lambda s: compiled(s, data)  # noqa: E731 (a compiled program takes no keywords)
+        chunk = compiled_chunk(jax.vmap(trainer.chunk, in_axes=(0, None)), states, data, out_shardings=sharded)
         evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None)), out_shardings=sharded)
         evaluations = [evaluate.lower(states, fleet, eval_rng).compile() for fleet in fleets]
     logs = [RunLog(out / f"seed_{s}", config.envs) for s in seeds] if out is not None and process_zero else []

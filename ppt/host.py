@@ -188,8 +188,9 @@ def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
     count = config.estimator.designs if config.estimates else 0
     if not count:
         return None
-    designs = sample_designs(run_keys(config).practice_designs, count, config.ranges)
-    return jax.jit(design_fleet)(designs.vertices, template_fleet())
+    with stage(f"building the {count} planes the estimator practises on", progress):
+        designs = sample_designs(run_keys(config).practice_designs, count, config.ranges)
+        return jax.jit(design_fleet)(designs.vertices, template_fleet())
 
 
 def bank_of_throws(
@@ -463,6 +464,14 @@ def evaluating(bar, step: int) -> contextlib.AbstractContextManager:
     if bar is not None:
         return ticking(lambda seconds: bar.set_postfix_str(f"{what}: {seconds:.0f} s"), TICK)
     return ticking(lambda seconds: print(f"  {what}: {seconds:.0f} s so far", flush=True), HEARTBEAT, after=QUIET_WAIT)
+
+
+def compiled_chunk(chunk: Callable, state: Any, data: Any, **jit_options) -> Callable[[Any], tuple[Any, dict]]:
+    """``chunk`` (state, data) -> (state, metrics) compiled once for ``state`` (donated) and bound to
+    ``data``, the run's planes and bank, as ``run_chunks`` calls it: with the state alone. The data
+    stay an argument of the program rather than constants compiled into it (``learner.TrainData``)."""
+    program = jax.jit(chunk, donate_argnums=0, **jit_options).lower(state, data).compile()
+    return lambda s: program(s, data)  # a compiled program takes no keywords
 
 
 def run_chunks(

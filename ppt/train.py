@@ -40,6 +40,7 @@ from ppt.host import (
     RunLog,
     best_launch_misses,
     build_fleets,
+    compiled_chunk,
     default_search,
     load_vae,
     practice_source,
@@ -160,9 +161,7 @@ class Runner:
         ):
             if state is None:
                 state = jax.jit(self.trainer.init)(jax.random.PRNGKey(self.config.seed), self.trainer.data)
-            data = self.trainer.data
-            chunk = jax.jit(self.trainer.chunk, donate_argnums=0).lower(state, data).compile()
-            programs = {"chunk": lambda s: chunk(s, data)}  # a compiled program takes no keywords
+            programs = {"chunk": compiled_chunk(self.trainer.chunk, state, self.trainer.data)}
             compiled = {}  # by the fleet's shapes: one program where the splits' shapes agree
             for split, fleet in zip(SPLITS, self.eval_fleets):
                 shapes = (jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet)))
