@@ -54,7 +54,7 @@ SIZES = {
     "tiny": {"episodes": 2, "identify": idf.IdentifyConfig(starts=1, steps=3, prior_samples=1024),
              "search": oracle.SearchConfig(grid=(3, 5, 3), population=4, elites=1, iterations=1)},
     "cpu": {"episodes": 4, "identify": idf.IdentifyConfig(starts=1, steps=4), "search": oracle.CHEAP},
-    "gpu": {"episodes": 300, "identify": idf.IdentifyConfig(starts=2, steps=6), "search": oracle.MEDIUM},
+    "gpu": {"episodes": 300, "identify": idf.IdentifyConfig(starts=2, steps=4), "search": oracle.MEDIUM},
 }  # fmt: skip
 CONDITIONS = {  # name: (noise per recorded coordinate, metres; what the fit observes)
     "noiseless": (0.0, "path"),
@@ -333,14 +333,14 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"eval_seed {seed}: best launch {np.round(entry['best_launch_mean_miss'], 3).tolist()} m", file=sys.stderr
         )
+        result["sets"].append(entry)
         for name in args.conditions:
             entry[name] = run_condition(name, config, unseen, template, prior, tasks, fit, search, args.fresh, rng)
             entry[name]["ratio_to_best_launch"] = (
                 np.asarray(entry[name]["miss"]) / np.asarray(entry["best_launch_mean_miss"])
             ).tolist()
-        result["sets"].append(entry)
-        if args.json:
-            write_json(args.json, result)
+            if args.json:  # after every condition: a run cut short keeps what it measured
+                write_json(args.json, result)
     if args.bench_planes:
         config = configure(args.preset, "multistep", overrides)
         template = template_fleet()

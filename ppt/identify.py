@@ -16,10 +16,16 @@ The fit, per plane (``identify``, jitted and batched over planes with ``vmap``):
 - objective: sum over the recorded points of |predicted - recorded|^2 / noise^2, plus
   ``prior_weight`` |z|^2 (a Gaussian prior: with ``prior_weight=1`` and the recording's true noise,
   the MAP design). ``observe="landing"`` keeps only each throw's landing point.
-- Levenberg-Marquardt steps (Gauss-Newton with an adaptive damping, a step kept only where the
-  objective falls), theta clipped to the ranges (and the folds' asymmetry) after each, from
-  ``starts`` starting designs: the prior's mean and draws from the prior. The start whose fit ends
-  lowest wins.
+- Levenberg-Marquardt steps (Gauss-Newton with an adaptive damping), each tried at a few lengths
+  along its path clipped to the ranges (and the folds' asymmetry), the best kept where the
+  objective falls; from ``starts`` starting designs: the prior's mean and draws from the prior.
+  The start whose fit ends lowest wins.
+- continuation over the paths' length (``horizons``): the fit first matches each path's first
+  eighth, then longer prefixes, the whole path last, each stage from the last one's design. A 6 s
+  path that banks and turns is far from linear in the design, and a fit of the whole path from the
+  prior's mean stops in a wrong basin (docs/identification.md); its first second is nearly linear,
+  and each longer prefix starts close to its own optimum. A prefix is flown only as long as it
+  lasts (``FlightConfig.prefix``).
 
 It returns the fitted design (vertices and parameters) and the fit's residual: the RMS distance,
 metres, between the fitted plane's paths and the recorded ones over the recorded points.
@@ -50,14 +56,16 @@ class IdentifyConfig:
     """How hard and on what the fit works.
 
     starts: starting designs (the prior's mean, then ``starts - 1`` draws of the prior).
-    steps: Levenberg-Marquardt steps per start (each one batched throw of (P + 1) n flights, and one
-      more for the start).
+    steps: Levenberg-Marquardt steps per start and stage (each a batched throw of (P + 1 + 4) n
+      flights: the Jacobian's and the four step lengths'; and n more for the stage's start).
     noise: metres, the recorded positions' assumed standard deviation per coordinate: the scale
       of the data term beside the prior's.
     prior_weight: the prior term's weight (1: the Gaussian prior of the ranges' draws).
     observe: ``path`` (every recorded point) or ``landing`` (each throw's landing point only).
     damping: the initial Marquardt damping, relative to the normal matrix's diagonal.
     prior_samples: designs drawn to estimate the prior's mean and covariance.
+    horizons: the share of each recorded path fitted in each stage of the continuation, increasing
+      to 1 (the whole path); ``steps`` steps each. ``observe="landing"`` fits whole flights only.
     """
 
     starts: int = 4
@@ -67,10 +75,14 @@ class IdentifyConfig:
     observe: str = "path"
     damping: float = 1e-2
     prior_samples: int = 4096
+    horizons: tuple[float, ...] = (0.125, 0.25, 0.375, 0.5, 0.75, 1.0)
 
     def __post_init__(self):
         if self.starts < 1 or self.steps < 0 or self.prior_samples < 2:
             raise ValueError("starts must be >= 1, steps >= 0 and prior_samples >= 2")
+        h = tuple(self.horizons)
+        if not h or h[-1] != 1.0 or any(not a < b for a, b in zip((0.0, *h), h)):
+            raise ValueError(f"horizons must increase within (0, 1] and end at 1, got {self.horizons}")
         if not (self.noise > 0 and self.prior_weight >= 0 and self.damping > 0):
             raise ValueError("noise and damping must be > 0, prior_weight >= 0")
         if self.observe not in OBSERVATIONS:
@@ -194,46 +206,73 @@ def _observed_count(throws_one: Throws, config: IdentifyConfig) -> jax.Array:
     return 3 * jnp.sum(throws_one.mask & throws_one.available[:, None])
 
 
+STEP_LENGTHS = (1.0, 0.5, 0.25, 0.125)  # of each Levenberg-Marquardt step, tried along its path clipped to the box
+
+
+def _whiten(theta: jax.Array, prior: Prior) -> jax.Array:
+    """z (..., P) with theta = mean + L z: the prior's standard normal coordinates."""
+    return jax.scipy.linalg.solve_triangular(prior.chol, (theta - prior.mean)[..., None], lower=True)[..., 0]
+
+
 def _fit_one(z0, throws_one: Throws, prior: Prior, template, ranges, flight, config: IdentifyConfig, paper):
-    """Levenberg-Marquardt from whitened parameters z0 (P,): (z, objective, data part)."""
+    """Levenberg-Marquardt from whitened parameters z0 (P,): (z, objective, data part).
+
+    Each step is tried at the lengths ``STEP_LENGTHS`` along its path clipped to the box (the
+    objective alone, no Jacobian) and the best is kept if the objective falls. A full step clipped,
+    the first version, threw good steps away: from a design near a bound a Gauss-Newton step
+    leaves the box, and its clip, through the prior's correlations, can land far from it (objective
+    2.6e6 where the step unclipped gave 1.9e4, docs/identification.md); a shorter step stays in."""
     P = z0.shape[0]
     w = config.prior_weight
-    theta_of = lambda z: prior.mean + prior.chol @ z  # noqa: E731
     data = functools.partial(
         _data_residuals, throws_one=throws_one, template=template, ranges=ranges, flight=flight, config=config,
         paper=paper,
     )  # fmt: skip
-    residual_of_z = lambda z: data(theta_of(z))  # noqa: E731
+    residual_of_z = lambda z: data(prior.mean + prior.chol @ z)  # noqa: E731
     basis = jnp.eye(P, dtype=z0.dtype)
+    lengths = jnp.asarray(STEP_LENGTHS, z0.dtype)
 
-    def evaluate(z):
-        r, J = jax.vmap(lambda t: jax.jvp(residual_of_z, (z,), (t,)), out_axes=(None, 1))(basis)  # (R,), (R, P)
-        r, J = jnp.nan_to_num(r, nan=1e6), jnp.nan_to_num(J)  # a diverged throw: far off, no direction
+    def objective(z):
+        r = jnp.nan_to_num(residual_of_z(z), nan=1e6)  # a diverged throw: far off
         f_data = jnp.sum(r * r)
-        return f_data + w * jnp.sum(z * z), f_data, J.T @ J + w * jnp.eye(P, dtype=z.dtype), J.T @ r + w * z
+        return f_data + w * jnp.sum(z * z), f_data
+
+    def linearise(z):
+        r, J = jax.vmap(lambda t: jax.jvp(residual_of_z, (z,), (t,)), out_axes=(None, 1))(basis)  # (R,), (R, P)
+        r, J = jnp.nan_to_num(r, nan=1e6), jnp.nan_to_num(J)  # no direction out of a diverged throw
+        return J.T @ J + w * jnp.eye(P, dtype=z.dtype), J.T @ r + w * z
 
     def clip(z):
-        theta = jnp.clip(theta_of(z), prior.low, prior.high)
-        return jax.scipy.linalg.solve_triangular(prior.chol, theta - prior.mean, lower=True)
+        return _whiten(jnp.clip(prior.mean + prior.chol @ z, prior.low, prior.high), prior)
 
     def step(carry, _):
-        # Evaluate the proposal; keep it where the objective fell (the first, z0, always), then
-        # propose the next from the point kept: one evaluation per iteration.
-        z, f, f_data, H, g, lam, z_try = carry
-        f_try, fd_try, H_try, g_try = evaluate(z_try)
-        better = f_try < f
-        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
-        lam = jnp.where(jnp.isfinite(f), jnp.clip(jnp.where(better, lam / 3, lam * 4), 1e-6, 1e6), lam)
-        z, f, f_data, H, g = pick(z_try, z), pick(f_try, f), pick(fd_try, f_data), pick(H_try, H), pick(g_try, g)
+        z, f, f_data, lam = carry
+        H, g = linearise(z)
         delta = -jnp.linalg.solve(H + lam * jnp.diag(jnp.diag(H)), g[:, None])[:, 0]
-        return (z, f, f_data, H, g, lam, clip(z + delta)), None
+        tries = jax.vmap(lambda a: clip(z + a * delta))(lengths)  # (L, P)
+        f_try, fd_try = jax.vmap(objective)(tries)
+        best = jnp.argmin(f_try)
+        better = f_try[best] < f
+        lam = jnp.clip(jnp.where(better, lam / 3, lam * 4), 1e-6, 1e6)
+        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+        return (pick(tries[best], z), pick(f_try[best], f), pick(fd_try[best], f_data), lam), None
 
     z0 = clip(z0)
-    inf = jnp.asarray(jnp.inf, z0.dtype)
-    eye = jnp.eye(P, dtype=z0.dtype)
-    init = (z0, inf, inf, eye, jnp.zeros_like(z0), jnp.asarray(config.damping, z0.dtype), z0)
-    (z, f, f_data, *_), _ = jax.lax.scan(step, init, None, length=config.steps + 1)
+    f0, fd0 = objective(z0)
+    init = (z0, f0, fd0, jnp.asarray(config.damping, z0.dtype))
+    (z, f, f_data, _), _ = jax.lax.scan(step, init, None, length=config.steps)
     return z, f, f_data
+
+
+def stages(throws: Throws, flight: FlightConfig, timestep: float, config: IdentifyConfig):
+    """The continuation's stages: (throws with each path cut to its first points, the flight that
+    records just those), one per horizon; the whole paths alone where only landings are observed."""
+    if config.observe == "landing":
+        return [(throws, flight)]
+    total = throws.points.shape[-2]
+    counts = sorted({max(2, round(h * total)) for h in config.horizons})
+    cut = lambda t, m: t.replace(points=t.points[..., :m, :], mask=t.mask[..., :m])  # noqa: E731
+    return [(cut(throws, m), flight.prefix(m, timestep)) if m < total else (throws, flight) for m in counts]
 
 
 def identify(
@@ -254,21 +293,19 @@ def identify(
     N = throws.available.shape[0]
     S = config.starts
     dtype = prior.mean.dtype
-    z0 = jnp.zeros((N, 1, prior.mean.shape[0]), dtype)
+    z = jnp.zeros((N, 1, prior.mean.shape[0]), dtype)
     if S > 1:
         draws = design_parameters(sample_designs(rng, N * (S - 1), ranges).vertices, ranges).astype(dtype)
-        z_draws = jax.scipy.linalg.solve_triangular(prior.chol, (draws - prior.mean).T, lower=True).T
-        z0 = jnp.concatenate([z0, z_draws.reshape(N, S - 1, -1)], axis=1)
-    fit = functools.partial(
-        _fit_one, prior=prior, template=template, ranges=ranges, flight=flight, config=config, paper=paper
-    )
-    per_start = jax.vmap(lambda z, t: jax.vmap(lambda zs: fit(zs, t))(z))
-    z, f, f_data = per_start(z0, throws)  # (N, S, P), (N, S), (N, S)
+        z = jnp.concatenate([z, _whiten(draws, prior).reshape(N, S - 1, -1)], axis=1)  # (N, S, P)
+    for stage_throws, stage_flight in stages(throws, flight, template.timestep, config):
+        fit = functools.partial(
+            _fit_one, prior=prior, template=template, ranges=ranges, flight=stage_flight, config=config, paper=paper
+        )
+        z, f, f_data = jax.vmap(lambda z, t, fit=fit: jax.vmap(lambda zs: fit(zs, t))(z))(z, stage_throws)
     f = jnp.where(jnp.isfinite(f), f, jnp.inf)
     best = jnp.argmin(f, axis=1)
     take = lambda x: jnp.take_along_axis(x, best.reshape(N, 1, *([1] * (x.ndim - 2))), axis=1)[:, 0]  # noqa: E731
-    z_best, f_data_best = take(z), take(f_data)
-    theta = prior.mean + z_best @ prior.chol.T
+    theta, f_data_best = prior.mean + take(z) @ prior.chol.T, take(f_data)
     count = jax.vmap(lambda t: _observed_count(t, config))(throws)
     residual = jnp.sqrt(f_data_best * config.noise**2 / jnp.maximum(count / 3, 1))  # RMS point distance, metres
     return Identified(

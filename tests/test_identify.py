@@ -1,5 +1,7 @@
 """Planted planes identified from their throws through the simulator (ppt.identify)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,7 +41,7 @@ def planted():
     available = jnp.array([[True] * 5, [False] * 5])
     throws = idf.throws_from_flights(launch, flight, available)
     prior = idf.design_prior(RANGES, samples=2048)
-    config = idf.IdentifyConfig(starts=1, steps=3)
+    config = idf.IdentifyConfig(starts=1, steps=3, horizons=(0.5, 1.0))
     fitted = idf.identifier(RANGES, FLIGHT, config)(template, throws, prior, jax.random.key(13))
     fresh = _launches(jax.random.key(14), 2, 8)
     mean_design = jnp.broadcast_to(idf.parameters_to_vertices(prior.mean, RANGES), true.shape)
@@ -97,8 +99,30 @@ def test_parameters_to_vertices_inverts_design_parameters():
     np.testing.assert_allclose(np.asarray(back), np.asarray(vertices), atol=1e-6)
 
 
+def test_the_continuation_fits_ever_longer_prefixes_flown_only_as_long_as_they_last():
+    """``stages``: one per horizon, each path cut to its first points and flown by the prefix
+    flight that records just those; the last stage is the whole record; landings alone: one stage."""
+    points = jnp.zeros((2, 5, 64, 3))
+    throws = idf.Throws(
+        launch=None, points=points, mask=jnp.ones((2, 5, 64), bool), landing=jnp.zeros((2, 5, 3)),
+        available=jnp.ones((2, 5), bool),
+    )  # fmt: skip
+    flight = FlightConfig()
+    config = idf.IdentifyConfig(horizons=(0.125, 0.5, 1.0))
+    got = idf.stages(throws, flight, 0.004, config)
+    assert [t.points.shape[-2] for t, _ in got] == [8, 32, 64]
+    assert [f.record_points for _, f in got] == [8, 32, 64] and got[-1][1] is flight
+    assert all(t.mask.shape[-1] == f.record_points for t, f in got)
+    assert all(f.record_every(0.004) == flight.record_every(0.004) for _, f in got)
+    landing = idf.stages(throws, flight, 0.004, dataclasses.replace(config, observe="landing"))
+    assert len(landing) == 1 and landing[0][1] is flight
+
+
 def test_bad_identify_configs_are_rejected():
     with pytest.raises(ValueError, match="observe"):
         idf.IdentifyConfig(observe="sideways")
     with pytest.raises(ValueError, match="starts"):
         idf.IdentifyConfig(starts=0)
+    for horizons in ((), (0.5,), (0.5, 0.25, 1.0), (0.0, 1.0), (0.5, 1.5)):
+        with pytest.raises(ValueError, match="horizons"):
+            idf.IdentifyConfig(horizons=horizons)

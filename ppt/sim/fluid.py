@@ -58,17 +58,23 @@ def _ellipsoid_local_force(
 
     magnus_force = jnp.cross(ang, lin) * (magnus * density * volume)
 
-    pair = jnp.stack([s1 * s2, s2 * s0, s0 * s1])  # products of the other two semi-axes
-    proj_denom = jnp.sum(pair**4 * lin**2)
-    proj_num = jnp.sum((pair * lin) ** 2)
-    a_proj = jnp.pi * jnp.sqrt(proj_denom / jnp.maximum(MINVAL, proj_num))
-    norm = pair**2 * lin
+    # MuJoCo's projected area and angle of attack, with the semi-axis products (s1 s2, s2 s0, s0 s1)
+    # scaled by the largest, c: pair = c p. Its sums of p^4 v^2 and (p v)^2 are homogeneous, so the
+    # values are MuJoCo's, but for a thin plate edge-on MuJoCo's sum of pair^4 v^2 is near 1e-20,
+    # and the derivative of a quotient by it squares it below float32's range: a NaN tangent,
+    # which stopped every forward-mode fit through a flight that ever went edge-on (docs/physics.md).
+    pair = jnp.stack([s1 * s2, s2 * s0, s0 * s1])
+    c = jnp.max(pair)
+    p = pair / c
+    proj_denom = jnp.sum(p**4 * lin**2)  # MuJoCo's proj_denom / c^4
+    proj_num = jnp.sum((p * lin) ** 2)  # MuJoCo's proj_num / c^2
+    a_proj = jnp.pi * c * jnp.sqrt(proj_denom / jnp.maximum(MINVAL / c**2, proj_num))
     speed = _norm(lin)
     # MuJoCo 3.17 divides without the mjMINVAL floor here: for a thin plate moving edge-on,
     # speed * proj_denom is far below 1e-15 and the floor would cut the lift (checked in tests).
     denom = speed * proj_denom
-    cos_alpha = jnp.where(denom > 0, proj_num / jnp.where(denom > 0, denom, 1.0), 0.0)
-    kutta_circ = jnp.cross(norm, lin) * (kutta * density * cos_alpha * a_proj)
+    cos_alpha = jnp.where(denom > 0, proj_num / jnp.where(denom > 0, denom, 1.0), 0.0)  # MuJoCo's times c^2
+    kutta_circ = jnp.cross(p**2 * lin, lin) * (kutta * density * cos_alpha * a_proj)  # c^2 and 1/c^2 cancel
     kutta_force = jnp.cross(kutta_circ, lin)
 
     eq_sphere_d = 2.0 / 3.0 * (s0 + s1 + s2)

@@ -78,6 +78,15 @@ class FlightConfig:
         """Physics steps between two recorded points, so that the record spans max_time."""
         return max(1, math.ceil(self.max_time / timestep / (self.record_points - 1)))
 
+    def prefix(self, points: int, timestep: float) -> FlightConfig:
+        """The flight that records this one's first ``points`` points, at the same times, and stops
+        after them: the early part of a path costs only its own length to fly."""
+        every = self.record_every(timestep)
+        if points >= self.record_points or (points - 1) * every * timestep > self.max_time:
+            return self  # (the second: a record whose last points repeat the state at max_time)
+        # a quarter step short of the last point's time: the same spacing, whatever the rounding
+        return FlightConfig(max_time=((points - 1) * every - 0.25) * timestep, record_points=points)
+
 
 @struct.dataclass
 class Launch:

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from ppt.sim.fluid import fluid_qfrc
+from ppt.sim.fluid import _ellipsoid_local_force, fluid_qfrc
 from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model
 from ppt.sim.plane import sample_designs
 from tests.helpers import random_states
@@ -76,3 +76,28 @@ def test_fluid_force_has_finite_gradients_at_a_launch_without_spin():
 
     grad = jax.grad(total)(qvel)
     assert np.all(np.isfinite(grad)) and np.any(grad != 0)
+
+
+def test_an_edge_on_thin_plate_has_a_finite_float32_derivative():
+    """A panel ellipsoid 0.5 mm thick moving almost in its own plane, as a stalled plane's panel
+    does: MuJoCo's sum of (semi-axis products)^4 v^2 is near 3e-20 there, and a quotient's
+    derivative by it squared it below float32's range, a NaN tangent that stopped forward-mode
+    fits through such flights. The float32 derivative equals float64's."""
+    ang, lin = [0.1004, -0.1579, -0.2663], [0.2149, 0.5543, -1.376e-4]
+    size = [0.03608, 0.01412, 0.0005]
+    coef = [1.0, 0.011, 0.01, 1.5, 1.0, 1.0, 1e-6, 1e-6, 1e-4, 1e-9, 1e-9, 1e-9]
+    tangent = ([0.3, -0.2, 0.1], [0.1, -0.2, 0.05], [0.001, 0.0005, 1e-5])
+
+    def derivative(dtype):
+        as_array = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        force = lambda a, v, s: _ellipsoid_local_force(a, v, s, as_array(coef), as_array(1.204), as_array(1.81e-5))  # noqa: E731
+        return jax.jit(lambda: jax.jvp(force, tuple(map(as_array, (ang, lin, size))), tuple(map(as_array, tangent))))()
+
+    with jax.enable_x64(True):
+        (_, f64), (_, df64) = derivative(jnp.float64)
+        (_, f32), (_, df32) = derivative(jnp.float32)
+    assert np.all(np.isfinite(np.asarray(df32))) and np.any(np.asarray(df64) != 0)
+    np.testing.assert_allclose(
+        np.asarray(df32), np.asarray(df64), rtol=1e-3, atol=1e-6 * np.abs(np.asarray(df64)).max()
+    )
+    np.testing.assert_allclose(np.asarray(f32), np.asarray(f64), rtol=1e-3, atol=1e-9)
