@@ -136,6 +136,9 @@ def run_condition(name, config, unseen, template, prior, tasks, fit, search, fre
         points=zeros, mask=jnp.zeros((E, n, points), bool), landing=jnp.zeros((E, n, 3)),
         available=jnp.zeros((E, n), bool),
     )  # fmt: skip
+    # committed to the device, as the history after a throw is: an uncommitted first history made
+    # the decision compile twice (the jit's key holds whether its arguments are committed)
+    history = jax.device_put(history, jax.devices()[0])
     out = {k: [] for k in ("miss", "parameter_error", "landing_error", "residual", "decision_seconds")}
     for k in range(T):
         launch, target = tasks.launch[k], tasks.target[k]

@@ -25,7 +25,7 @@ The fit, per plane (``identify``, jitted and batched over planes with ``vmap``):
   path that banks and turns is far from linear in the design, and a fit of the whole path from the
   prior's mean stops in a wrong basin (docs/identification.md); its first second is nearly linear,
   and each longer prefix starts close to its own optimum. A prefix is flown only as long as it
-  lasts (``FlightConfig.prefix``).
+  lasts (``throw``'s ``stop``).
 
 It returns the fitted design (vertices and parameters) and the fit's residual: the RMS distance,
 metres, between the fitted plane's paths and the recorded ones over the recorded points.
@@ -182,16 +182,17 @@ class Identified:
     start_objective: jax.Array
 
 
-def _fly_plane(template: Fleet, vertices: jax.Array, launch: Launch, flight: FlightConfig, paper: PaperSpec):
-    """One plane (10, 3) thrown with its n launches (n, ...)."""
+def _fly_plane(template: Fleet, vertices: jax.Array, launch: Launch, flight: FlightConfig, paper: PaperSpec, stop=None):
+    """One plane (10, 3) thrown with its n launches (n, ...), its paths' first ``stop`` points."""
     n = launch.position.shape[0]
     fleet = design_fleet(vertices[None], template, paper).take(jnp.zeros(n, jnp.int32))
-    return throw(fleet, launch, jnp.zeros((n, 3), vertices.dtype), flight)
+    return throw(fleet, launch, jnp.zeros((n, 3), vertices.dtype), flight, stop=stop)
 
 
-def _data_residuals(theta, throws_one: Throws, template, ranges, flight, config: IdentifyConfig, paper):
-    """The scaled mismatch (R,) of one plane's parameters (P,) and its n throws; zero where unobserved."""
-    flown = _fly_plane(template, parameters_to_vertices(theta, ranges), throws_one.launch, flight, paper)
+def _data_residuals(theta, throws_one: Throws, template, ranges, flight, config: IdentifyConfig, paper, stop=None):
+    """The scaled mismatch (R,) of one plane's parameters (P,) and its n throws (their first
+    ``stop`` points); zero where unobserved."""
+    flown = _fly_plane(template, parameters_to_vertices(theta, ranges), throws_one.launch, flight, paper, stop)
     if config.observe == "landing":
         off = (flown.landing_position - throws_one.landing) * throws_one.available[:, None]
     else:
@@ -214,7 +215,7 @@ def _whiten(theta: jax.Array, prior: Prior) -> jax.Array:
     return jax.scipy.linalg.solve_triangular(prior.chol, (theta - prior.mean)[..., None], lower=True)[..., 0]
 
 
-def _fit_one(z0, throws_one: Throws, prior: Prior, template, ranges, flight, config: IdentifyConfig, paper):
+def _fit_one(z0, throws_one: Throws, prior: Prior, template, ranges, flight, config: IdentifyConfig, paper, stop=None):
     """Levenberg-Marquardt from whitened parameters z0 (P,): (z, objective, data part).
 
     Each step is tried at the lengths ``STEP_LENGTHS`` along its path clipped to the box (the
@@ -226,7 +227,7 @@ def _fit_one(z0, throws_one: Throws, prior: Prior, template, ranges, flight, con
     w = config.prior_weight
     data = functools.partial(
         _data_residuals, throws_one=throws_one, template=template, ranges=ranges, flight=flight, config=config,
-        paper=paper,
+        paper=paper, stop=stop,
     )  # fmt: skip
     residual_of_z = lambda z: data(prior.mean + prior.chol @ z)  # noqa: E731
     basis = jnp.eye(P, dtype=z0.dtype)
@@ -264,15 +265,12 @@ def _fit_one(z0, throws_one: Throws, prior: Prior, template, ranges, flight, con
     return z, f, f_data
 
 
-def stages(throws: Throws, flight: FlightConfig, timestep: float, config: IdentifyConfig):
-    """The continuation's stages: (throws with each path cut to its first points, the flight that
-    records just those), one per horizon; the whole paths alone where only landings are observed."""
+def stage_points(points: int, config: IdentifyConfig) -> tuple[int, ...]:
+    """The continuation's stages: how many of each path's ``points`` recorded points each fits (the
+    whole paths alone where only landings are observed)."""
     if config.observe == "landing":
-        return [(throws, flight)]
-    total = throws.points.shape[-2]
-    counts = sorted({max(2, round(h * total)) for h in config.horizons})
-    cut = lambda t, m: t.replace(points=t.points[..., :m, :], mask=t.mask[..., :m])  # noqa: E731
-    return [(cut(throws, m), flight.prefix(m, timestep)) if m < total else (throws, flight) for m in counts]
+        return (points,)
+    return tuple(sorted({max(2, round(h * points)) for h in config.horizons}))
 
 
 def identify(
@@ -297,11 +295,19 @@ def identify(
     if S > 1:
         draws = design_parameters(sample_designs(rng, N * (S - 1), ranges).vertices, ranges).astype(dtype)
         z = jnp.concatenate([z, _whiten(draws, prior).reshape(N, S - 1, -1)], axis=1)  # (N, S, P)
-    for stage_throws, stage_flight in stages(throws, flight, template.timestep, config):
+    T = throws.points.shape[-2]
+
+    def stage(z, stop):  # one program for every stage: the prefix's length is traced
+        cut = throws.replace(mask=throws.mask & (jnp.arange(T) < stop))
         fit = functools.partial(
-            _fit_one, prior=prior, template=template, ranges=ranges, flight=stage_flight, config=config, paper=paper
-        )
-        z, f, f_data = jax.vmap(lambda z, t, fit=fit: jax.vmap(lambda zs: fit(zs, t))(z))(z, stage_throws)
+            _fit_one, prior=prior, template=template, ranges=ranges, flight=flight, config=config, paper=paper,
+            stop=stop,
+        )  # fmt: skip
+        z, f, f_data = jax.vmap(lambda z, t: jax.vmap(lambda zs: fit(zs, t))(z))(z, cut)
+        return z, (f, f_data)
+
+    z, (f, f_data) = jax.lax.scan(stage, z, jnp.asarray(stage_points(T, config), jnp.int32))
+    f, f_data = f[-1], f_data[-1]
     f = jnp.where(jnp.isfinite(f), f, jnp.inf)
     best = jnp.argmin(f, axis=1)
     take = lambda x: jnp.take_along_axis(x, best.reshape(N, 1, *([1] * (x.ndim - 2))), axis=1)[:, 0]  # noqa: E731

@@ -99,23 +99,13 @@ def test_parameters_to_vertices_inverts_design_parameters():
     np.testing.assert_allclose(np.asarray(back), np.asarray(vertices), atol=1e-6)
 
 
-def test_the_continuation_fits_ever_longer_prefixes_flown_only_as_long_as_they_last():
-    """``stages``: one per horizon, each path cut to its first points and flown by the prefix
-    flight that records just those; the last stage is the whole record; landings alone: one stage."""
-    points = jnp.zeros((2, 5, 64, 3))
-    throws = idf.Throws(
-        launch=None, points=points, mask=jnp.ones((2, 5, 64), bool), landing=jnp.zeros((2, 5, 3)),
-        available=jnp.ones((2, 5), bool),
-    )  # fmt: skip
-    flight = FlightConfig()
+def test_the_continuation_fits_ever_longer_prefixes():
+    """``stage_points``: the points each stage fits, one stage per horizon, the whole record last;
+    landings alone: one stage."""
     config = idf.IdentifyConfig(horizons=(0.125, 0.5, 1.0))
-    got = idf.stages(throws, flight, 0.004, config)
-    assert [t.points.shape[-2] for t, _ in got] == [8, 32, 64]
-    assert [f.record_points for _, f in got] == [8, 32, 64] and got[-1][1] is flight
-    assert all(t.mask.shape[-1] == f.record_points for t, f in got)
-    assert all(f.record_every(0.004) == flight.record_every(0.004) for _, f in got)
-    landing = idf.stages(throws, flight, 0.004, dataclasses.replace(config, observe="landing"))
-    assert len(landing) == 1 and landing[0][1] is flight
+    assert idf.stage_points(64, config) == (8, 32, 64)
+    assert idf.stage_points(8, config) == (2, 4, 8)
+    assert idf.stage_points(64, dataclasses.replace(config, observe="landing")) == (64,)
 
 
 def test_bad_identify_configs_are_rejected():

@@ -78,15 +78,6 @@ class FlightConfig:
         """Physics steps between two recorded points, so that the record spans max_time."""
         return max(1, math.ceil(self.max_time / timestep / (self.record_points - 1)))
 
-    def prefix(self, points: int, timestep: float) -> FlightConfig:
-        """The flight that records this one's first ``points`` points, at the same times, and stops
-        after them: the early part of a path costs only its own length to fly."""
-        every = self.record_every(timestep)
-        if points >= self.record_points or (points - 1) * every * timestep > self.max_time:
-            return self  # (the second: a record whose last points repeat the state at max_time)
-        # a quarter step short of the last point's time: the same spacing, whatever the rounding
-        return FlightConfig(max_time=((points - 1) * every - 0.25) * timestep, record_points=points)
-
 
 @struct.dataclass
 class Launch:
@@ -150,7 +141,9 @@ class _Carry:
     diverged: jax.Array
 
 
-def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConfig, engine: str, unroll: int) -> Flight:
+def _fly_one(
+    world: Fleet, launch: Launch, target: jax.Array, stop: jax.Array, config: FlightConfig, engine: str, unroll: int
+) -> Flight:
     """One plane's flight (vmapped by :func:`throw`)."""
     step = step_fn(engine, world.integrator)
     dt = world.timestep
@@ -182,7 +175,7 @@ def _fly_one(world: Fleet, launch: Launch, target: jax.Array, config: FlightConf
 
     def flying(state) -> jax.Array:
         index, c, _ = state
-        return (index < config.record_points - 1) & ~(c.landed | c.diverged)
+        return (index < jnp.minimum(stop, config.record_points) - 1) & ~(c.landed | c.diverged)
 
     def record(state):
         index, c, points = state
@@ -226,12 +219,16 @@ def throw(
     config: FlightConfig = FlightConfig(),
     engine: str = "freebody",
     unroll: int = 1,
+    stop: jax.Array | int | None = None,
 ) -> Flight:
     """Fly world b with design b of ``fleet``, launch b and target (B, 3) b. Pure and jittable.
 
     The fleet must hold exactly B designs (``fleet.take(design_index)`` picks them). ``engine``
     (``ppt.sim.dynamics``): ``mjx`` only to check ppt's step against MJX's; ``unroll``: physics
     steps unrolled per loop iteration, the same throw faster or slower to compile (benchmarks).
+    ``stop`` (traced, any value up to ``record_points``): record only the first ``stop`` points and
+    stop there, the rest repeating the last and masked: the early part of a path costs only its
+    own length, and one program flies every length (``ppt.identify``'s continuation).
     """
     if fleet.num_designs != launch.position.shape[0]:
         raise ValueError(
@@ -241,8 +238,9 @@ def throw(
         raise ValueError(f"unroll must be >= 1, got {unroll}")
     step_fn(engine, fleet.integrator)  # validates the engine, before tracing
     one = functools.partial(_fly_one, config=config, engine=engine, unroll=unroll)
-    fly = jax.vmap(one, in_axes=(fleet.in_axes(), 0, 0))
-    return fly(fleet, launch, jnp.broadcast_to(target, launch.position.shape))
+    fly = jax.vmap(one, in_axes=(fleet.in_axes(), 0, 0, None))
+    stop = config.record_points if stop is None else stop
+    return fly(fleet, launch, jnp.broadcast_to(target, launch.position.shape), jnp.asarray(stop, jnp.int32))
 
 
 def upright(flight: Flight, max_bank_deg: float = 60.0) -> jax.Array:

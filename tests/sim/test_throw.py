@@ -116,23 +116,22 @@ def test_a_flight_that_outlasts_max_time_ends_there_unlanded():
     assert np.all(np.isfinite(flight.min_distance))
 
 
-def test_a_prefix_flight_records_the_first_points_of_the_whole_one():
-    """``FlightConfig.prefix``: the same record times, stopped after the first points (a fit of a
-    path's first part flies only that part). A prefix whose spacing changed would move its points
-    by the glide's speed times a step, centimetres."""
+def test_a_stopped_flight_records_the_first_points_of_the_whole_one():
+    """``throw(..., stop=m)``: the first m points at the same times as the whole flight's, the rest
+    repeating the last and masked; one program for every m (it is traced)."""
     config = FlightConfig(max_time=1.0, record_points=16)
     high = jnp.array([0.0, 0.0, 100.0])
     whole = _throw_base(GLIDES[:2], config=config, position=high)
-    for points in (2, 5, 15):
-        prefix = config.prefix(points, PhysicsConfig().timestep)
-        assert prefix.record_points == points and prefix.record_every(0.004) == config.record_every(0.004)
-        part = _throw_base(GLIDES[:2], config=prefix, position=high)
-        np.testing.assert_allclose(part.trajectory, whole.trajectory[:, :points], rtol=1e-6, atol=1e-5)
-        assert np.all(part.mask)
-    assert config.prefix(16, 0.004) is config
-    # a record whose last interval is cut by max_time: no prefix keeps its spacing within max_time
-    odd = FlightConfig(max_time=0.1, record_points=16)  # 25 steps, every 2: points 13 to 15 repeat
-    assert odd.prefix(15, 0.004) is odd and odd.prefix(12, 0.004).record_points == 12
+    fleet = build_fleet(base_design()).take(jnp.zeros(2, int))
+    fly = jax.jit(lambda m: throw(fleet, launch_from_action(jnp.asarray(GLIDES[:2]), high), TARGET, config, stop=m))
+    for points in (2, 5, 16):
+        part = fly(points)
+        np.testing.assert_allclose(part.trajectory[:, :points], whole.trajectory[:, :points], rtol=1e-6, atol=1e-5)
+        np.testing.assert_array_equal(part.mask, np.broadcast_to(np.arange(16) < points, (2, 16)))
+        np.testing.assert_array_equal(
+            part.trajectory[:, points:], np.repeat(part.trajectory[:, points - 1 : points], 16 - points, 1)
+        )
+    assert fly._cache_size() == 1
 
 
 def test_unrolled_physics_steps_fly_the_same_throw():
