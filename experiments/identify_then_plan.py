@@ -236,6 +236,9 @@ def figures(results: list[dict], folder: Path) -> list[Path]:
                 if metric == "miss":
                     best = s["best_launch_mean_miss"]
                     ax.plot(range(len(best)), best, "k--", alpha=0.5, label=f"set {s['eval_seed']} best launch")
+                    if "agent_mean_miss" in s:  # the agent's own episodes of the set (--agent-json)
+                        agent = s["agent_mean_miss"]
+                        ax.plot(range(len(agent)), agent, "s:", label=f"set {s['eval_seed']} agent")
         ax.set_xlabel("n previous throws")
         ax.set_ylabel(label)
         ax.legend(fontsize=6)
