@@ -221,8 +221,8 @@ def _fit_one(z0, throws_one: Throws, prior: Prior, template, ranges, flight, con
     Each step is tried at the lengths ``STEP_LENGTHS`` along its path clipped to the box (the
     objective alone, no Jacobian) and the best is kept if the objective falls. A full step clipped,
     the first version, threw good steps away: from a design near a bound a Gauss-Newton step
-    leaves the box, and its clip, through the prior's correlations, can land far from it (objective
-    2.6e6 where the step unclipped gave 1.9e4, docs/identification.md); a shorter step stays in."""
+    leaves the box, and its clip, through the prior's correlations, can land far from it
+    (docs/identification.md); a shorter step stays in."""
     P = z0.shape[0]
     w = config.prior_weight
     data = functools.partial(
