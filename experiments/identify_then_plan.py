@@ -241,6 +241,8 @@ def figures(results: list[dict], folder: Path) -> list[Path]:
                         ax.plot(range(len(agent)), agent, "s:", label=f"set {s['eval_seed']} agent")
         ax.set_xlabel("n previous throws")
         ax.set_ylabel(label)
+        if metric == "miss":  # n = 0 misses by a metre, the rest by centimetres
+            ax.set_yscale("log")
         ax.legend(fontsize=6)
         fig.tight_layout()
         paths.append(folder / name)
