@@ -1,48 +1,48 @@
-"""Other SAC implementations on ppt's task against ppt's learner, by wall time and by throws.
+"""Other SAC implementations on ppt's task against ppt's default learner, by wall time and by throws.
 
-    python experiments/baselines.py [--budget-seconds 540] [--eval-every-seconds 20] [--learners ppt sb3]
-        [--max-throws N] [--preset cpu] [--search cheap] [--torch-threads 1] [--json PATH] [key=value ...]
-    python experiments/baselines.py --preset fast --learners ppt brax --search cheap design_filter=0 --json PATH   # GPU
+    python experiments/baselines.py --setting onestep --vae-checkpoint runs/vae/vae --seeds 0 1 2 \
+        --eval-seeds 1 2 3 [--learners ppt sb3] [--budget-seconds 540] [--eval-every-seconds 60] \
+        [--search cheap] [--torch-threads 2] [--json PATH] [key=value ...]
+    python experiments/baselines.py --preset fast --learners ppt brax --vae-checkpoint ... --json PATH   # GPU
 
-Both learners train on the one-step task with n = 0 previous throws (``history=0``) on the same 10
-training planes (``design_seed``), one after the other in this process, each for at most
-``--budget-seconds`` of wall time, and both are scored by the same evaluation: the 300 episodes of
-``ppt.learn.evaluation.evaluation_tasks`` on the 20 unseen planes of ``eval_seed`` (the planes, launch
-points and targets that ``python -m ppt.train`` evaluates on), the deterministic policy, minus
-ppt's reward (the miss in metres).
+Every learner trains on the same task (``--setting``, the preset's history: n = 5 by default) and
+training planes (``design_seed``), one after the other in this process, seed after seed
+(``--seeds``), each for at most ``--budget-seconds`` of its own clock, and all are scored by ppt's
+evaluation on the same unseen sets (``--eval-seeds``): per set the 300 episodes of
+``ppt.learn.evaluation.evaluation_tasks``, each of which throws one unseen plane n + 1 times at fresh
+targets, its history filled throw by throw from empty; the deterministic policy; the miss in metres
+of every throw. A curve's miss is the last throw's (the one with the full history), averaged over
+the sets; each point keeps every throw's mean per set.
 
-- ``ppt``: ppt's learner with the preset (``cpu``: what ``python -m ppt.train --setting onestep
-  history=0`` runs without a GPU: 64 planes per step, 16 gradient steps per step, 12,288 throws),
-  its compiled chunk as ``ppt.train`` compiles it. It stops at the end of its run or at the budget.
-- ``sb3``: ``stable_baselines3.SAC("MlpPolicy", gymnasium.make("ppt/OneStep-v0", config=...))``
-  with SB3's own defaults (learning rate 3e-4, initial temperature 1, one plane and one gradient
-  step per throw: the paper's stack), and the sizes from the config (networks, batch, buffer,
-  learning starts), which under ``cpu`` are SB3's defaults too. It stops at the budget. torch runs
-  on one thread (``--torch-threads``): on the shared 2-core machine, with another process busy, two
-  threads took 0.91 s per throw and one 0.023 s (docs/baselines.md).
-
+- ``ppt``: ppt's default learner for the preset (``configure(preset, setting, [])``: without a GPU
+  the ``cpu`` preset), built and trained as ``python -m ppt.train`` builds and trains it
+  (``ppt.host``: its planes, its estimator's bank of practice planes, the initial state, the
+  compiled chunk), and evaluated by its own compiled ``evaluate``. It stops at the end of its run or
+  at the budget.
+- ``sb3``: ``stable_baselines3.SAC("MlpPolicy", gymnasium.make("ppt/OneStep-v0" or
+  "ppt/Multistep-v0", ...))`` with SB3's defaults (the paper's stack). The environment observes the
+  paper's flat state, the task features and the latents of the n previous throws by a pretrained
+  VAE frozen inside it (``--vae-checkpoint``, written by ``experiments/pretrain_vae.py``), the
+  store of the same training planes. It stops at the budget. torch computes on ``--torch-threads``.
 - ``brax``: Brax's SAC (``brax.training.agents.sac.train``) on ``ppt.envs.brax_env.BraxEnv``, the
-  jittable environment over the same functions, with ppt's sizes (``brax_settings``: planes and
-  gradient steps per step, batch, replay, learning starts, learning rate, gamma, tau, widths) and
-  Brax's own temperature (starting at 1, target entropy -|A|/2). Brax's loop runs all the run's
-  throws (``--max-throws`` shortens it) and evaluates ``--brax-evals`` times with its own evaluator
-  (deterministic, ``eval_episodes`` throws on the same unseen planes at random targets), minus whose
-  time its clock runs; its final policy is scored on ppt's exact evaluation too (``final_exact``).
+  jittable environment over the same functions and the same frozen VAE, with ppt's sizes
+  (``brax_settings``). Brax's loop runs all the run's throws (``--max-throws`` shortens it), so the
+  throws equal ppt's; its curve is Brax's own evaluator (``--brax-evals`` points), which resets its
+  environments before every episode, and its final policy is scored on ppt's evaluation
+  (``final``).
 
-Why n = 0: SB3's ``MlpPolicy`` needs a flat observation, which the environment gives with a
-pretrained VAE's latents or with no history. A VAE frozen inside the environment would not be the
-one ppt's learner keeps training, so n = 0 is the setting in which both learners see exactly the
-same six numbers (``ppt.learn.task.task_features``); its paper counterpart is the one-step n = 0
-row (0.491 m).
+SB3's and Brax's policies are scored by ``policy_misses``: each throw's state is built by the
+environments' own functions (``ppt.envs.core``) from that episode's earlier throws, encoded by the
+same frozen VAE, so the policy sees at evaluation what it saw in training.
 
 Each learner's clock starts before it builds its planes and runs through setup, compiling and
 training; evaluations pause it. A learner is evaluated when it starts training and whenever
-``--eval-every-seconds`` of its clock have passed since the last (checked after every SB3 throw
-and every ppt chunk of ``log_every`` steps), and at its end. The JSON (``--json``) holds the config,
-the versions, the device, both curves (clock seconds, throws, gradient steps, mean and std of the
-miss), each learner's phases, and the first clock time (and throws) at which each reached each
-threshold: the paper's one-step n = 5 miss, its n = 0 miss, and ppt's own final miss in this run.
-Needs ``pip install -e '.[baselines]'`` for the SB3 learner (Brax is one of ppt's own dependencies).
+``--eval-every-seconds`` of its clock have passed since the last (checked after every SB3 throw and
+every ppt chunk of ``log_every`` steps), and at its end. The JSON (``--json``, rewritten after every
+run) holds the config, the versions, the device, the best launch on each set (``--search``), each
+learner's runs (one per seed: curve, phases, final scores) and its summary over the seeds: per
+threshold of ``THRESHOLDS`` each seed's first point at or below it and the median, and the final
+miss's mean and spread. Needs ``pip install -e '.[baselines]'`` for the SB3 learner.
 """
 
 from __future__ import annotations
@@ -51,31 +51,38 @@ import argparse
 import contextlib
 import dataclasses
 import functools
+import math
 import os
 import platform
 import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppt import oracle
+from ppt import checkpoint, oracle
 from ppt.config import PRESETS, configure, split_overrides, to_dict
-from ppt.host import best_launch_misses, compiled_chunk, run_keys, sample_plane_sets, unseen_fleet
-from ppt.learn import learner, relabel, task
-from ppt.learn.config import ConfigError, TrainConfig
-from ppt.learn.evaluation import evaluation_tasks
+from ppt.envs import core
+from ppt.host import best_launch_misses, build_fleets, compiled_chunk, load_vae, practice_source, run_keys, unseen_fleet
+from ppt.learn import learner
+from ppt.learn import vae as vae_lib
+from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
+from ppt.learn.evaluation import EvalTasks, evaluation_tasks
 from ppt.report import write_json
-from ppt.sim.model import Fleet, build_fleet
+from ppt.sim.model import Fleet
 from ppt.versions import versions
 
 LEARNERS = ("ppt", "sb3", "brax")
-SEARCHES = {"cheap": oracle.CHEAP, "none": None}
-# The paper's one-step misses on unseen planes (the paper's table of unseen-plane rewards: -0.3676 and -0.4913).
-PAPER_MISS = {"paper_onestep_n5": 0.3676, "paper_onestep_n0": 0.4913}
+FLAT_STATE = ("sb3", "brax")  # the learners that see the environments' flat state (a frozen VAE's latents)
+ENV_IDS = {"onestep": "ppt/OneStep-v0", "multistep": "ppt/Multistep-v0"}
+SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "none": None}
+# The misses a curve is timed to: the paper's one-step n = 5 miss on unseen planes (its table: -0.3676),
+# then the project's CPU target and a tenth of a metre.
+THRESHOLDS = {"paper_n5": 0.3676, "0.2": 0.2, "0.1": 0.1}
 BASELINE_PACKAGES = ("stable-baselines3", "torch", "gymnasium")
 
 
@@ -98,56 +105,104 @@ class Stopwatch:
             self.excluded += time.perf_counter() - began
 
 
-def check_config(config: TrainConfig) -> None:
-    """The configs both learners can train on and see alike; a ConfigError otherwise."""
-    if config.setting != "onestep":
-        raise ConfigError(f"the baselines run the one-step setting, got setting={config.setting}")
-    if config.history != 0:
-        raise ConfigError(
-            f"history={config.history}: SB3's MlpPolicy needs a flat state, the same for both learners: history=0"
-        )
-    if config.critic != "reward":
-        raise ConfigError("the baselines train Q: leave critic=reward")
+class EvalSet(NamedTuple):
+    """One set of unseen planes (``eval_seed``) and the episodes ppt's evaluation throws on it."""
+
+    eval_seed: int
+    fleet: Fleet
+    rng: jax.Array  # ``ppt.host.run_keys(config).evaluation``: what ppt's ``evaluate`` draws the episodes from
+    tasks: EvalTasks
+
+
+def evaluation_sets(config: TrainConfig, eval_seeds: list[int]) -> list[EvalSet]:
+    """The unseen planes and episodes of each eval seed, as ``python -m ppt.train`` evaluates on them."""
+    sets = []
+    for seed in eval_seeds:
+        c = dataclasses.replace(config, eval_seed=seed)
+        fleet, rng = unseen_fleet(c), run_keys(c).evaluation
+        sets.append(EvalSet(seed, fleet, rng, core.commit(evaluation_tasks(c, fleet.num_designs, rng))))
+    return sets
+
+
+def check_config(config: TrainConfig, learners: list[str], vae_checkpoint: Path | None) -> None:
+    """What the learners cannot be compared on; a ConfigError otherwise."""
     if config.identity == "privileged":
         raise ConfigError(
-            "identity=privileged puts the design's parameters in ppt's state, which the environment lacks"
+            "identity=privileged puts the design's parameters in ppt's state, which no environment observes"
+        )
+    flat = [name for name in learners if name in FLAT_STATE]
+    if flat and config.history and vae_checkpoint is None:
+        raise ConfigError(
+            f"{' and '.join(flat)} see the latents of a frozen pretrained VAE at history={config.history}: "
+            "pass --vae-checkpoint OUT/vae (python experiments/pretrain_vae.py --out OUT writes one)"
+        )
+    if flat and vae_checkpoint is not None and not Path(vae_checkpoint).exists():
+        raise ConfigError(f"--vae-checkpoint {vae_checkpoint}: no such checkpoint (experiments/pretrain_vae.py)")
+    if "brax" in learners and config.learning_starts >= config.throws:
+        raise ConfigError(
+            f"Brax's SAC needs more throws ({config.throws}) than learning_starts ({config.learning_starts})"
         )
 
 
-class Evaluation:
-    """The unseen planes, launch points and targets of ``config.eval_seed`` (E episodes of one throw),
-    and a compiled scorer of a policy's actions on them: the misses of ``ppt.learn.evaluation.evaluate``."""
-
-    def __init__(self, config: TrainConfig, unseen: Fleet):
-        self.config, self.fleet, self.rng = config, unseen, run_keys(config).evaluation
-        self.tasks = evaluation_tasks(config, unseen.num_designs, self.rng)
-        # The state each episode's agent sees: the task features (n = 0), as the environment gives them.
-        self.observations = np.asarray(task.task_features(self.tasks.launch[0], self.tasks.target[0]), np.float32)
-
-        def misses(actions):
-            t = self.tasks
-            flight = relabel.fly(unseen, t.design, actions, t.launch[0], t.target[0], config)
-            return -task.reward(flight, task.task_features(t.launch[0], t.target[0]))
-
-        self._misses = jax.jit(misses)
-
-    @property
-    def episodes(self) -> int:
-        return int(self.tasks.design.shape[0])
-
-    def misses(self, actions: np.ndarray) -> np.ndarray:
-        """(E,) the miss (metres) of actions (E, 3) in [-1, 1], one per episode."""
-        actions = np.asarray(actions, np.float32)
-        if actions.shape != (self.episodes, relabel.ACTION_DIM):
-            raise ValueError(f"actions must have shape {(self.episodes, relabel.ACTION_DIM)}, got {actions.shape}")
-        return np.asarray(self._misses(jnp.asarray(actions)))
+def episode_spec(config: TrainConfig, planes: Fleet) -> core.Spec:
+    """The environments' spec for evaluation episodes, one per environment: a multistep spec gives each
+    a single slot of previous throws, empty at its start, so throw k of an episode sees that episode's
+    throws 0..k-1 and no other in either setting, as ppt's evaluation sees them."""
+    return core.Spec(
+        setting="multistep", history=config.history, designs=planes.num_designs, design_draw="store",
+        task=config.task, flight=config.flight, vae=config.vae,
+    )  # fmt: skip
 
 
-def point(clock: Stopwatch, throws: int, gradient_steps: int, misses: np.ndarray) -> dict:
+@functools.partial(jax.jit, static_argnums=0)
+def _observe(spec: core.Spec, state: core.EnvState, launch, target, vae) -> tuple[core.EnvState, jax.Array]:
+    state = state.replace(launch=launch, target=target)
+    return state, core.observe(spec, state, vae)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _throw(spec: core.Spec, fleet: Fleet, state: core.EnvState, action) -> tuple[core.EnvState, jax.Array]:
+    state, _, reward, _ = core.step(spec, fleet, state, action, jnp.ones(action.shape[0], bool))
+    return state, -reward
+
+
+def policy_misses(
+    config: TrainConfig,
+    eval_set: EvalSet,
+    vae: vae_lib.VAEState | None,
+    act: Callable[[np.ndarray], np.ndarray],
+) -> np.ndarray:
+    """(E, n + 1) the miss of each throw of each episode of ``eval_set`` by a policy of the
+    environments' flat state, ``act``: states (E, 6 + n * latent) -> actions (E, 3) in [-1, 1], all
+    episodes at once, throw after throw. Each state is ``ppt.envs.core.observe``'s of the episode's
+    own earlier throws, encoded by ``vae`` (the one frozen in the training environment), and each
+    throw is ``core.step``'s, on the episode's unseen plane."""
+    tasks = eval_set.tasks
+    spec = episode_spec(config, eval_set.fleet)
+    state = core.commit(core.empty(spec, tasks.design.shape[0]).replace(design=tasks.design))
+    misses = []
+    for launch, target in zip(tasks.launch, tasks.target):
+        state, obs = _observe(spec, state, launch, target, vae)
+        action = core.commit(jnp.asarray(act(np.asarray(obs)), jnp.float32))
+        state, miss = _throw(spec, eval_set.fleet, state, action)
+        misses.append(np.asarray(miss))
+    return np.stack(misses, axis=1)
+
+
+def scores(misses: dict[int, np.ndarray]) -> dict:
+    """Misses (E, n + 1) per eval seed as a curve's numbers: ``miss_mean`` the last throw's over the
+    sets' episodes (sets of equal size: the mean of the sets' means) and its spread, ``per_throw``
+    each throw's, and per set (``sets``) each throw's mean."""
+    last = np.stack([m[:, -1] for m in misses.values()])
     return {
-        "seconds": clock.elapsed(), "throws": int(throws), "gradient_steps": int(gradient_steps),
-        "miss_mean": float(np.mean(misses)), "miss_std": float(np.std(misses)),
+        "miss_mean": float(last.mean()), "miss_std": float(last.std()),
+        "per_throw": np.mean([m.mean(axis=0) for m in misses.values()], axis=0).tolist(),
+        "sets": {str(seed): m.mean(axis=0).tolist() for seed, m in misses.items()},
     }  # fmt: skip
+
+
+def point(clock: Stopwatch, throws: int, gradient_steps: int, misses: dict[int, np.ndarray]) -> dict:
+    return {"seconds": clock.elapsed(), "throws": int(throws), "gradient_steps": int(gradient_steps), **scores(misses)}
 
 
 def reached(curve: list[dict], threshold: float) -> dict | None:
@@ -155,39 +210,69 @@ def reached(curve: list[dict], threshold: float) -> dict | None:
     return next(({"seconds": p["seconds"], "throws": p["throws"]} for p in curve if p["miss_mean"] <= threshold), None)
 
 
+def summarize(runs: list[dict]) -> dict:
+    """A learner's runs (one per seed) in a few numbers: per threshold each seed's first point at or
+    below it and the median seconds and throws over the seeds (a seed that never got there counts as
+    later than every other, so the median is None where half or more did not), and the final miss's
+    mean and spread over the seeds, with each throw's mean."""
+
+    def median(values: list[float]) -> float | None:
+        m = float(np.median(values))
+        return m if math.isfinite(m) else None
+
+    times = {}
+    for name, threshold in THRESHOLDS.items():
+        firsts = [reached(run["curve"], threshold) for run in runs]
+        times[name] = {
+            "threshold": threshold, "per_seed": firsts, "seeds_reached": sum(f is not None for f in firsts),
+            **{f"median_{k}": median([f[k] if f else math.inf for f in firsts]) for k in ("seconds", "throws")},
+        }  # fmt: skip
+    finals = np.array([run["final"]["miss_mean"] for run in runs])
+    return {
+        "seeds": [run["seed"] for run in runs], "reached": times,
+        "final": {
+            "miss_mean": float(finals.mean()), "miss_std_over_seeds": float(finals.std()),
+            "per_seed": finals.tolist(),
+            "per_throw": np.mean([run["final"]["per_throw"] for run in runs], axis=0).tolist(),
+        },
+    }  # fmt: skip
+
+
 def run_ppt(
     config: TrainConfig,
-    evaluation: Evaluation,
+    sets: list[EvalSet],
     budget: float,
     eval_every: float,
     max_throws: int | None = None,
     say: Callable = print,
 ) -> dict:
-    """ppt's learner for ``config`` until its run ends, ``budget`` seconds of its clock pass or it has
-    thrown ``max_throws`` planes, each checked after a chunk."""
+    """ppt's learner for ``config``, built as ``python -m ppt.train`` builds it, until its run ends,
+    ``budget`` seconds of its clock pass or it has thrown ``max_throws`` planes, each checked after a chunk."""
     clock = Stopwatch()
     phases = {}
-    train_designs = sample_plane_sets(config)[0]
-    train_fleet = build_fleet(train_designs)
-    trainer = learner.make_train(config, train_fleet)
+    train_fleet, _ = build_fleets(config)
+    trainer = learner.make_train(config, train_fleet, load_vae(config), practice_source(config, train_fleet))
     state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(config.seed), trainer.data))
     phases["setup_s"] = clock.elapsed()
     chunk = compiled_chunk(trainer.chunk, state, trainer.data)
     phases["compile_s"] = clock.elapsed() - phases["setup_s"]
     with clock.paused():
-        evaluate = jax.jit(trainer.evaluate).lower(state, evaluation.fleet, evaluation.rng).compile()
+        programs = {}  # by the fleet's shapes: sets whose planes vary in the same fields share one program
+        for s in sets:
+            if fleet_shapes(s.fleet) not in programs:
+                programs[fleet_shapes(s.fleet)] = jax.jit(trainer.evaluate).lower(state, s.fleet, s.rng).compile()
     eval_seconds = 0.0
 
     def measure(steps: int) -> dict:
         nonlocal eval_seconds
         began = time.perf_counter()
         with clock.paused():
-            misses = -np.asarray(evaluate(state, evaluation.fleet, evaluation.rng))[:, -1]
+            misses = {s.eval_seed: -np.asarray(programs[fleet_shapes(s.fleet)](state, s.fleet, s.rng)) for s in sets}
         eval_seconds += time.perf_counter() - began
         return point(clock, steps * config.envs, ppt_updates(config, steps), misses)
 
     curve, steps = [measure(0)], 0
-    say(f"ppt: {curve[-1]['seconds']:.1f} s, 0 throws, miss {curve[-1]['miss_mean']:.3f} m")
+    say(f"ppt seed {config.seed}: {curve[-1]['seconds']:.1f} s, 0 throws, miss {curve[-1]['miss_mean']:.3f} m")
     last = config.steps if max_throws is None else min(config.steps, -(-max_throws // config.envs))
     while steps < last and clock.elapsed() < budget:
         state, metrics = chunk(state)
@@ -196,12 +281,18 @@ def run_ppt(
         if clock.elapsed() - curve[-1]["seconds"] >= eval_every or steps >= last or clock.elapsed() >= budget:
             curve.append(measure(steps))
             p = curve[-1]
-            say(f"ppt: {p['seconds']:.1f} s, {p['throws']} throws, miss {p['miss_mean']:.3f} m")
+            say(f"ppt seed {config.seed}: {p['seconds']:.1f} s, {p['throws']} throws, miss {p['miss_mean']:.3f} m")
     phases["train_s"] = curve[-1]["seconds"] - phases["setup_s"] - phases["compile_s"]
     return {
-        "curve": curve, **phases, "evaluate_s": eval_seconds, "throws": steps * config.envs,
+        "curve": curve, "final": curve[-1], **phases, "evaluate_s": eval_seconds, "throws": steps * config.envs,
         "finished_run": steps >= config.steps, "run_throws": config.throws,
     }  # fmt: skip
+
+
+def fleet_shapes(fleet: Fleet) -> tuple:
+    """What a program compiled for ``fleet`` depends on: which fields vary between its planes (its
+    tree) and their arrays' shapes and types."""
+    return jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet))
 
 
 def ppt_updates(config: TrainConfig, steps: int) -> int:
@@ -221,55 +312,63 @@ def sb3_settings(config: TrainConfig) -> dict:
 
 def run_sb3(
     config: TrainConfig,
-    evaluation: Evaluation,
+    sets: list[EvalSet],
     budget: float,
     eval_every: float,
     max_throws: int | None = None,
     say: Callable = print,
+    vae: vae_lib.VAEState | None = None,
     torch_threads: int = 1,
 ) -> dict:
-    """SB3's SAC on ``gymnasium.make("ppt/OneStep-v0")`` of ``config`` until ``budget`` seconds of its
-    clock pass or it has thrown ``max_throws`` planes; torch computes on ``torch_threads`` threads."""
+    """SB3's SAC on ``gymnasium.make(ENV_IDS[config.setting])`` of ``config`` with the frozen ``vae``
+    until ``budget`` seconds of its clock pass or it has thrown ``max_throws`` planes; torch computes
+    on ``torch_threads`` threads."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
-    import ppt.envs  # noqa: F401  (registers ppt/OneStep-v0)
+    import ppt.envs  # noqa: F401  (registers the environments)
 
     torch.set_num_threads(torch_threads)
     clock = Stopwatch()
-    env = gym.make("ppt/OneStep-v0", config=config)
+    env = gym.make(ENV_IDS[config.setting], config=config, vae_state=vae)
     model = SAC("MlpPolicy", env, seed=config.seed, verbose=0, **sb3_settings(config))
     setup = clock.elapsed()
     eval_seconds = 0.0
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return model.predict(obs, deterministic=True)[0]
 
     def measure() -> dict:
         nonlocal eval_seconds
         began = time.perf_counter()
         with clock.paused():
-            actions, _ = model.predict(evaluation.observations, deterministic=True)
-            misses = evaluation.misses(actions)
+            misses = {s.eval_seed: policy_misses(config, s, vae, act) for s in sets}
         eval_seconds += time.perf_counter() - began
         return point(clock, model.num_timesteps, model._n_updates, misses)
 
     curve = []
 
+    def said() -> None:
+        p = curve[-1]
+        say(f"sb3 seed {config.seed}: {p['seconds']:.1f} s, {p['throws']} throws, miss {p['miss_mean']:.3f} m")
+
     class Budget(BaseCallback):
         def _on_training_start(self) -> None:
             curve.append(measure())
-            say(f"sb3: {curve[-1]['seconds']:.1f} s, 0 throws, miss {curve[-1]['miss_mean']:.3f} m")
+            said()
 
         def _on_step(self) -> bool:
             if clock.elapsed() - curve[-1]["seconds"] >= eval_every:
                 curve.append(measure())
-                p = curve[-1]
-                say(f"sb3: {p['seconds']:.1f} s, {p['throws']} throws, miss {p['miss_mean']:.3f} m")
+                said()
             return clock.elapsed() < budget
 
     model.learn(total_timesteps=max_throws or 10**9, callback=Budget())
     if curve[-1]["throws"] != model.num_timesteps:
         curve.append(measure())
+        said()
     env.close()
     hyper = {
         "learning_rate": model.learning_rate, "batch_size": model.batch_size, "buffer_size": model.buffer_size,
@@ -277,10 +376,11 @@ def run_sb3(
         "train_freq": model.train_freq.frequency, "gradient_steps": model.gradient_steps,
         "ent_coef": str(model.ent_coef), "target_entropy": float(model.target_entropy),
         "net_arch": list(config.sac.hidden), "torch_threads": torch.get_num_threads(),
+        "observation": list(env.observation_space.shape),
     }  # fmt: skip
     return {
-        "curve": curve, "setup_s": setup, "train_s": curve[-1]["seconds"] - setup, "evaluate_s": eval_seconds,
-        "throws": int(model.num_timesteps), "settings": hyper,
+        "curve": curve, "final": curve[-1], "setup_s": setup, "train_s": curve[-1]["seconds"] - setup,
+        "evaluate_s": eval_seconds, "throws": int(model.num_timesteps), "settings": hyper,
     }  # fmt: skip
 
 
@@ -299,44 +399,64 @@ def brax_settings(config: TrainConfig, evals: int) -> dict:
 
 
 def run_brax(
-    config: TrainConfig, evaluation: Evaluation, budget: float, eval_every: float, max_throws=None, say=print, evals=12
+    config: TrainConfig,
+    sets: list[EvalSet],
+    budget: float,
+    eval_every: float,
+    max_throws: int | None = None,
+    say: Callable = print,
+    vae: vae_lib.VAEState | None = None,
+    evals: int = 12,
 ) -> dict:
-    """Brax's SAC (``brax.training.agents.sac``) on ``ppt.envs.brax_env.BraxEnv`` for the run's throws
-    (or ``max_throws``): Brax's loop cannot stop on a clock, so ``budget`` and ``eval_every`` do not
-    apply; its ``evals`` evaluations (Brax's evaluator, deterministic, ``eval_episodes`` throws on the
-    unseen planes of ``eval_seed`` at random targets) make the curve, on the clock less their time.
-    The final policy is also scored on exactly ppt's evaluation (``final_exact``)."""
+    """Brax's SAC (``brax.training.agents.sac``) on ``ppt.envs.brax_env.BraxEnv`` with the frozen
+    ``vae`` for the run's throws (or ``max_throws``): Brax's loop cannot stop on a clock, so
+    ``budget`` and ``eval_every`` do not apply. Its ``evals`` evaluations (Brax's evaluator,
+    deterministic, ``eval_episodes`` episodes on the unseen planes of the first set at random
+    targets, the miss averaged over an episode's throws) make the curve, on the clock less their
+    time. Brax resets its environments before it evaluates, so a one-step episode's throw there sees
+    no previous throw. The final policy is scored on ppt's evaluation (``final``)."""
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as brax_sac
 
     from ppt.envs.brax_env import BraxEnv
 
     if max_throws is not None:
-        config = dataclasses.replace(config, episodes=min(config.episodes, max_throws))
+        config = dataclasses.replace(config, episodes=min(config.episodes, max(1, max_throws // config.episode_throws)))
     clock = Stopwatch()
     settings = brax_settings(config, evals)
     keywords = {k: v for k, v in settings.items() if k != "hidden_layer_sizes"}
     networks = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=settings["hidden_layer_sizes"])
-    train_env, eval_env = BraxEnv("onestep", config), BraxEnv("onestep", config, planes="unseen")
+    first = dataclasses.replace(config, eval_seed=sets[0].eval_seed)
+    train_env = BraxEnv(config.setting, config, vae_state=vae)
+    eval_env = BraxEnv(config.setting, first, planes="unseen", vae_state=vae)
     curve = []
 
     def progress(step: int, metrics) -> None:
         seconds = clock.elapsed() - float(metrics.get("eval/walltime", 0.0))
         updates = max(0, step - config.learning_starts) // config.envs * config.gradient_steps
-        miss, std = float(metrics["eval/episode_miss"]), float(metrics.get("eval/episode_miss_std", np.nan))
+        per_throw = 1 / config.episode_throws  # Brax sums a metric over an episode's steps
+        miss = float(metrics["eval/episode_miss"]) * per_throw
+        std = float(metrics.get("eval/episode_miss_std", np.nan)) * per_throw
         curve.append({"seconds": seconds, "throws": int(step), "gradient_steps": int(updates),
                       "miss_mean": miss, "miss_std": std})  # fmt: skip
-        say(f"brax: {seconds:.1f} s, {step} throws, miss {miss:.3f} m")
+        say(f"brax seed {config.seed}: {seconds:.1f} s, {step} throws, miss {miss:.3f} m")
 
     make_policy, params, _ = brax_sac.train(
         train_env, eval_env=eval_env, network_factory=networks, progress_fn=progress, **keywords
     )
-    actions, _ = make_policy(params, deterministic=True)(jnp.asarray(evaluation.observations), jax.random.PRNGKey(0))
-    misses = evaluation.misses(np.asarray(actions))
+    policy, key = jax.jit(make_policy(params, deterministic=True)), jax.random.PRNGKey(0)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return np.asarray(policy(jnp.asarray(obs), key)[0])
+
+    final = scores({s.eval_seed: policy_misses(config, s, vae, act) for s in sets})
     return {
-        "curve": curve, "throws": config.throws, "settings": {**settings, "hidden_layer_sizes": list(config.sac.hidden)},
-        "final_exact": {"miss_mean": float(misses.mean()), "miss_std": float(misses.std())},
-        "curve_evaluator": "brax's: deterministic policy, the unseen planes of eval_seed at random targets",
+        "curve": curve, "final": final, "throws": config.throws,
+        "settings": {**settings, "hidden_layer_sizes": list(config.sac.hidden)},
+        "curve_evaluator": (
+            "brax's: deterministic policy, the unseen planes of the first set at random targets, environments "
+            "reset before each episode, the miss averaged over an episode's throws"
+        ),
     }  # fmt: skip
 
 
@@ -355,30 +475,52 @@ def _cpuinfo() -> list[str]:
 
 
 def table(result: dict) -> str:
-    """The markdown table of each learner's end and its time to each threshold."""
-    names = list(result["thresholds"])
-    head = "| learner | throws | clock s | final miss (m) | " + " | ".join(f"time to {n} (s, throws)" for n in names)
-    rows = [head + " |", "| --- | ---: | ---: | ---: |" + " ---: |" * len(names)]
-    for name, run in result["learners"].items():
-        last = run["curve"][-1]
-        cells = [f"{r['seconds']:.0f} s, {r['throws']}" if r else "not reached" for r in run["reached"].values()]
+    """The markdown table of each learner's final miss over its seeds and its median time to each threshold."""
+    head = "| learner | seeds | final miss, last throw (m) | per throw (m) | "
+    head += " | ".join(f"time to {t} m (median s, throws; seeds)" for t in THRESHOLDS.values())
+    rows = [head + " |", "| --- | ---: | ---: | --- |" + " ---: |" * len(THRESHOLDS)]
+    for name, entry in result["learners"].items():
+        s = entry["summary"]
+        cells = [
+            f"{r['median_seconds']:.0f} s, {r['median_throws']:.0f}; {r['seeds_reached']}/{len(s['seeds'])}"
+            if r["median_seconds"] is not None
+            else f"not reached; {r['seeds_reached']}/{len(s['seeds'])}"
+            for r in s["reached"].values()
+        ]
+        final = s["final"]
         rows.append(
-            f"| {name} | {last['throws']} | {last['seconds']:.0f} | {last['miss_mean']:.3f} | {' | '.join(cells)} |"
+            f"| {name} | {len(s['seeds'])} | {final['miss_mean']:.3f} +- {final['miss_std_over_seeds']:.3f} | "
+            f"{', '.join(f'{m:.3f}' for m in final['per_throw'])} | {' | '.join(cells)} |"
         )
-    return "\n".join(rows)
+    best = [
+        f"best launch on set {seed} ({b['search']} search): {b['miss_mean']:.3f} m (last throw)"
+        for seed, b in result.get("best_launch", {}).items()
+    ]
+    return "\n".join([*rows, *([""] + best if best else [])])
+
+
+def distinct(values: list[int], flag: str) -> list[int]:
+    if len(set(values)) < len(values):
+        raise ConfigError(f"{flag} must be distinct, got {values}")
+    return values
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("overrides", nargs="*", help="config overrides key=value (python -m ppt.train --help lists them)")
-    p.add_argument("--preset", choices=tuple(PRESETS), default="cpu", help="ppt's preset (tiny: for tests)")
-    p.add_argument("--learners", nargs="+", choices=LEARNERS, default=list(LEARNERS), help="which to run, in order")
-    p.add_argument("--budget-seconds", type=float, default=540.0, help="wall time per learner (its clock)")
+    p.add_argument("--setting", choices=SETTINGS, default="onestep", help="or setting=...; sizes follow the last")
+    p.add_argument("--preset", choices=("auto", *PRESETS), default="auto", help="auto: fast with a GPU, cpu without")
+    p.add_argument("--learners", nargs="+", choices=LEARNERS, default=["ppt", "sb3"], help="which to run, in order")
+    p.add_argument("--seeds", type=int, nargs="+", help="training seeds, one after another (default: seed)")
+    p.add_argument("--eval-seeds", type=int, nargs="+", help="sets of unseen planes (default: eval_seed)")
+    p.add_argument("--vae-checkpoint", type=Path, help="the VAE frozen in sb3's and brax's environment (OUT/vae)")
+    p.add_argument("--budget-seconds", type=float, default=540.0, help="wall time per learner and seed (its clock)")
     p.add_argument("--max-throws", type=int, help="also stop each learner once it has thrown this many planes")
     p.add_argument("--eval-every-seconds", type=float, default=20.0, help="clock seconds between evaluations")
-    p.add_argument("--torch-threads", type=int, default=1, help="SB3's torch threads (see docs/baselines.md)")
+    p.add_argument("--torch-threads", type=int, default=os.cpu_count(), help="SB3's torch threads (one per core)")
     p.add_argument("--brax-evals", type=int, default=12, help="Brax's evaluations over its run (its curve)")
-    p.add_argument("--search", choices=list(SEARCHES), default="cheap", help="the best launch on the same throws")
+    p.add_argument("--search", choices=list(SEARCHES), default="cheap", help="the best launch on the same episodes")
+    p.add_argument("--best-launch-cache", type=Path, help="share best-launch searches (experiments/results.py's)")
     p.add_argument("--json", type=Path, help="write everything here")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
@@ -391,13 +533,14 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--brax-evals must be >= 2 (a start and an end), got {args.brax_evals}")
         if args.max_throws is not None and args.max_throws < 1:
             raise ConfigError(f"--max-throws must be >= 1, got {args.max_throws}")
-        config = configure(args.preset, "onestep", ["history=0", *args.overrides, *overrides])
-        check_config(config)
-        if "brax" in args.learners and config.learning_starts >= config.throws:
-            raise ConfigError(
-                f"Brax's SAC needs more throws ({config.throws}) than learning_starts ({config.learning_starts})"
-            )
-    except ConfigError as err:
+        config = configure(args.preset, args.setting, [*args.overrides, *overrides])
+        seeds = distinct(args.seeds or [config.seed], "--seeds")
+        eval_seeds = distinct(args.eval_seeds or [config.eval_seed], "--eval-seeds")
+        check_config(config, args.learners, args.vae_checkpoint)
+        frozen = None
+        if args.vae_checkpoint is not None and any(name in FLAT_STATE for name in args.learners):
+            frozen = load_vae(dataclasses.replace(config, vae_checkpoint=str(args.vae_checkpoint)))
+    except (ConfigError, checkpoint.CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if "sb3" in args.learners:
@@ -407,37 +550,44 @@ def main(argv: list[str] | None = None) -> int:
             print("error: the sb3 learner needs stable-baselines3: pip install -e '.[baselines]'", file=sys.stderr)
             return 2
     started = time.perf_counter()
-    unseen = unseen_fleet(config)
-    evaluation = Evaluation(config, unseen)
+    sets = evaluation_sets(config, eval_seeds)
     result = {
         "config": to_dict(config), "preset": args.preset, "command": ["experiments/baselines.py", *(argv or sys.argv[1:])],
-        "budget_seconds": args.budget_seconds, "max_throws": args.max_throws,
-        "eval_every_seconds": args.eval_every_seconds,
+        "seeds": seeds, "budget_seconds": args.budget_seconds, "max_throws": args.max_throws,
+        "eval_every_seconds": args.eval_every_seconds, "thresholds": THRESHOLDS,
+        "vae_checkpoint": None if args.vae_checkpoint is None else str(args.vae_checkpoint),
         "date": time.strftime("%Y-%m-%d"), "device": device(), "versions": versions(BASELINE_PACKAGES),
-        "evaluation": {"eval_seed": config.eval_seed, "planes": unseen.num_designs, "episodes": evaluation.episodes},
+        "evaluation": {"eval_seeds": eval_seeds, "planes": config.eval_designs, "episodes": config.eval_episodes,
+                       "throws_per_episode": config.history + 1},
         "learners": {},
     }  # fmt: skip
-    if args.search != "none":
-        best = best_launch_misses(config, unseen, evaluation.rng, SEARCHES[args.search])[:, -1]
-        result["best_launch"] = {"search": args.search, "miss_mean": float(best.mean()), "miss_std": float(best.std())}
-        print(f"best launch on the same unseen planes and targets ({args.search} search): {best.mean():.3f} m")
+    if SEARCHES[args.search] is not None:
+        result["best_launch"] = {}
+        for s in sets:
+            c = dataclasses.replace(config, eval_seed=s.eval_seed)
+            best = best_launch_misses(c, s.fleet, s.rng, SEARCHES[args.search], args.best_launch_cache)
+            result["best_launch"][str(s.eval_seed)] = {"search": args.search, **scores({s.eval_seed: best})}
+            print(f"best launch on set {s.eval_seed} ({args.search} search): {best[:, -1].mean():.3f} m (last throw)")
     runners = {"ppt": run_ppt, "sb3": run_sb3, "brax": run_brax}
-    for name in args.learners:
-        extra = {"sb3": {"torch_threads": args.torch_threads}, "brax": {"evals": args.brax_evals}}.get(name, {})
-        load = os.getloadavg()
-        run = runners[name](config, evaluation, args.budget_seconds, args.eval_every_seconds, args.max_throws, **extra)
-        run["load_average_before_after"] = [load[0], os.getloadavg()[0]]  # 1-minute: other processes on the cores
-        result["learners"][name] = run
-    thresholds = dict(PAPER_MISS)
-    if "ppt" in result["learners"]:
-        thresholds["ppt_final"] = result["learners"]["ppt"]["curve"][-1]["miss_mean"]
-    result["thresholds"] = thresholds
-    for run in result["learners"].values():
-        run["reached"] = {name: reached(run["curve"], value) for name, value in thresholds.items()}
-    result["seconds"] = time.perf_counter() - started
+    extras = {
+        "sb3": {"vae": frozen, "torch_threads": args.torch_threads},
+        "brax": {"vae": frozen, "evals": args.brax_evals},
+    }
+    runs = {name: [] for name in args.learners}
+    for seed in seeds:
+        seeded = dataclasses.replace(config, seed=seed)
+        for name in args.learners:
+            load = os.getloadavg()
+            run = runners[name](
+                seeded, sets, args.budget_seconds, args.eval_every_seconds, args.max_throws, **extras.get(name, {})
+            )
+            run["seed"], run["load_average_before_after"] = seed, [load[0], os.getloadavg()[0]]  # other processes
+            runs[name].append(run)
+            result["learners"][name] = {"runs": runs[name], "summary": summarize(runs[name])}
+            result["seconds"] = time.perf_counter() - started
+            if args.json:
+                write_json(args.json, result)
     print(table(result))
-    if args.json:
-        write_json(args.json, result)
     return 0
 
 

@@ -25,10 +25,10 @@ from ppt import checkpoint
 from ppt.envs import core
 from ppt.learn import observation, task, updates
 from ppt.learn import replay as rb
-from ppt.learn import vae as vae_lib
 from ppt.learn.vae import VAEConfig
 from ppt.sim.model import PhysicsConfig
 from ppt.sim.throw import FlightConfig, launch_from_action
+from tests.helpers import random_vae
 
 TINY = {
     "designs": 3, "history": 2, "flight": FlightConfig(max_time=1.0, record_points=8),
@@ -40,16 +40,8 @@ pytestmark = pytest.mark.filterwarnings("ignore:JAXopt is no longer maintained:D
 
 @pytest.fixture(scope="module")
 def vae_path(tmp_path_factory):
-    """A tiny untrained VAE, saved as experiments/pretrain_vae.py saves one: the tests need its encoder,
-    not its skill. Its weights are drawn with NumPy (``vae.init``'s initializer takes seconds to compile)."""
-    points = jnp.zeros((1, 8, 10))
-    like = jax.eval_shape(
-        functools.partial(vae_lib.init, config=TINY["vae"]), jax.random.PRNGKey(0), points, points[..., 0] > 0
-    )
-    rng = np.random.default_rng(0)
-    draw = lambda x: rng.normal(0.0, 0.3, x.shape) if x.dtype.kind == "f" else np.zeros(x.shape)  # noqa: E731
-    state = jax.tree.map(lambda x: jnp.asarray(draw(x), x.dtype), like)
-    state = state.replace(normalizer=vae_lib.Normalizer(jnp.zeros(10), jnp.ones(10)))
+    """A tiny untrained VAE (``random_vae``), saved as experiments/pretrain_vae.py saves one."""
+    state = random_vae(TINY["vae"], TINY["flight"].record_points)
     return str(checkpoint.save(tmp_path_factory.mktemp("vae") / "vae", state))
 
 
