@@ -58,7 +58,7 @@ CPU_SIZES = ["episodes=32"]  # on top of the tiny preset: a few rounds of traini
 # the default learner at the tiny preset's sizes, for the learner study on a CPU
 TINY_LEARNER = [
     "identity=vae+estimate", "designs=3", "relabel=0.9", "action_frame=target", "critic=miss", "bank_share=0.25",
-    "refine_steps=2", "residual_width=0.25", "fit_steps=2", "fit_prior=10", "estimator.designs=8", "estimator.throws=6", "estimator.histories=8", "estimator.pretrain=2",
+    "planner.refine_steps=2", "planner.residual_width=0.25", "planner.fit_steps=2", "planner.fit_prior=10", "estimator.designs=8", "estimator.throws=6", "estimator.histories=8", "estimator.pretrain=2",
 ]  # fmt: skip
 REFERENCES = {
     "parts": "all", "history": "n_0", "identity": "vae", "kl": "beta_1", "designs": "store_10", "learner": "default",
@@ -71,14 +71,14 @@ def without_plane(config: TrainConfig, identity: str) -> list[str]:
     if identity in ESTIMATED_IDENTITIES:
         return [f"identity={identity}"]
     off = ["bank_share=0"] if config.bank_share else []
-    if config.fit_steps and identity not in FITTED_IDENTITIES:
-        off.append("fit_steps=0")
+    if config.planner.fit_steps and identity not in FITTED_IDENTITIES:
+        off.append("planner.fit_steps=0")
     return [f"identity={identity}", *off]
 
 
 def learner_variants(config: TrainConfig) -> dict[str, list[str]]:
     """The default learner and each of its parts switched off (``docs/method.md``)."""
-    planning_off = ["refine_steps=0", "residual_width=0", "fit_steps=0"]
+    planning_off = ["planner.refine_steps=0", "planner.residual_width=0", "planner.fit_steps=0"]
     return {
         "default": [],
         "no_latents": ["identity=estimate"],
@@ -86,8 +86,8 @@ def learner_variants(config: TrainConfig) -> dict[str, list[str]]:
         "no_bank_rows": ["bank_share=0"],
         "no_relabel": ["relabel=0"],
         "world_frame": ["action_frame=world"],
-        "no_fit": ["fit_steps=0"],
-        "no_correction": ["residual_width=0"],
+        "no_fit": ["planner.fit_steps=0"],
+        "no_correction": ["planner.residual_width=0"],
         "no_refinement": planning_off,
         "critics_of_q": ["critic=reward", "bank_share=0", *planning_off],
         "store_10": ["designs=10"],

@@ -51,6 +51,7 @@ import argparse
 import contextlib
 import dataclasses
 import functools
+import json
 import math
 import os
 import platform
@@ -65,7 +66,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ppt import checkpoint, oracle
-from ppt.config import PRESETS, configure, split_overrides, to_dict
+from ppt.config import PRESETS, configure, override, split_overrides, to_dict
 from ppt.envs import core
 from ppt.host import best_launch_misses, build_fleets, compiled_chunk, load_vae, practice_source, run_keys, unseen_fleet
 from ppt.learn import learner
@@ -106,7 +107,7 @@ class Stopwatch:
 
 
 class EvalSet(NamedTuple):
-    """One set of unseen planes (``eval_seed``) and the episodes ppt's evaluation throws on it."""
+    """One set of unseen planes (``evaluation.seed``) and the episodes ppt's evaluation throws on it."""
 
     eval_seed: int
     fleet: Fleet
@@ -118,7 +119,7 @@ def evaluation_sets(config: TrainConfig, eval_seeds: list[int]) -> list[EvalSet]
     """The unseen planes and episodes of each eval seed, as ``python -m ppt.train`` evaluates on them."""
     sets = []
     for seed in eval_seeds:
-        c = dataclasses.replace(config, eval_seed=seed)
+        c = override(config, [f"evaluation.seed={seed}"])
         fleet, rng = unseen_fleet(c), run_keys(c).evaluation
         sets.append(EvalSet(seed, fleet, rng, core.commit(evaluation_tasks(c, fleet.num_designs, rng))))
     return sets
@@ -390,7 +391,7 @@ def brax_settings(config: TrainConfig, evals: int) -> dict:
     starts at 1 and learns at 3e-4, and its target entropy -|A|/2 are Brax's own)."""
     return {
         "num_timesteps": config.throws, "episode_length": config.episode_throws, "num_envs": config.envs,
-        "num_eval_envs": config.eval_episodes, "deterministic_eval": True, "num_evals": evals,
+        "num_eval_envs": config.evaluation.episodes, "deterministic_eval": True, "num_evals": evals,
         "learning_rate": config.sac.learning_rate, "discounting": config.sac.gamma, "tau": config.sac.tau,
         "batch_size": config.sac.batch_size, "grad_updates_per_step": config.gradient_steps,
         "min_replay_size": config.learning_starts, "max_replay_size": min(config.buffer_size, config.throws),
@@ -411,7 +412,7 @@ def run_brax(
     """Brax's SAC (``brax.training.agents.sac``) on ``ppt.envs.brax_env.BraxEnv`` with the frozen
     ``vae`` for the run's throws (or ``max_throws``): Brax's loop cannot stop on a clock, so
     ``budget`` and ``eval_every`` do not apply. Its ``evals`` evaluations (Brax's evaluator,
-    deterministic, ``eval_episodes`` episodes on the unseen planes of the first set at random
+    deterministic, ``evaluation.episodes`` episodes on the unseen planes of the first set at random
     targets, the miss averaged over an episode's throws) make the curve, on the clock less their
     time. Brax resets its environments before it evaluates, so a one-step episode's throw there sees
     no previous throw. The final policy is scored on ppt's evaluation (``final``)."""
@@ -426,7 +427,7 @@ def run_brax(
     settings = brax_settings(config, evals)
     keywords = {k: v for k, v in settings.items() if k != "hidden_layer_sizes"}
     networks = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=settings["hidden_layer_sizes"])
-    first = dataclasses.replace(config, eval_seed=sets[0].eval_seed)
+    first = override(config, [f"evaluation.seed={sets[0].eval_seed}"])
     train_env = BraxEnv(config.setting, config, vae_state=vae)
     eval_env = BraxEnv(config.setting, first, planes="unseen", vae_state=vae)
     curve = []
@@ -505,6 +506,40 @@ def distinct(values: list[int], flag: str) -> list[int]:
     return values
 
 
+def figures(results: list[dict], folder: Path) -> list[Path]:
+    """Each learner's curves of ``results`` (this program's JSONs), the last throw's mean miss over the
+    sets against its clock and against its throws, one line per seed, the paper's n = 5 miss and each
+    set's best launch (where searched) beside: two PNGs in ``folder``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    colours = dict(zip(LEARNERS, ("tab:blue", "tab:orange", "tab:green")))
+    paths = []
+    for axis, label, name in (("seconds", "clock (s)", "miss_against_seconds.png"),
+                              ("throws", "throws", "miss_against_throws.png")):  # fmt: skip
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for result in results:
+            for learner_name, entry in result["learners"].items():
+                for i, run in enumerate(entry["runs"]):
+                    x = [p[axis] for p in run["curve"]]
+                    y = [p["miss_mean"] for p in run["curve"]]
+                    label_ = f"{learner_name} ({len(entry['runs'])} seeds)" if i == 0 else None
+                    ax.plot(x, y, ".-", color=colours.get(learner_name), alpha=0.7, label=label_)
+        ax.axhline(THRESHOLDS["paper_n5"], color="k", ls=":", label="paper, one-step n = 5")
+        ax.set_yscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("mean miss of the last throw, unseen sets (m)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(folder / name)
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+    return paths
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("overrides", nargs="*", help="config overrides key=value (python -m ppt.train --help lists them)")
@@ -512,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", choices=("auto", *PRESETS), default="auto", help="auto: fast with a GPU, cpu without")
     p.add_argument("--learners", nargs="+", choices=LEARNERS, default=["ppt", "sb3"], help="which to run, in order")
     p.add_argument("--seeds", type=int, nargs="+", help="training seeds, one after another (default: seed)")
-    p.add_argument("--eval-seeds", type=int, nargs="+", help="sets of unseen planes (default: eval_seed)")
+    p.add_argument("--eval-seeds", type=int, nargs="+", help="sets of unseen planes (default: evaluation.seed)")
     p.add_argument("--vae-checkpoint", type=Path, help="the VAE frozen in sb3's and brax's environment (OUT/vae)")
     p.add_argument("--budget-seconds", type=float, default=540.0, help="wall time per learner and seed (its clock)")
     p.add_argument("--max-throws", type=int, help="also stop each learner once it has thrown this many planes")
@@ -522,8 +557,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--search", choices=list(SEARCHES), default="cheap", help="the best launch on the same episodes")
     p.add_argument("--best-launch-cache", type=Path, help="share best-launch searches (experiments/results.py's)")
     p.add_argument("--json", type=Path, help="write everything here")
+    p.add_argument("--from-json", type=Path, nargs="+", help="run nothing: draw --figures from these JSONs")
+    p.add_argument("--figures", type=Path, help="a folder for the figures (miss against clock and throws)")
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
+    if args.from_json:
+        results = [json.loads(path.read_text()) for path in args.from_json]
+        for path in figures(results, args.figures) if args.figures else []:
+            print(f"wrote {path}")
+        return 0
     try:
         if args.budget_seconds <= 0 or args.eval_every_seconds <= 0:
             raise ConfigError("--budget-seconds and --eval-every-seconds must be > 0")
@@ -535,7 +577,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--max-throws must be >= 1, got {args.max_throws}")
         config = configure(args.preset, args.setting, [*args.overrides, *overrides])
         seeds = distinct(args.seeds or [config.seed], "--seeds")
-        eval_seeds = distinct(args.eval_seeds or [config.eval_seed], "--eval-seeds")
+        eval_seeds = distinct(args.eval_seeds or [config.evaluation.seed], "--eval-seeds")
         check_config(config, args.learners, args.vae_checkpoint)
         frozen = None
         if args.vae_checkpoint is not None and any(name in FLAT_STATE for name in args.learners):
@@ -557,14 +599,14 @@ def main(argv: list[str] | None = None) -> int:
         "eval_every_seconds": args.eval_every_seconds, "thresholds": THRESHOLDS,
         "vae_checkpoint": None if args.vae_checkpoint is None else str(args.vae_checkpoint),
         "date": time.strftime("%Y-%m-%d"), "device": device(), "versions": versions(BASELINE_PACKAGES),
-        "evaluation": {"eval_seeds": eval_seeds, "planes": config.eval_designs, "episodes": config.eval_episodes,
+        "evaluation": {"eval_seeds": eval_seeds, "planes": config.evaluation.designs, "episodes": config.evaluation.episodes,
                        "throws_per_episode": config.history + 1},
         "learners": {},
     }  # fmt: skip
     if SEARCHES[args.search] is not None:
         result["best_launch"] = {}
         for s in sets:
-            c = dataclasses.replace(config, eval_seed=s.eval_seed)
+            c = override(config, [f"evaluation.seed={s.eval_seed}"])
             best = best_launch_misses(c, s.fleet, s.rng, SEARCHES[args.search], args.best_launch_cache)
             result["best_launch"][str(s.eval_seed)] = {"search": args.search, **scores({s.eval_seed: best})}
             print(f"best launch on set {s.eval_seed} ({args.search} search): {best[:, -1].mean():.3f} m (last throw)")

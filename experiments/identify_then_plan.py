@@ -5,7 +5,7 @@
 
 Every accuracy figure in ppt is read against the best launch, which knows the plane exactly; an
 agent knows it only from its previous throws. This program plays the controls engineer: on the
-unseen planes and episodes of each ``eval_seed`` (``ppt.learn.evaluation.evaluation_tasks``, the
+unseen planes and episodes of each ``--eval-seeds`` (as ``evaluation.seed``; ``ppt.learn.evaluation.evaluation_tasks``, the
 episodes ``experiments/results.py`` scores, their first ``--episodes``), throw k of an episode
 (k = 0..history) fits the plane's design to the episode's k previous throws (``ppt.identify``,
 through the simulator), searches the best launch on the fitted plane (``ppt.oracle.best_launch``)
@@ -74,7 +74,7 @@ _PROGRAMS: dict = {}
 
 def _program(kind: str, config, *parts, make):
     """One jitted program per kind and setting, shared by every set and condition: sets differ in
-    ``eval_seed`` alone, which no program reads (the key holds what they do read)."""
+    ``evaluation.seed`` alone, which no program reads (the key holds what they do read)."""
     key = (kind, repr((config.flight, config.task.bounds, config.ranges)), *map(repr, parts))
     if key not in _PROGRAMS:
         _PROGRAMS[key] = make()
@@ -316,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     }  # fmt: skip
     started = time.perf_counter()
     for seed in args.eval_seeds:
-        config = configure(args.preset, "multistep", [*overrides, f"eval_seed={seed}"])
+        config = configure(args.preset, "multistep", [*overrides, f"evaluation.seed={seed}"])
         result["config"] = to_dict(config)
         unseen = unseen_fleet(config)
         template = template_fleet()

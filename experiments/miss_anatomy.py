@@ -6,7 +6,7 @@
 
 Trains one seed (``experiments/sweep.py``'s program), evaluates it as ``experiments/results.py``
 does (the most complete of ``record.evaluations_of``: the refinement, correction and fit
-given) on each ``eval_seed``'s unseen planes, and searches the best launch (``ppt.oracle``) for exactly the last throws of those
+given) on each ``--eval-seeds``' unseen planes (``evaluation.seed``), and searches the best launch (``ppt.oracle``) for exactly the last throws of those
 episodes, the throws with the full history. Pooled over the sets, it writes per episode-level
 split the agent's and the best launch's mean miss: by the target's horizontal distance from the
 launch, the share of the excess (agent less best launch) the worst episodes hold, and the
@@ -20,7 +20,6 @@ agent beats the best launch on some targets, a split's share may pass 1.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import sys
 import time
@@ -28,12 +27,12 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from record import REACH, evaluations_of
+from record import REACH, evaluations_of, planned
 from results import SEARCHES, add_evaluation_options
 from sweep import run_sweep
 
 from ppt import oracle
-from ppt.config import PRESETS, configure, split_overrides, to_dict
+from ppt.config import PRESETS, configure, override, split_overrides, to_dict
 from ppt.host import run_keys, stage, unseen_fleet
 from ppt.learn import evaluation
 from ppt.learn.config import SETTINGS, ConfigError
@@ -90,7 +89,7 @@ def anatomy(agent: np.ndarray, best: np.ndarray, radius: np.ndarray, agent_launc
 
 
 def last_throws(config, state, search: oracle.SearchConfig) -> dict:
-    """The agent's and the best launch's last throws on ``config.eval_seed``'s unseen planes."""
+    """The agent's and the best launch's last throws on ``config.evaluation.seed``'s unseen planes."""
     unseen = unseen_fleet(config)
     tasks = evaluation.evaluation_tasks(config, unseen.num_designs, run_keys(config).evaluation)
     rewards, flights, _ = jax.jit(functools.partial(evaluation.evaluation_flights, config=config))(state, unseen, tasks)
@@ -124,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = configure(args.preset, args.setting, args.overrides + overrides)
         evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
-        evaluated = dataclasses.replace(config, **(list(evaluations.values())[-1] if evaluations else {}))
+        evaluated = planned(config, list(evaluations.values())[-1] if evaluations else {})
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -137,8 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     state = jax.tree.map(lambda x: x[0], states)
     sets = []
     for eval_seed in args.eval_seeds:
-        with stage(f"the last throws on the unseen planes of eval_seed={eval_seed}, with their best launches"):
-            sets.append(last_throws(dataclasses.replace(evaluated, eval_seed=eval_seed), state, SEARCHES[args.search]))
+        with stage(f"the last throws on the unseen planes of evaluation.seed={eval_seed}, with their best launches"):
+            on_set = override(evaluated, [f"evaluation.seed={eval_seed}"])
+            sets.append(last_throws(on_set, state, SEARCHES[args.search]))
     pooled = {k: np.concatenate([s[k] for s in sets]) for k in sets[0]}
     result = {
         **anatomy(**pooled),

@@ -67,11 +67,11 @@ SEARCHES = {"cheap": oracle.CHEAP, "medium": oracle.MEDIUM, "thorough": oracle.T
 # planes a step with 32 gradient steps, so 5,000 iterations are about 5,000 gradient steps of batch
 # 256 each, as the paper's one step per throw gave; the CPU's do the same at 16 a step.
 SIZES = {
-    "fast": (130, 5000, ["envs=32", "gradient_steps=32", "learning_starts=256", "log_every=8", "eval_every=5",
-                         "eval_episodes=300"]),
-    "paper": (130, 5000, ["eval_episodes=300"]),  # one plane and one gradient step per throw: slow
-    "cpu": (16, 1024, ["envs=16", "gradient_steps=16", "learning_starts=128", "log_every=8", "eval_every=2",
-                       "eval_episodes=48"]),
+    "fast": (130, 5000, ["envs=32", "gradient_steps=32", "learning_starts=256", "log_every=8",
+                         "evaluation.every=5", "evaluation.episodes=300"]),
+    "paper": (130, 5000, ["evaluation.episodes=300"]),  # one plane and one gradient step per throw: slow
+    "cpu": (16, 1024, ["envs=16", "gradient_steps=16", "learning_starts=128", "log_every=8",
+                       "evaluation.every=2", "evaluation.episodes=48"]),
     "tiny": (3, 8, []),
 }  # fmt: skip
 PAPER_DESIGNS, PAPER_ITERATIONS = 130, 5000
@@ -82,7 +82,7 @@ PARAMETERS = ("B z (mean)", "C z (mean)", "C z - B z (mean)")
 
 def agent_config(preset: str, iterations: int, overrides: list[str]) -> TrainConfig:
     """One agent's config: the preset with the search's sizes, then the command line's overrides."""
-    fixed = ["setting=onestep", "designs=1", "history=0", "eval_designs=1", "design_filter=0",
+    fixed = ["setting=onestep", "designs=1", "history=0", "evaluation.designs=1", "design_filter=0",
              f"ranges.wing_tip_z={REPORT_WING_TIP_Z}", f"ranges.winglet_z={REPORT_WINGLET_Z}"]  # fmt: skip
     config = configure(preset, "onestep", [*fixed, *SIZES[preset][2], f"episodes={iterations}", *overrides])
     if config.designs != 1 or config.setting != "onestep" or config.design_filter:

@@ -8,21 +8,27 @@ A record (``record``; every miss in metres, every per-throw list one value per t
 - ``seeds``: the training seeds; ``search``: the best-launch search its sets ran ("none": none);
 - ``sets``: per unseen-plane set, the policy's launches as configured (``scores``, with the set's
   ``eval_seed``, and the best launch's misses beside the agent's where searched);
-- ``evaluations``: the same agents' launches under other config changes, by name
-  (``evaluations_of``): ``{"changes": {...}, "sets": [...]}``, each set as in ``sets``;
+- ``evaluations``: the same agents' launches under other planners, by name (``evaluations_of``):
+  ``{"changes": {...}, "sets": [...]}``, the changes to the planner's fields (``planned``), each
+  set as in ``sets``;
 - ``train``: the training planes in the run's last periodic evaluation (``scores``);
 - ``train_seconds``, ``seconds``, ``config``, ``versions``, ``device`` (``device_of``).
+
+A set's ``eval_seed`` is the ``evaluation.seed`` its unseen planes were drawn with; a config
+recorded before keys moved into groups reads as today's (``ppt.config.upgrade_config``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from ppt.learn.config import ConfigError
+from ppt.config import upgrade_config
+from ppt.learn.config import ConfigError, TrainConfig
 
 REACH = 0.1  # metres: a target the best launch comes this close to counts as reachable
 
@@ -45,11 +51,11 @@ class SetScores(NamedTuple):
 
 
 def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps: int = 0, fit_prior: float = 1.0):
-    """The evaluations of the same agents beside the policy's launches, by name, each the config
-    changes it makes: ``refined`` (``TrainConfig.refine_steps``, ``critic=miss``), with
+    """The evaluations of the same agents beside the policy's launches, by name, each the planner's
+    fields it changes (``planned``): ``refined`` (``planner.refine_steps``, ``critic=miss``), with
     ``residual_width`` also ``refined_residual`` (corrected by each episode's previous throws,
-    ``TrainConfig.residual_width``), with ``fit_steps`` also ``fitted`` (the refined and corrected
-    launches of states whose plane was fitted to those throws, ``TrainConfig.fit_steps``); the last
+    ``planner.residual_width``), with ``fit_steps`` also ``fitted`` (the refined and corrected
+    launches of states whose plane was fitted to those throws, ``planner.fit_steps``); the last
     is the most complete. A correction or fit without refinement is a ConfigError."""
     if (residual_width or fit_steps) and not refine_steps:
         raise ConfigError("--residual-width and --fit-steps evaluate refined launches: they need --refine-steps")
@@ -63,6 +69,12 @@ def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps
             "refine_steps": refine_steps, "residual_width": residual_width, "fit_steps": fit_steps, "fit_prior": fit_prior
         }  # fmt: skip
     return evaluations
+
+
+def planned(config: TrainConfig, changes: dict) -> TrainConfig:
+    """``config`` under one evaluation's ``changes`` (``evaluations_of``): they name the planner's
+    fields, which a record wrote as the config's own keys before the planner was a group."""
+    return dataclasses.replace(config, planner=dataclasses.replace(config.planner, **changes))
 
 
 def reach_split(miss: np.ndarray, best: np.ndarray, reach: float = REACH) -> dict:
@@ -243,16 +255,23 @@ def _old_results(old: dict) -> dict:
     }
 
 
+def _grouped(rec: dict) -> dict:
+    """A record with its config in today's shape (``ppt.config.upgrade_config``); a JSON without a
+    config (no run's record: ``experiments/notebook/paired.py``'s, say) as it is."""
+    return {**rec, "config": upgrade_config(rec["config"])} if "config" in rec else rec
+
+
 def upgrade(data: dict) -> dict:
     """A results, tuning or ablations JSON in the record's shape, whichever shape wrote it: a file
     of variants has each old variant (its ``unseen_seed_means``) read by ``_old_variant``, and a
-    results file without ``evaluations`` by ``_old_results``; a record comes back as it is."""
+    results file without ``evaluations`` by ``_old_results``; every record's config is read into
+    today's groups (``_grouped``); a record of today comes back as it is."""
     if "variants" in data:
         variants = {n: _old_variant(v, data) if "unseen_seed_means" in v else v for n, v in data["variants"].items()}
-        return {**data, "variants": variants}
+        return {**data, "variants": {n: _grouped(v) for n, v in variants.items()}}
     if "sets" in data and "evaluations" not in data:
-        return _old_results(data)
-    return data
+        return _grouped(_old_results(data))
+    return _grouped(data)
 
 
 def load(path: str | Path) -> dict:

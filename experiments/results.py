@@ -4,7 +4,8 @@
         history=5 [--preset P] [--search thorough] [--summary docs/results_summary.json] [--json PATH]
 
 Trains the seeds together (``experiments/sweep.py``'s program), then evaluates every seed's final
-agent on each ``eval_seed``'s unseen planes and targets (``ppt.learn.evaluation.evaluation_tasks``), and
+agent on the unseen planes and targets of each ``--eval-seeds`` (as ``evaluation.seed``;
+``ppt.learn.evaluation.evaluation_tasks``), and
 searches the best launch for exactly those planes, launch points and targets (``ppt.oracle``), so
 what the planes allow and what the agent learned are told apart. The best launch is an achievable
 miss: it bounds the optimum from above (a finer search can only do better); it is not a floor for
@@ -24,7 +25,7 @@ different ``--eval-seeds``, e.g. one cut short and one for the rest) it joins th
 (``join_results``), and ``--json`` writes the joined record.
 ``--best-launch-cache DIR`` lets runs that differ only in their training search each set once.
 ``--refine-steps``, ``--residual-width``, ``--fit-steps``, ``--fit-prior`` (``record.evaluations_of``)
-evaluate the same agents' launches under those changes too (the record's ``evaluations``), and the
+evaluate the same agents' launches under those planners too (the record's ``evaluations``), and the
 summary scores the most complete of them; the JSON is rewritten after every set, so a run cut short
 keeps the sets it finished.
 """
@@ -32,7 +33,6 @@ keeps the sets it finished.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import fcntl
 import functools
 import json
@@ -42,11 +42,11 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from record import REACH, Scored, SetScores, device_of, evaluations_of, headline, load, record
+from record import REACH, Scored, SetScores, device_of, evaluations_of, headline, load, planned, record
 from sweep import Swept, run_sweep
 
 from ppt import oracle
-from ppt.config import PRESETS, configure, preset, split_overrides, to_dict
+from ppt.config import PRESETS, configure, override, preset, split_overrides, to_dict, upgrade_config
 from ppt.host import best_launch_misses, run_keys, stage, unseen_fleet
 from ppt.learn import evaluation
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
@@ -69,9 +69,10 @@ def search_throws(config: TrainConfig, search: oracle.SearchConfig | None) -> in
     gradient step as about three throws."""
     if search is None:
         return 0
-    pairs = config.eval_episodes * config.episode_throws
+    pairs = config.evaluation.episodes * config.episode_throws
     grid = search.grid[0] * search.grid[1] * search.grid[2]
-    return config.eval_designs * grid + pairs * (search.population * search.iterations + 3 * search.gradient_steps)
+    per_pair = search.population * search.iterations + 3 * search.gradient_steps
+    return config.evaluation.designs * grid + pairs * per_pair
 
 
 def _span(count: int, rates: tuple[float, float]) -> str:
@@ -89,7 +90,7 @@ def plan(config: TrainConfig, seeds: list[int], eval_seeds: list[int], search: s
     rates = RATES.get(backend, RATES["cpu"])
     text = (
         f"results: training {len(seeds)} seeds x {config.throws:,} throws ({train:,}; {config.setting}) on {backend}, "
-        f"then on each of {len(eval_seeds)} sets of {config.eval_designs} unseen planes the agents' evaluation"
+        f"then on each of {len(eval_seeds)} sets of {config.evaluation.designs} unseen planes the agents' evaluation"
     )
     if searched:
         text += f" and a {search} best-launch search (about {searched // len(eval_seeds):,} throws a set)"
@@ -111,7 +112,7 @@ def estimates_program(config: TrainConfig):
 
 
 def score(config: TrainConfig, states, fleet: Fleet) -> Scored:
-    """The stacked seeds' agents on ``fleet`` under ``config``, on its ``eval_seed``'s episodes:
+    """The stacked seeds' agents on ``fleet`` under ``config``, on its ``evaluation.seed``'s episodes:
     their misses and, for a state that holds an estimate, the estimate's errors from the same flights."""
     rng = run_keys(config).evaluation
     if config.estimates:
@@ -128,15 +129,13 @@ def evaluate_set(
     search: oracle.SearchConfig | None = None,
     cache: Path | None = None,
 ) -> SetScores:
-    """The unseen planes of ``config.eval_seed``: the agents' launches, the same agents' under each
+    """The unseen planes of ``config.evaluation.seed``: the agents' launches, the same agents' under each
     of ``evaluations`` (``record.evaluations_of``) and, with ``search``, the best launch on the same
     planes, launch points and targets, shared through ``cache`` with other runs on the same episodes
     (``ppt.host.best_launch_misses``)."""
     unseen = unseen_fleet(config)
     best = None if search is None else best_launch_misses(config, unseen, run_keys(config).evaluation, search, cache)
-    others = {
-        name: score(dataclasses.replace(config, **changes), states, unseen) for name, changes in evaluations.items()
-    }
+    others = {name: score(planned(config, changes), states, unseen) for name, changes in evaluations.items()}
     return SetScores(score(config, states, unseen), others, best)
 
 
@@ -179,11 +178,12 @@ def checked_evaluations(args: argparse.Namespace, configs: list[TrainConfig]) ->
     evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
     for config in configs:
         for changes in evaluations.values():
-            dataclasses.replace(config, **changes)
+            planned(config, changes)
     return evaluations
 
 
-RUN_KEYS = ("history", "seed", "eval_seed")  # what a row of the results sets by itself, not a change to the learner
+# What a row of the results sets by itself, not a change to the learner.
+RUN_KEYS = ("history", "seed", "evaluation.seed")
 
 
 def flat_keys(values: dict, prefix: str = "") -> dict:
@@ -197,8 +197,9 @@ def flat_keys(values: dict, prefix: str = "") -> dict:
 def preset_overrides(config: dict) -> tuple[str, list[str]]:
     """The preset closest to a run's recorded config and the ``key=value`` changes the run made to it
     beyond ``RUN_KEYS``, read from the config itself rather than from what the run was asked: a row
-    whose list is empty ran a preset's defaults. Keys that one side lacks (added or removed since) do not count."""
-    flat = flat_keys(config)
+    whose list is empty ran a preset's defaults. Keys that one side lacks (added or removed since) do not count;
+    keys that moved into groups since count under their names now (``ppt.config.upgrade_config``)."""
+    flat = flat_keys(upgrade_config(config))
     best: tuple[str, list[str]] | None = None
     for name in PRESETS:
         base = flat_keys(to_dict(preset(name, config["setting"])))
@@ -354,9 +355,9 @@ def main(argv: list[str] | None = None) -> int:
     swept = run_sweep(config, args.seeds, out)
     train, sets = train_scores(config, swept), {}
     for eval_seed in args.eval_seeds:
-        with stage(f"evaluating on the unseen planes of eval_seed={eval_seed}, with their best launches"):
-            sets[eval_seed] = evaluate_set(dataclasses.replace(config, eval_seed=eval_seed), swept.states, evaluations,
-                                           SEARCHES[args.search], args.best_launch_cache)  # fmt: skip
+        with stage(f"evaluating on the unseen planes of evaluation.seed={eval_seed}, with their best launches"):
+            sets[eval_seed] = evaluate_set(override(config, [f"evaluation.seed={eval_seed}"]), swept.states,
+                                           evaluations, SEARCHES[args.search], args.best_launch_cache)  # fmt: skip
         result = {"name": args.name, **record(
             args.seeds, sets, train, changes=evaluations, search=args.search, config=to_dict(config), versions=ran,
             device=device_of(swept.mesh.devices.flat), train_seconds=swept.seconds,

@@ -181,8 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     })  # fmt: skip
     (out / "aggregate.json").write_text(json.dumps(result, indent=2))
     (out / "aggregate.md").write_text(
-        f"# {config.setting}, n = {config.history}, seeds {args.seeds}, {config.eval_episodes} episodes each "
-        f"on {config.eval_designs} unseen planes (pooled over seeds)\n\n{result['table']}\n"
+        f"# {config.setting}, n = {config.history}, seeds {args.seeds}, {config.evaluation.episodes} episodes each "
+        f"on {config.evaluation.designs} unseen planes (pooled over seeds)\n\n{result['table']}\n"
     )
     print(result["table"])
     print(f"{len(args.seeds)} seeds on {mesh.devices.size} device(s) in {seconds:.1f} s; results in {out}")

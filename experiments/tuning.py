@@ -8,7 +8,7 @@
 
 Each variant is the preset plus the command line's overrides plus the variant's own (``VARIANTS``);
 its seeds train together (``experiments/sweep.py``'s program) and every seed's final agent is
-evaluated on the unseen planes of each ``eval_seed`` (``experiments/results.py``'s evaluation)
+evaluated on the unseen planes of each ``--eval-seeds`` (as ``evaluation.seed``; ``experiments/results.py``'s evaluation)
 and on its own training planes, so a variant that memorizes its planes is told apart from one
 that learns planes in general. Each variant's entry in the JSON is its record
 (``experiments/record.py``: the shape ``results.py`` writes for a run) with its own overrides; the
@@ -20,7 +20,6 @@ on the same planes and targets, run ``results.py``. ``--table`` reads JSONs of e
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ from results import add_evaluation_options, checked_evaluations, evaluate_set, t
 from scipy import stats
 from sweep import run_sweep
 
-from ppt.config import PRESETS, configure, split_overrides, to_dict
+from ppt.config import PRESETS, configure, override, split_overrides, to_dict
 from ppt.learn.config import SETTINGS, ConfigError
 from ppt.report import write_json
 from ppt.versions import versions
@@ -89,7 +88,7 @@ def variant_result(
     started, ran = time.perf_counter(), versions()
     swept = run_sweep(config, seeds, out / name)
     changes = evaluations or {}
-    sets = {e: evaluate_set(dataclasses.replace(config, eval_seed=e), swept.states, changes) for e in eval_seeds}
+    sets = {e: evaluate_set(override(config, [f"evaluation.seed={e}"]), swept.states, changes) for e in eval_seeds}
     return {
         "overrides": VARIANTS[name] if overrides is None else overrides,
         **record(

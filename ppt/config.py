@@ -4,7 +4,9 @@ The settings themselves are ``ppt.learn.config.TrainConfig`` (the learner's froz
 validated as it is built). Presets are complete configs; ``override`` applies ``key=value``
 strings with dotted keys (``sac.learning_rate=1e-3``), parsing each value by the field's type and
 rebuilding the dataclasses, so every validation runs before anything compiles. Configs round-trip
-through JSON (``to_dict``/``from_dict``), which is how a run folder records and resumes them.
+through JSON (``to_dict``/``from_dict``), which is how a run folder records and resumes them; a
+key that moved into a group (``MOVED``) is refused by its old name on the command line, and read
+under its new one from a recorded config (``upgrade_config``).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from ppt.learn.config import ConfigError, TrainConfig
 def _tiny() -> dict:
     return {
         "designs": 3, "envs": 4, "episodes": 8, "gradient_steps": 2, "learning_starts": 8, "log_every": 2,
-        "vae_update_every": 4, "eval_designs": 2, "eval_episodes": 4, "eval_every": 1, "checkpoint_every": 1,
+        "vae_update_every": 4, "evaluation": {"designs": 2, "episodes": 4, "every": 1}, "checkpoints": {"every": 1},
         "sac": {"batch_size": 8, "hidden": (16, 16)}, "vae": {"hidden": 8, "latent": 4},
         "flight": {"max_time": 1.0, "record_points": 8},
     }  # fmt: skip
@@ -53,7 +55,7 @@ REACHABLE = {"design_filter": 0.3, "filter_grid": (14, 19, 13)}
 # is first fitted to them.
 LEARNER = {
     "identity": "vae+estimate", "designs": 1000, "relabel": 0.9, "action_frame": "target", "critic": "miss",
-    "bank_share": 0.25, "refine_steps": 10, "residual_width": 0.25, "fit_steps": 3, "fit_prior": 10.0,
+    "bank_share": 0.25, "planner": {"refine_steps": 10, "residual_width": 0.25, "fit_steps": 3, "fit_prior": 10.0},
     "estimator": {
         "designs": 4096, "throws": 10, "histories": 256, "updates": 8, "pretrain": 3000,
     },
@@ -62,24 +64,24 @@ LEARNER = {
 # The paper's stack: the VAE's latents alone, the critics of Q, the world's frame, no planning.
 PAPER_LEARNER = {
     "identity": "vae", "designs": 10, "relabel": 0.0, "action_frame": "world", "critic": "reward",
-    "bank_share": 0.0, "refine_steps": 0, "residual_width": 0.0, "fit_steps": 0,
+    "bank_share": 0.0, "planner": {"refine_steps": 0, "residual_width": 0.0, "fit_steps": 0},
 }  # fmt: skip
 
 PRESETS: dict[str, dict] = {
     # stable-baselines3's defaults and the paper's sizes: one plane per step, one gradient step per throw.
     "paper": {
         "envs": 1, "episodes": 15000, "gradient_steps": 1, "learning_starts": 100, "vae_update_every": 6,
-        "log_every": 300, "eval_every": 5, "checkpoint_every": 5, **REACHABLE, **PAPER_LEARNER,
+        "log_every": 300, "evaluation": {"every": 5}, "checkpoints": {"every": 5}, **REACHABLE, **PAPER_LEARNER,
     },
     # A GPU throws hundreds of planes at once; many gradient steps per step keep the agent learning.
     "fast": {
         "envs": 256, "episodes": 5120, "gradient_steps": 256, "learning_starts": 1024, "vae_update_every": 256,
-        "log_every": 6, "eval_every": 5, "checkpoint_every": 5, **LEARNER, "sac": QUICK_SAC,
+        "log_every": 6, "evaluation": {"every": 5}, "checkpoints": {"every": 5}, **LEARNER, "sac": QUICK_SAC,
     },
     # The embedded default without a GPU, within 10 minutes on two cores: fewer throws, gradient
     # steps and practice planes than a GPU's.
     "cpu": {
-        "episodes": 1536, "gradient_steps": 32, "eval_every": 6, **LEARNER, "sac": QUICK_SAC,
+        "episodes": 1536, "gradient_steps": 32, "evaluation": {"every": 6}, **LEARNER, "sac": QUICK_SAC,
         "estimator": {**LEARNER["estimator"], "designs": 512, "pretrain": 1000},
     },
     # For tests: tiny networks, short flights, seconds to compile; the paper's learner.
@@ -196,7 +198,8 @@ def _missing(cls: type, values: Mapping, prefix: str = "") -> list[str]:
 
 
 def read_config(path: str | Path) -> TrainConfig:
-    """A run folder's ``config.json``: the whole config it recorded (``to_dict``), or a one-line
+    """A run folder's ``config.json``: the whole config it recorded (``to_dict``; one recorded before
+    keys moved into groups, ``upgrade_config``, reads as today's), or a one-line
     ``ConfigError`` naming the file where it cannot be read, is not JSON (a write cut off), lacks
     settings (defaults would stand in for the run's own) or holds a value the config refuses."""
     path = Path(path)
@@ -212,6 +215,7 @@ def read_config(path: str | Path) -> TrainConfig:
         ) from None
     if not isinstance(values, Mapping):
         raise ConfigError(f"{path} holds a JSON {type(values).__name__}, not a run's config (an object of settings)")
+    values = upgrade_config(values)
     missing = _missing(TrainConfig, values)
     if missing:
         more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
@@ -251,10 +255,33 @@ REMOVED = {
     "ranges.scale": "set the intervals themselves (ranges.wing_tip_z, ranges.winglet_z, ranges.intervals)",
 }
 
+# Keys that moved into a group of the settings one part of the programs reads
+# (docs/notebook/removed-options.md), and their names now.
+MOVED = {
+    "eval_every": "evaluation.every", "eval_designs": "evaluation.designs", "eval_seed": "evaluation.seed",
+    "eval_episodes": "evaluation.episodes", "refine_steps": "planner.refine_steps",
+    "residual_width": "planner.residual_width", "fit_steps": "planner.fit_steps", "fit_prior": "planner.fit_prior",
+    "checkpoint_every": "checkpoints.every", "checkpoint_seconds": "checkpoints.seconds",
+    "keep_checkpoints": "checkpoints.keep",
+}  # fmt: skip
+
+
+def upgrade_config(values: Mapping) -> dict:
+    """A config dict (``to_dict``'s shape) with each key of ``MOVED`` under its name now, so that the
+    configs which run folders and results JSONs recorded before the keys moved read as today's."""
+    out = dict(values)
+    for old, new in MOVED.items():
+        if old in out:
+            group, name = new.split(".")
+            out[group] = {**out.get(group, {}), name: out.pop(old)}
+    return out
+
 
 def _unknown(key: str) -> ConfigError:
-    """An unknown key's error: where a removed key went (``REMOVED``), or the keys it may have
-    meant (same last part, or close spelling)."""
+    """An unknown key's error: its name now where it moved (``MOVED``), where a removed key went
+    (``REMOVED``), or the keys it may have meant (same last part, or close spelling)."""
+    if key in MOVED:
+        return ConfigError(f"config key {key!r} moved: it is now {MOVED[key]}")
     parts = key.split(".")
     for prefix in (".".join(parts[:i]) for i in range(len(parts), 0, -1)):
         if prefix in REMOVED:

@@ -12,6 +12,7 @@ import dataclasses
 import fcntl
 import functools
 import hashlib
+import operator
 import re
 import sys
 import threading
@@ -50,8 +51,8 @@ class RunKeys(NamedTuple):
 def run_keys(config: TrainConfig) -> RunKeys:
     return RunKeys(
         jax.random.fold_in(jax.random.PRNGKey(config.design_seed), 1),
-        jax.random.fold_in(jax.random.PRNGKey(config.eval_seed), 2),
-        jax.random.fold_in(jax.random.PRNGKey(config.eval_seed), 3),
+        jax.random.fold_in(jax.random.PRNGKey(config.evaluation.seed), 2),
+        jax.random.fold_in(jax.random.PRNGKey(config.evaluation.seed), 3),
         jax.random.fold_in(jax.random.PRNGKey(config.design_seed), 4),
     )
 
@@ -136,14 +137,14 @@ class Clock:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - started
 
 
-PLANE_SETS = {"train": ("train_designs", "designs"), "unseen": ("unseen_designs", "eval_designs")}
+PLANE_SETS = {"train": ("train_designs", "designs"), "unseen": ("unseen_designs", "evaluation.designs")}
 
 
 def sample_plane_set(config: TrainConfig, name: str, progress: bool = False) -> tuple[PlaneDesign, dict]:
-    """The ``train`` designs (``design_seed``) or the ``unseen`` ones (``eval_seed``), through the
+    """The ``train`` designs (``design_seed``) or the ``unseen`` ones (``evaluation.seed``), through the
     reachability filter when ``design_filter`` > 0, and the filter's record ({} without one)."""
     key, count_field = PLANE_SETS[name]
-    rng, count = getattr(run_keys(config), key), getattr(config, count_field)
+    rng, count = getattr(run_keys(config), key), operator.attrgetter(count_field)(config)
     if config.design_filter <= 0:
         return sample_designs(rng, count, config.ranges), {}
     message = f"keeping {count} {name} designs that reach the targets within {config.design_filter} m"
@@ -167,15 +168,15 @@ def sample_plane_sets(config: TrainConfig, progress: bool = False) -> tuple[Plan
 def build_fleets(config: TrainConfig, progress: bool = False) -> tuple[Fleet, Fleet]:
     """The training and the unseen planes as batched ``mjx.Model`` fleets."""
     train, unseen, _ = sample_plane_sets(config, progress)
-    with stage(f"building the MuJoCo models of {config.designs} + {config.eval_designs} planes", progress):
+    with stage(f"building the MuJoCo models of {config.designs} + {config.evaluation.designs} planes", progress):
         return build_fleet(train), build_fleet(unseen)
 
 
 def unseen_fleet(config: TrainConfig, progress: bool = False) -> Fleet:
-    """The unseen planes of ``eval_seed`` alone (``build_fleets``' second): an evaluation needs
+    """The unseen planes of ``evaluation.seed`` alone (``build_fleets``' second): an evaluation needs
     neither the training planes' models nor, with ``design_filter``, their filter's search."""
     designs, _ = sample_plane_set(config, "unseen", progress)
-    with stage(f"building the MuJoCo models of {config.eval_designs} unseen planes", progress):
+    with stage(f"building the MuJoCo models of {config.evaluation.designs} unseen planes", progress):
         return build_fleet(designs)
 
 
@@ -450,10 +451,11 @@ class RunLog:
 
 
 def checkpoint_due(config: TrainConfig, index: int, since_save: float, chunk_seconds: float) -> bool:
-    """After chunk ``index``: every ``checkpoint_every`` chunks, at the end, and whenever waiting
-    for the next chunk would let ``checkpoint_seconds`` pass without a checkpoint."""
-    timed = config.checkpoint_seconds > 0 and since_save + chunk_seconds > config.checkpoint_seconds
-    return (index + 1) % config.checkpoint_every == 0 or index + 1 == config.chunks or timed
+    """After chunk ``index``: every ``checkpoints.every`` chunks, at the end, and whenever waiting
+    for the next chunk would let ``checkpoints.seconds`` pass without a checkpoint."""
+    every, seconds = config.checkpoints.every, config.checkpoints.seconds
+    timed = seconds > 0 and since_save + chunk_seconds > seconds
+    return (index + 1) % every == 0 or index + 1 == config.chunks or timed
 
 
 def evaluating(bar, step: int) -> contextlib.AbstractContextManager:
@@ -489,7 +491,7 @@ def run_chunks(
 ) -> tuple[Any, dict[str, np.ndarray] | None]:
     """Advance ``state`` from ``start_step`` to the end of the run, chunk by chunk, logging each
     chunk's metrics into ``logs``, evaluating (``evaluate``: state -> rewards per split) every
-    ``eval_every`` chunks and at the end, and calling ``save`` when a checkpoint is due.
+    ``evaluation.every`` chunks and at the end, and calling ``save`` when a checkpoint is due.
 
     seeds: the size of a leading seed axis of the metrics and rewards (one log per seed), or None.
     progress: a progress bar; otherwise a line per chunk. clock: times the phases train, evaluate
@@ -515,7 +517,7 @@ def run_chunks(
             step += c.log_every
             if timing is not None:
                 timing.write([{"step": step, "seconds": repr(elapsed), "throws_per_s": repr(per_chunk / elapsed)}])
-            if (index + 1) % c.eval_every == 0 or index + 1 == c.chunks:
+            if (index + 1) % c.evaluation.every == 0 or index + 1 == c.chunks:
                 with clock.phase("evaluate"), evaluating(bar if progress else None, step):
                     rewards = evaluate(state)
                 for i, log in enumerate(logs):

@@ -19,7 +19,6 @@ import contextlib
 import dataclasses
 import functools
 import importlib.util
-import json
 import os
 import sys
 import warnings
@@ -33,7 +32,7 @@ import numpy as np
 import ppt
 from ppt import checkpoint
 from ppt.checkpoint import checkpoints
-from ppt.config import from_dict
+from ppt.config import read_config
 from ppt.host import build_fleets, practice_source, run_keys, stage
 from ppt.learn import evaluation, learner, updates
 from ppt.learn.config import ConfigError, TrainConfig
@@ -411,7 +410,7 @@ def load_run(run_dir: Path) -> tuple[TrainConfig, updates.TrainState, Fleet]:
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():
         raise ConfigError(f"{run_dir} is not a run folder (no config.json)")
-    config = from_dict(json.loads((run_dir / "config.json").read_text()))
+    config = read_config(run_dir / "config.json")
     found = checkpoints(run_dir)
     if not found:
         raise ConfigError(f"{run_dir} has no checkpoint to film")

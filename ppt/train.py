@@ -2,8 +2,8 @@
 
 The command line around ``ppt.host``'s loop: it builds the fleets, runs compiled chunks of
 training steps, and per chunk appends metrics (``metrics.csv``, TensorBoard), evaluates on the
-training and the unseen planes every ``eval_every`` chunks (``eval.csv``), and checkpoints the
-whole train state every ``checkpoint_every`` chunks and before ``checkpoint_seconds`` pass
+training and the unseen planes every ``evaluation.every`` chunks (``eval.csv``), and checkpoints the
+whole train state every ``checkpoints.every`` chunks and before ``checkpoints.seconds`` pass
 without one (``checkpoints/step_*``, orbax). A run folder holds
 ``config.json`` (resolved), ``versions.json``, those files, ``figures/`` and, at the end,
 ``evaluation.md``/``evaluation.json``.
@@ -102,20 +102,20 @@ class Runner:
 
     @functools.cached_property
     def eval_fleets(self) -> tuple[Fleet, Fleet]:
-        """The fleets an evaluation flies: an evaluation flies a fleet's first ``eval_designs`` planes,
+        """The fleets an evaluation flies: an evaluation flies a fleet's first ``evaluation.designs`` planes,
         so the training store cut to them has the unseen fleet's shapes and one compiled evaluation
         serves both splits."""
-        evaluated = jnp.arange(min(self.fleets[0].num_designs, self.config.eval_designs))
+        evaluated = jnp.arange(min(self.fleets[0].num_designs, self.config.evaluation.designs))
         return self.fleets[0].take(evaluated), self.fleets[1]
 
     def save(self, state: TrainState, step: int) -> None:
-        """Checkpoint ``step`` and drop those beyond ``keep_checkpoints``; a Ctrl-C meanwhile stops
+        """Checkpoint ``step`` and drop those beyond ``checkpoints.keep``; a Ctrl-C meanwhile stops
         the run after both (``checkpoint.uninterrupted``)."""
         folder = self.run_dir / "checkpoints"
         with checkpoint.uninterrupted():
             folder.mkdir(exist_ok=True)
             checkpoint.save(folder / f"step_{step:08d}", state)
-            for _, old in checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
+            for _, old in checkpoints(self.run_dir)[: -self.config.checkpoints.keep]:
                 shutil.rmtree(old)
 
     def restore(self, from_step: int | None = None) -> tuple[TrainState | None, int]:
@@ -204,7 +204,7 @@ class Runner:
             )
         report.write_json(self.run_dir / "evaluation.json", summary)
         (self.run_dir / "evaluation.md").write_text(
-            f"# Evaluation on {self.config.eval_designs} unseen planes, {self.config.eval_episodes} episodes\n\n"
+            f"# Evaluation on {self.config.evaluation.designs} unseen planes, {self.config.evaluation.episodes} episodes\n\n"
             f"{table}\n\nTraining planes: "
             + ", ".join(f"throw {t}: {s['mean']:.4f} +- {s['std']:.4f}" for t, s in summary["train"].items())
             + "\n"

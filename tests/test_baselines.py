@@ -38,7 +38,7 @@ def tiny():
     of them), an untrained VAE of its sizes and its first set of unseen planes."""
     config = configure("tiny", "onestep", ["history=2"])
     vae = random_vae(config.vae, config.flight.record_points)
-    return config, vae, baselines.evaluation_sets(config, [config.eval_seed])[0]
+    return config, vae, baselines.evaluation_sets(config, [config.evaluation.seed])[0]
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +138,7 @@ def test_brax_trains_with_ppts_sizes():
     assert (got["num_timesteps"], got["episode_length"], got["min_replay_size"]) == (config.throws, 1, 100)
     assert got["max_replay_size"] == config.throws and got["hidden_layer_sizes"] == (256, 256)
     assert (got["learning_rate"], got["discounting"], got["tau"]) == (1e-3, 0.99, 0.005)  # the cpu preset's
-    assert got["num_eval_envs"] == config.eval_episodes and got["deterministic_eval"] and got["num_evals"] == 7
+    assert got["num_eval_envs"] == config.evaluation.episodes and got["deterministic_eval"] and got["num_evals"] == 7
     multistep = configure("cpu", "multistep", [])
     assert baselines.brax_settings(multistep, 7)["episode_length"] == 6  # n + 1 throws of one plane
 
@@ -176,7 +176,7 @@ def test_policy_evaluation_is_ppts_evaluation_of_the_same_agent(tiny):
         return np.asarray(sac.act(agent, obs, None, config.sac))
 
     misses = baselines.policy_misses(config, eval_set, vae, act)
-    assert misses.shape == (config.eval_episodes, config.history + 1)
+    assert misses.shape == (config.evaluation.episodes, config.history + 1)
     np.testing.assert_allclose(np.stack(seen), own_obs, atol=1e-5)
     np.testing.assert_allclose(misses, -np.asarray(rewards).T, atol=1e-5)
     assert np.any(np.stack(seen)[1:, :, 6:] != 0) and np.all(np.stack(seen)[0, :, 6:] == 0)  # histories fill
@@ -289,3 +289,11 @@ def test_brax_on_a_tiny_setting(tmp_path, vae_path):
     check_runs(entry, [0], [1], 3)
     run = entry["runs"][0]
     assert run["curve"][-1]["throws"] == run["throws"] == 64 and run["settings"]["num_envs"] == 4
+
+
+def test_figures_are_drawn_from_the_committed_run(tmp_path):
+    """The committed CPU comparison draws its two figures without running anything."""
+    run = Path(__file__).parents[1] / "docs" / "baselines" / "cpu_onestep_n5.json"
+    assert baselines.main(["--from-json", str(run), "--figures", str(tmp_path)]) == 0
+    for name in ("miss_against_seconds.png", "miss_against_throws.png"):
+        assert (tmp_path / name).stat().st_size > 10_000

@@ -1,11 +1,13 @@
 import json
 import re
 import tomllib
+import typing
 from pathlib import Path
 
 import pytest
 
 from ppt.config import (
+    MOVED,
     REMOVED,
     _convert,
     config_keys,
@@ -16,6 +18,7 @@ from ppt.config import (
     read_config,
     split_overrides,
     to_dict,
+    upgrade_config,
 )
 from ppt.host import checkpoint_due
 from ppt.learn.config import ConfigError, TrainConfig
@@ -50,7 +53,6 @@ def test_overrides_are_typed_and_nested():
         ("sac.lr=3", "unknown config key 'sac.lr'"),
         ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate or estimator.learning_rate?"),
         ("flight.engine=mjx", "config key 'flight.engine' was removed: MJX's step is a check of ppt's"),
-        ("checkpoint_seconds=-1", "checkpoint_seconds must be >= 0"),
         ("envs=abc", "envs must be an integer"),
         ("envs=0", "envs must be >= 1"),
         ("sac.tau=2", "tau must be in (0, 1]"),
@@ -69,24 +71,21 @@ def test_overrides_are_typed_and_nested():
         ("relabel=nan", "relabel must be a number"),
         ("action_frame=plane", "action_frame must be one of ('world', 'target')"),
         ("critic=q", "critic must be one of ('reward', 'miss')"),
+        ("planner.refine_steps=3", "planner.refine_steps > 0 only with critic=miss, got 3"),
+        ("planner.residual_width=-1", "planner.residual_width must be >= 0 (action units)"),
         (
-            "refine_steps=3",
-            "refine_steps must be >= 0, and > 0 only with critic=miss",
-        ),  # TrainConfig's setting is multistep
-        ("residual_width=-1", "residual_width must be >= 0 (action units)"),
-        (
-            "residual_width=0.2",
-            "residual_width corrects the refined launches by previous throws: it needs refine_steps",
+            "planner.residual_width=0.2",
+            "planner.residual_width corrects the refined launches by previous throws: it needs planner.refine_steps",
         ),
-        ("fit_steps=2", "fit_steps must be >= 0, and > 0 only with critic=miss and identity one of"),
-        ("fit_prior=0", "fit_prior must be > 0"),
+        ("planner.fit_steps=2", "planner.fit_steps > 0 only with critic=miss and identity one of"),
+        ("planner=3", "planner is a group of settings"),
         ("bank_share=1", "bank_share must be a fraction in [0, 1), got 1"),
         ("bank_share=-0.5", "bank_share must be a fraction in [0, 1)"),
         (
             "bank_share=0.25",
             "bank_share mixes the estimator's bank into SAC batches: it needs identity one of",
         ),
-        ("fit_prior=-1", "fit_prior must be > 0"),
+        ("planner.fit_prior=-1", "planner.fit_prior must be > 0"),
         ("estimator.throws=0", "throws >= 1"),
     ],
 )
@@ -127,14 +126,14 @@ def test_banked_sac_rows_need_a_one_step_bank_estimator_with_throws_beyond_the_h
 
 
 def test_the_planes_fit_needs_a_miss_critic_a_history_and_a_state_holding_the_plane():
-    fitted = ["setting=onestep", "critic=miss", "fit_steps=3"]
+    fitted = ["setting=onestep", "critic=miss", "planner.fit_steps=3"]
     for identity in ("estimate", "privileged"):
-        assert override(TrainConfig(), [*fitted, f"identity={identity}"]).fit_steps == 3
+        assert override(TrainConfig(), [*fitted, f"identity={identity}"]).planner.fit_steps == 3
     assert (
-        override(TrainConfig(), [*fitted, "identity=privileged", "history=0"]).fit_steps == 3
+        override(TrainConfig(), [*fitted, "identity=privileged", "history=0"]).planner.fit_steps == 3
     )  # nothing to fit: a no-op
     for bad in (["identity=vae"], ["identity=summary"]):
-        with pytest.raises(ConfigError, match="fit_steps must be >= 0, and > 0 only with critic=miss"):
+        with pytest.raises(ConfigError, match="planner.fit_steps > 0 only with critic=miss"):
             override(TrainConfig(), [*fitted, *bad])
 
 
@@ -168,6 +167,67 @@ def test_a_run_folders_config_with_a_removed_key_is_refused_by_name(tmp_path):
         read_config(path)
 
 
+@pytest.mark.parametrize("key", sorted(MOVED))
+def test_a_moved_key_given_by_its_old_name_says_its_new_name_in_one_line(key):
+    with pytest.raises(ConfigError) as err:
+        override(TrainConfig(), [f"{key}=1"])
+    assert str(err.value) == f"config key {key!r} moved: it is now {MOVED[key]}"
+    assert MOVED[key] in config_keys() and key not in config_keys()  # moved, not removed or kept
+
+
+# A config of the shape run folders and results JSONs recorded before the keys moved into groups,
+# each moved key a value of its own, and the same config written with the new keys.
+FLAT = {
+    "eval_every": 2, "eval_designs": 5, "eval_seed": 7, "eval_episodes": 15, "refine_steps": 4,
+    "residual_width": 0.5, "fit_steps": 2, "fit_prior": 3.0, "checkpoint_every": 6, "checkpoint_seconds": 30.0,
+    "keep_checkpoints": 9,
+}  # fmt: skip
+GROUPED = [
+    "evaluation.every=2", "evaluation.designs=5", "evaluation.seed=7", "evaluation.episodes=15",
+    "planner.refine_steps=4", "planner.residual_width=0.5", "planner.fit_steps=2", "planner.fit_prior=3.0",
+    "checkpoints.every=6", "checkpoints.seconds=30.0", "checkpoints.keep=9", "critic=miss", "identity=estimate",
+]  # fmt: skip
+
+
+def test_a_config_recorded_before_the_groups_reads_as_the_one_built_from_the_new_keys(tmp_path):
+    new = override(TrainConfig(), GROUPED)
+    rest = {k: v for k, v in to_dict(new).items() if k not in ("evaluation", "planner", "checkpoints")}
+    old = {**rest, **FLAT}
+    assert from_dict(upgrade_config(old)) == new and upgrade_config(to_dict(new)) == to_dict(new)
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(old))
+    assert read_config(path) == new  # a run folder's, as --resume and ppt.render read it
+
+
+@pytest.mark.parametrize(
+    "assignment, message",
+    [
+        ("evaluation.episodes=30", "evaluation.episodes (30) must be a multiple of evaluation.designs (20)"),
+        ("evaluation.every=0", "evaluation.every must be >= 1, got 0"),
+        ("evaluation.designs=0", "evaluation.designs must be >= 1, got 0"),
+        ("checkpoints.keep=0", "checkpoints.keep must be >= 1, got 0"),
+        ("checkpoints.every=0", "checkpoints.every must be >= 1, got 0"),
+        ("checkpoints.seconds=-1", "checkpoints.seconds must be >= 0, got -1.0"),
+        ("planner.refine_steps=-1", "planner.refine_steps must be >= 0, got -1"),
+        ("planner.fit_steps=-1", "planner.fit_steps must be >= 0, got -1"),
+        ("planner.residual_width=-0.5", "planner.residual_width must be >= 0 (action units), got -0.5"),
+        ("planner.fit_prior=0", "planner.fit_prior must be > 0, got 0.0"),
+    ],
+)
+def test_each_group_refuses_its_own_out_of_range_settings_in_one_line(assignment, message):
+    """The group itself refuses them, built alone or as part of a config, with the same line."""
+    key, value = assignment.split("=")
+    group, name = key.split(".")
+    cls = typing.get_type_hints(TrainConfig)[group]
+    for build in (
+        lambda: cls(**{name: type(getattr(cls(), name))(value)}),
+        lambda: override(TrainConfig(), [assignment]),
+    ):
+        with pytest.raises(ConfigError) as err:
+            build()
+        assert str(err.value) == message
+
+
 def test_a_union_tries_each_member():
     assert _convert(int | str, "abc", "k") == "abc" and _convert(int | str, 3, "k") == 3
     assert _convert(tuple[int, int] | float, 2.5, "k") == 2.5 and _convert(float | None, None, "k") is None
@@ -185,11 +245,11 @@ def test_overrides_may_come_anywhere():
     assert split_overrides(argv) == (["--seeds", "11", "12", "--out", "runs/a=b"], ["history=5", "sac.tau=0.1"])
 
 
-def test_checkpoints_come_before_checkpoint_seconds_pass():
-    c = override(TrainConfig(), ["checkpoint_every=4", "checkpoint_seconds=60", "episodes=1536"])  # 12 chunks
+def test_checkpoints_come_before_checkpoints_seconds_pass():
+    c = override(TrainConfig(), ["checkpoints.every=4", "checkpoints.seconds=60", "episodes=1536"])  # 12 chunks
     assert [checkpoint_due(c, i, 0.0, 1.0) for i in range(c.chunks)] == [i % 4 == 3 or i == 11 for i in range(12)]
     assert checkpoint_due(c, 0, 30.0, 31.0) and not checkpoint_due(c, 0, 30.0, 29.0)
-    assert not checkpoint_due(override(c, ["checkpoint_seconds=0"]), 0, 1e9, 1e9)
+    assert not checkpoint_due(override(c, ["checkpoints.seconds=0"]), 0, 1e9, 1e9)
 
 
 def test_help_lists_the_config_keys_with_defaults(capsys):

@@ -339,7 +339,7 @@ def test_tuning_compare_gives_t_intervals_and_paired_differences():
 @pytest.mark.xdist_group("tiny_sweep")
 def test_ablations_reproduce_the_sweep_they_run(tiny_sweep, tmp_path, capsys):
     # One variant, conftest's sweep itself (identity=vae is the default): its programs come from the
-    # compilation cache, and its seeds, trained again, must land where the sweep's did on eval_seed 1.
+    # compilation cache, and its seeds, trained again, must land where the sweep's did on evaluation.seed 1.
     out = tmp_path / "identity.json"
     args = ["identity", *TINY, "--variants", "vae", "--seeds", "0", "1", "2", "3", "--eval-seeds", "1",
             "--out", str(tmp_path / "runs"), "--json", str(out)]  # fmt: skip
@@ -445,22 +445,22 @@ def test_tuning_records_how_well_an_estimate_tells_unseen_and_training_planes(tm
 def test_the_learner_study_switches_off_one_part_of_the_default_at_a_time(setting):
     """Each variant of the ``learner`` study is a valid config of the presets users run, the default
     itself among them, and differs from it only in its part (and what that part needs)."""
-    from ppt.config import configure, preset, to_dict
+    from ppt.config import config_keys, configure, preset
 
     ablations = script("ablations")
     for name in ("fast", "cpu"):
         base = preset(name, setting)
         variants = ablations.study_variants("learner", base)
         assert variants["default"] == [] and len(variants) == 11
-        flat = to_dict(base)
+        flat = config_keys(base)
         for variant, overrides in variants.items():
-            changed = to_dict(configure(name, setting, overrides))
+            changed = config_keys(configure(name, setting, overrides))
             diff = {k for k in flat if flat[k] != changed[k]}
             assert diff == {o.split("=")[0] for o in overrides}, variant
-        assert set(variants["no_estimate"]) == {"identity=vae", "bank_share=0", "fit_steps=0"}
+        assert set(variants["no_estimate"]) == {"identity=vae", "bank_share=0", "planner.fit_steps=0"}
     # on a CPU the study runs the default learner at the tiny preset's sizes
     tiny = configure("tiny", setting, ablations.CPU_SIZES + ablations.TINY_LEARNER)
-    assert tiny.identity == "vae+estimate" and tiny.critic == "miss" and tiny.bank_share and tiny.fit_steps
+    assert tiny.identity == "vae+estimate" and tiny.critic == "miss" and tiny.bank_share and tiny.planner.fit_steps
 
 
 def test_a_study_run_in_parts_joins_into_the_study_run_at_once(tmp_path, fake_record, capsys):

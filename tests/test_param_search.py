@@ -62,7 +62,7 @@ def test_swapping_the_designs_swaps_the_agents():
     fleet = _fleet(config)
     _, rewards, _ = param_search.train_agents(config, fleet, 0, Clock(), progress=False)
     _, swapped, _ = param_search.train_agents(config, fleet.take(jnp.array([1, 0])), 0, Clock(), progress=False)
-    assert rewards.shape == (2, config.eval_episodes, 1) and np.isfinite(rewards).all()
+    assert rewards.shape == (2, config.evaluation.episodes, 1) and np.isfinite(rewards).all()
     # Same key, same targets: a lane's agent is its design's, and no other lane's design reaches it.
     assert not np.allclose(rewards[0], rewards[1])
     np.testing.assert_allclose(swapped[::-1], rewards, rtol=1e-6, atol=1e-7)

@@ -70,7 +70,7 @@ def test_results_and_tuning_write_the_same_record_for_the_same_agents(tmp_path, 
         return importlib.import_module("sweep").Swept(None, {"train": -train, "unseen": None}, 1.5, mesh, (None, None))
 
     def one_set(config, states, evaluations, search=None, cache=None):
-        miss = unseen[config.eval_seed]
+        miss = unseen[config.evaluation.seed]
         return record.SetScores(record.Scored(miss), {n: record.Scored(miss / 2) for n in evaluations})
 
     for program in (results, tuning):
@@ -101,6 +101,7 @@ def test_a_results_json_written_before_the_record_reads_into_it_and_joins_as_it_
     assert new["sets"] == old["mode_sets"] and new["evaluations"]["fitted"]["sets"] == old["sets"]
     assert new["evaluations"]["fitted"]["changes"] == old["evaluation"] and record.headline(new) == old["sets"]
     assert new["device"] == {"devices": old["devices"]} and new["train"] is None
+    assert new["config"]["evaluation"]["seed"] == old["config"]["eval_seed"] and "eval_seed" not in new["config"]
     assert record.upgrade(new) == new  # a record reads as it is
     runs = [record.load(folder / f) for f in ("onestep_n5_bank_fitted.json", "onestep_n5_bank_fitted_sets31.json")]
     assert results.join_results(runs) == record.load(folder / "onestep_n5_bank_fitted_joined.json")

@@ -211,4 +211,4 @@ def test_a_bank_estimators_run_folder_loads_as_its_last_checkpoint(tmp_path):
     config, state, unseen = render.load_run(run)
     step, _ = train.checkpoints(run)[-1]
     assert config.estimates and int(state.step) == step > 0
-    assert unseen.num_designs == config.eval_designs and state.estimator is not None
+    assert unseen.num_designs == config.evaluation.designs and state.estimator is not None

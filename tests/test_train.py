@@ -95,7 +95,7 @@ def test_run_folder_has_everything(straight):
                  "evaluation.json", "figures/learning_curve.png", "figures/reward_per_throw.png"):  # fmt: skip
         assert (straight / name).exists(), name
     assert list((straight / "tensorboard").iterdir())
-    assert [s for s, _ in checkpoints(straight)] == [14, 16, 18]  # keep_checkpoints = 3
+    assert [s for s, _ in checkpoints(straight)] == [14, 16, 18]  # checkpoints.keep = 3
     assert "paper reward" in (straight / "evaluation.md").read_text()
     phases = json.loads((straight / "timing.json").read_text())  # compile apart from run time
     assert {"planes", "compile", "train", "evaluate", "checkpoint", "best_launch", "clip"} <= set(phases)
@@ -106,17 +106,17 @@ def test_run_folder_has_everything(straight):
 @STRAIGHT
 def test_the_run_evaluates_searches_and_films_the_unseen_planes_and_trains_on_the_others(straight_run):
     """By their designs: every evaluation of the unseen split, the best-launch search and the clip
-    fly ``host.unseen_fleet``'s planes (``eval_seed``), the training split the planes the agent
+    fly ``host.unseen_fleet``'s planes (``evaluation.seed``), the training split the planes the agent
     trains on (``design_seed``), and the two sets differ."""
     run, flown = straight_run
     config = from_dict(json.loads((run / "config.json").read_text()))
     unseen = np.asarray(unseen_fleet(config).vertices)
     training = np.asarray(sample_plane_sets(config)[0].vertices)
-    assert unseen.shape[0] == config.eval_designs and training.shape[0] == config.designs
+    assert unseen.shape[0] == config.evaluation.designs and training.shape[0] == config.designs
     assert unseen.shape != training.shape or not np.array_equal(unseen, training)
-    assert len(flown["unseen"]) == len(flown["train"]) == 9  # eval_every = 1: after each of the 9 chunks
+    assert len(flown["unseen"]) == len(flown["train"]) == 9  # evaluation.every = 1: after each of the 9 chunks
     assert [len(flown[k]) for k in ("trained", "best_launch", "clip")] == [1, 1, 1]
-    evaluated = training[: config.eval_designs]  # an evaluation flies a fleet's first eval_designs planes
+    evaluated = training[: config.evaluation.designs]  # an evaluation flies a fleet's first evaluation.designs planes
     for name, planes in (("unseen", unseen), ("best_launch", unseen), ("clip", unseen), ("train", evaluated),
                          ("trained", training)):  # fmt: skip
         for vertices in flown[name]:
@@ -189,8 +189,8 @@ def test_ctrl_c_before_the_first_checkpoint_says_one_line_and_resume_completes(s
         *TINY,
         "--run-dir",
         str(run),
-        "checkpoint_every=9",
-        "checkpoint_seconds=0",
+        "checkpoints.every=9",
+        "checkpoints.seconds=0",
     ]  # one, at the end
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out = []
@@ -253,7 +253,7 @@ def test_no_command_prints_the_warp_probe():
 
 
 def test_each_draw_has_its_own_key():
-    config = override(preset("tiny"), ["seed=1", "design_seed=1", "eval_seed=1"])
+    config = override(preset("tiny"), ["seed=1", "design_seed=1", "evaluation.seed=1"])
     keys = [np.asarray(k).tobytes() for k in (*run_keys(config), jax.random.PRNGKey(config.seed))]
     assert len(set(keys)) == len(keys)
 

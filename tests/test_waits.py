@@ -98,8 +98,8 @@ def test_the_results_plan_says_what_runs_and_about_how_long():
     text = results.plan(config, [0, 1, 2], [1, 2, 3], "thorough", "cpu")
     per_set = results.search_throws(config, oracle.THOROUGH)
     assert f"training 3 seeds x {config.throws:,} throws ({3 * config.throws:,}; multistep) on cpu" in text
-    assert f"3 sets of {config.eval_designs} unseen planes" in text and f"about {per_set:,} throws a set" in text
+    assert f"3 sets of {config.evaluation.designs} unseen planes" in text and f"about {per_set:,} throws a set" in text
     assert " h of searching" in text and "--search cheap searches in about" in text
-    pairs = config.eval_episodes * config.episode_throws
-    assert results.search_throws(config, oracle.CHEAP) == config.eval_designs * 5 * 7 * 5 + pairs * 4
+    pairs = config.evaluation.episodes * config.episode_throws
+    assert results.search_throws(config, oracle.CHEAP) == config.evaluation.designs * 5 * 7 * 5 + pairs * 4
     assert "searching" not in results.plan(config, [0], [1], "none", "cpu")

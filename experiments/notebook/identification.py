@@ -10,7 +10,7 @@ times with uniform random actions (``ppt.host.bank_of_throws``), and the estimat
 that bank as a training run's would (``ppt.learn.bank.estimator_practice``): every
 Adam step takes ``--batch`` designs, n = ``history`` of their throws in a random order and the
 first k held, k uniform in 0..n. It is then read on
-histories it never saw: fresh throws of the unseen planes of each ``eval_seed`` and of the first
+histories it never saw: fresh throws of the unseen planes of each ``--eval-seeds`` and of the first
 designs of its own pool. The JSON gives, per pool and per k, the squared error per parameter (in
 half-widths) pooled over histories and parameters; k = 0 is the estimator's prior, about 1/3 for
 parameters drawn uniformly. A pool that memorizes its designs gets its own planes right and the
@@ -20,7 +20,6 @@ unseen ones no better than the prior.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import sys
 import time
@@ -98,7 +97,7 @@ def main(argv=None) -> int:
         return 2
     started = time.perf_counter()
     rng = jax.random.PRNGKey(args.seed)
-    unseen = {s: unseen_fleet(dataclasses.replace(config, eval_seed=s)) for s in args.eval_seeds}
+    unseen = {s: unseen_fleet(override(config, [f"evaluation.seed={s}"])) for s in args.eval_seeds}
     tests = {s: fresh_histories(f, args.repeats, jax.random.fold_in(rng, 100 + s), config) for s, f in unseen.items()}
     rows = []
     for pool_size in args.pools:
@@ -113,7 +112,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         reader, losses = fit(reader, bank, jax.random.fold_in(rng, 2), args.steps, config)
         fit_s = time.perf_counter() - t0
-        own = pool.take(jnp.arange(min(pool_size, config.eval_designs)))
+        own = pool.take(jnp.arange(min(pool_size, config.evaluation.designs)))
         own_tests = fresh_histories(own, args.repeats, jax.random.fold_in(rng, 7), config)
         unseen_errors = {s: errors_by_held(reader, *t, config) for s, t in tests.items()}  # (n + 1, P) each
         pooled = np.mean(list(unseen_errors.values()), axis=0)

@@ -3,7 +3,7 @@ continuation over the paths' length.
 
     python experiments/notebook/identify_probe.py --planes 4 --steps 5 --json docs/identification/cpu_probe.json
 
-The planes are the first ``--planes`` episodes' planes of ``eval_seed``'s evaluation (as
+The planes are the first ``--planes`` episodes' planes of ``--eval-seed``'s evaluation (as
 ``experiments/identify_then_plan.py`` takes them), each thrown ``--throws`` times with uniform
 random actions from its episode's launch point; the throws are recorded as flown (no noise). Each
 fit (``ppt.identify``, one start from the prior's mean, ``--steps`` steps a stage) is scored per
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fits", nargs="+", choices=list(FITS), default=list(FITS))
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
-    config = configure(args.preset, "multistep", [f"eval_seed={args.eval_seed}"])
+    config = configure(args.preset, "multistep", [f"evaluation.seed={args.eval_seed}"])
     result = {
         "command": " ".join(["python", "experiments/notebook/identify_probe.py", *(sys.argv[1:] if argv is None else argv)]),
         "planes": args.planes, "throws": args.throws, "steps": args.steps, "eval_seed": args.eval_seed,

@@ -4,7 +4,7 @@ an episode), the per-seed difference and its 95% t-interval.
 A run is one of:
 - a sweep's folder (``experiments/sweep.py``, ``experiments/results.py --out``): one ``seed_<k>``
   folder per training seed, its miss the last periodic evaluation in ``eval.csv`` (the unseen
-  planes of the config's ``eval_seed``);
+  planes of the config's ``evaluation.seed``);
 - a ``results.py --json`` file: each seed's miss averaged over the file's evaluation sets (those of
   its most complete evaluation, as its summary);
 - ``FILE.json#VARIANT`` of a ``tuning.py`` or ``ablations.py`` JSON: likewise, for that variant;

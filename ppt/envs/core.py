@@ -100,23 +100,22 @@ def make_setup(
 ) -> Setup:
     """Resolve an environment's settings: ``config`` (default ``TrainConfig()``) with the given ones
     replacing its fields. ``designs``: a count drawn as ppt's runs draw them (``planes="train"``: the
-    run's training planes of ``design_seed``; ``"unseen"``: its unseen planes of ``eval_seed``), or
+    run's training planes of ``design_seed``; ``"unseen"``: its unseen planes of ``evaluation.seed``), or
     the designs themselves. A VAE comes from ``vae_state`` or, loaded as ``ppt.host.load_vae`` does,
     from ``vae_checkpoint``. ``physics`` builds the planes' models (a training run's are the default's)."""
     if planes not in PLANES:
         raise ValueError(f"planes must be one of {PLANES}, got {planes!r}")
     given = isinstance(designs, PlaneDesign)
-    count = {}
+    base, count = config or TrainConfig(), {}
     if isinstance(designs, int):  # the unseen planes' count must divide the (unused) evaluation's episodes
-        count = {"eval_designs": designs, "eval_episodes": designs} if planes == "unseen" else {"designs": designs}
+        unseen = dataclasses.replace(base.evaluation, designs=designs, episodes=designs)
+        count = {"evaluation": unseen} if planes == "unseen" else {"designs": designs}
     fields = {
         "history": history, "design_seed": design_seed, "ranges": ranges, "vae": vae, "task": task,
         "flight": flight, **count,
         "vae_checkpoint": None if vae_checkpoint is None else str(vae_checkpoint),
     }  # fmt: skip
-    config = dataclasses.replace(
-        config or TrainConfig(), setting=setting, **{k: v for k, v in fields.items() if v is not None}
-    )
+    config = dataclasses.replace(base, setting=setting, **{k: v for k, v in fields.items() if v is not None})
     if not given:
         train, unseen, _ = host.sample_plane_sets(config)
         designs = train if planes == "train" else unseen

@@ -1,7 +1,8 @@
 """The learner's configuration: ``TrainConfig``, one frozen dataclass tree with its validation.
 
 Every setting of a training run lives here (nested: ``sac``, ``vae``, ``estimator``, ``task``,
-``flight``, ``ranges``), and every combination that cannot train is refused as it is built, with
+``flight``, ``ranges``, and the groups that one part of the programs reads: ``evaluation``,
+``planner``, ``checkpoints``), and every combination that cannot train is refused as it is built, with
 a one-line ``ConfigError``, before anything compiles. The world's physics is not a setting: every
 run flies the plane model of docs/physics.md (``ppt.sim.model.PhysicsConfig()``). The programs
 around the learner build these from presets, ``key=value`` overrides and JSON (``ppt.config``).
@@ -33,6 +34,90 @@ CRITICS = ("reward", "miss")
 
 class ConfigError(ValueError):
     """A config that cannot be built; its message is one line meant for the user."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationConfig:
+    """The periodic evaluation of a run (``ppt.learn.evaluation``, ``ppt.host.run_chunks``).
+
+    every: chunks between evaluations (and one at the end). designs: the unseen planes, drawn with
+    ``seed`` (a set of unseen planes and their episodes' launches and targets: the studies' sets).
+    episodes: evaluation episodes over those planes in turn, a whole number per plane.
+    """
+
+    every: int = 4
+    designs: int = 20
+    seed: int = 1
+    episodes: int = 300
+
+    def __post_init__(self):
+        for name in ("every", "designs", "episodes"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"evaluation.{name} must be >= 1, got {getattr(self, name)}")
+        if self.episodes % self.designs:
+            raise ConfigError(
+                f"evaluation.episodes ({self.episodes}) must be a multiple of evaluation.designs ({self.designs})"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """The decision-time planner that every evaluation wraps around the policy
+    (``ppt.learn.evaluation.planned_action``). Its ranges are checked here, what it needs of the
+    rest of the config (``critic=miss``, a state that holds the plane) in ``TrainConfig``. It lives
+    here, not beside its code, because ``ppt.learn.residual`` and ``evaluation`` import this module.
+
+    refine_steps: with ``critic=miss``, evaluation's launches are the policy's mode moved by this
+      many Gauss-Newton steps towards the critics' predicted hit (``ppt.learn.sac.refine_to_zero_outcome``:
+      planning on the learned miss at decision time, no simulator); 0: the policy's mode.
+    residual_width: with ``refine_steps``, each refinement step corrects the critics' predicted
+      outcome (the miss) by what the plane's previous throws of the episode say of it
+      (``ppt.learn.residual``: their paths turned to the launch's heading and scored at the current
+      target, against the critics' prediction for them), each weighted by a Gaussian of this width
+      in pitch and speed (action units, of 2 across the bounds); 0: no correction.
+    fit_steps: with ``critic=miss``, ``history`` and a state that holds the plane's parameters
+      (``identity`` ``vae+estimate``, ``estimate`` or ``privileged``), evaluation first moves those parameters by
+      this many Gauss-Newton steps so that the critics' predictions explain the episode's previous
+      throws (``ppt.learn.residual.fit_plane``), then acts and refines on the fitted state; 0: none.
+    fit_prior: the weight, per squared design half-width, of the plane's distance from where the
+      fit started, beside the throws' squared residuals (metres squared): how far a few throws
+      may move it.
+    """
+
+    refine_steps: int = 0
+    residual_width: float = 0.0
+    fit_steps: int = 0
+    fit_prior: float = 1.0
+
+    def __post_init__(self):
+        for name in ("refine_steps", "fit_steps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"planner.{name} must be >= 0, got {getattr(self, name)}")
+        if not (np.isfinite(self.residual_width) and self.residual_width >= 0):
+            raise ConfigError(f"planner.residual_width must be >= 0 (action units), got {self.residual_width}")
+        if not (np.isfinite(self.fit_prior) and self.fit_prior > 0):
+            raise ConfigError(f"planner.fit_prior must be > 0, got {self.fit_prior}")
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointConfig:
+    """The run loop's checkpoints (``ppt.host.checkpoint_due``, ``ppt.train.Runner.save``).
+
+    every: chunks between checkpoints (and one at the end); sooner where ``seconds`` of wall time
+    would pass otherwise (0: chunks only), so an interrupted run loses less than that. keep: the
+    latest checkpoints kept in the run folder.
+    """
+
+    every: int = 4
+    seconds: float = 60.0
+    keep: int = 3
+
+    def __post_init__(self):
+        for name in ("every", "keep"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"checkpoints.{name} must be >= 1, got {getattr(self, name)}")
+        if not (np.isfinite(self.seconds) and self.seconds >= 0):
+            raise ConfigError(f"checkpoints.seconds must be >= 0, got {self.seconds}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,34 +164,18 @@ class TrainConfig:
       (``ppt.learn.bank.bank_transitions``; in multistep with ``critic=miss``), each aimed at
       a target of the task's distribution with a uniform yaw, its state read from other throws of
       its plane: the critics learn launches across the whole action box, not only the policy's,
-      so that a search on them (``refine_steps``, ``fit_steps``) meets fewer launches they never
+      so that a search on them (``planner.refine_steps``, ``planner.fit_steps``) meets fewer launches they never
       saw. 0: none (the replay alone).
-    refine_steps: with ``critic=miss``, evaluation's launches are the policy's mode moved by this
-      many Gauss-Newton steps towards the critics' predicted hit (``ppt.learn.sac.refine_to_zero_outcome``:
-      planning on the learned miss at decision time, no simulator); 0: the policy's mode.
-    residual_width: with ``refine_steps``, each refinement step corrects the critics' predicted
-      outcome (the miss) by what the plane's previous
-      throws of the episode say of it (``ppt.learn.residual``: their paths turned to the launch's
-      heading and scored at the current target, against the critics' prediction for them), each
-      weighted by a Gaussian of this width in pitch and speed (action units, of 2 across the
-      bounds); 0: no correction.
-    fit_steps: with ``critic=miss``, ``history`` and a state that holds the plane's parameters
-      (``identity`` ``vae+estimate``, ``estimate`` or ``privileged``), evaluation first moves those parameters by
-      this many Gauss-Newton steps so that the critics' predictions explain the episode's previous
-      throws (``ppt.learn.residual.fit_plane``), then acts and refines on the fitted state; 0: none.
-    fit_prior: the weight, per squared design half-width, of the plane's distance from where the
-      fit started, beside the throws' squared residuals (metres squared): how far a few throws
-      may move it.
     design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
       training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
       with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
     design_filter: keep only designs whose median best miss over random targets, by a grid of
       ``filter_grid`` launches, is below this (metres; 0: keep all); see ``ppt.oracle``.
     vae_checkpoint: a pretrained VAE (``experiments/pretrain_vae.py``'s ``vae`` folder) or "".
-    eval_episodes: evaluation episodes over the ``eval_designs`` unseen planes (drawn with
-      ``eval_seed``), every ``eval_every`` chunks; ``checkpoint_every`` chunks a checkpoint, and
-      sooner where ``checkpoint_seconds`` of wall time would pass otherwise (0: chunks only), so
-      an interrupted run loses less than that.
+    evaluation: the periodic evaluation's unseen planes, episodes and period (``EvaluationConfig``).
+    planner: the decision-time planner around the policy in every evaluation: the refinement, the
+      correction by previous throws and the plane's fit (``PlannerConfig``).
+    checkpoints: how often the run loop checkpoints and how many it keeps (``CheckpointConfig``).
     """
 
     setting: str = "multistep"
@@ -127,20 +196,12 @@ class TrainConfig:
     action_frame: str = "world"
     critic: str = "reward"
     bank_share: float = 0.0
-    refine_steps: int = 0
-    residual_width: float = 0.0
-    fit_steps: int = 0
-    fit_prior: float = 1.0
     vae_checkpoint: str = ""
     seed: int = 0
     log_every: int = 12
-    eval_every: int = 4
-    eval_designs: int = 20
-    eval_seed: int = 1
-    eval_episodes: int = 300
-    checkpoint_every: int = 4
-    checkpoint_seconds: float = 60.0
-    keep_checkpoints: int = 3
+    evaluation: EvaluationConfig = EvaluationConfig()
+    planner: PlannerConfig = PlannerConfig()
+    checkpoints: CheckpointConfig = CheckpointConfig()
     sac: SACConfig = SACConfig()
     vae: VAEConfig = VAEConfig()
     estimator: EstimatorConfig = EstimatorConfig()
@@ -151,8 +212,7 @@ class TrainConfig:
     def __post_init__(self):
         if self.setting not in SETTINGS:
             raise ConfigError(f"setting must be one of {SETTINGS}, got {self.setting!r}")
-        positive = ("designs", "envs", "episodes", "log_every", "eval_every", "eval_designs", "eval_episodes")
-        for name in (*positive, "checkpoint_every", "keep_checkpoints", "vae_update_every"):
+        for name in ("designs", "envs", "episodes", "log_every", "vae_update_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.identity not in IDENTITIES:
@@ -206,28 +266,17 @@ class TrainConfig:
                 f"bank_share needs estimator.throws ({self.estimator.throws}) > history ({self.history}):"
                 " a banked transition is one throw of a plane and a history of n others"
             )
-        if self.refine_steps < 0 or (self.refine_steps and self.critic != "miss"):
-            raise ConfigError(f"refine_steps must be >= 0, and > 0 only with critic=miss, got {self.refine_steps}")
-        if not (np.isfinite(self.residual_width) and self.residual_width >= 0):
-            raise ConfigError(f"residual_width must be >= 0 (action units), got {self.residual_width}")
-        if self.residual_width and not self.refine_steps:
+        planner = self.planner
+        if planner.refine_steps and self.critic != "miss":
+            raise ConfigError(f"planner.refine_steps > 0 only with critic=miss, got {planner.refine_steps}")
+        if planner.residual_width and not planner.refine_steps:
             raise ConfigError(
-                "residual_width corrects the refined launches by previous throws: it needs refine_steps > 0"
+                "planner.residual_width corrects the refined launches by previous throws: it needs planner.refine_steps > 0"
             )
-        if self.fit_steps < 0 or (
-            self.fit_steps and not (self.critic == "miss" and self.identity in FITTED_IDENTITIES)
-        ):
+        if planner.fit_steps and not (self.critic == "miss" and self.identity in FITTED_IDENTITIES):
             raise ConfigError(
-                f"fit_steps must be >= 0, and > 0 only with critic=miss and identity one of "
-                f"{FITTED_IDENTITIES} (a state that holds the plane's parameters), got {self.fit_steps}"
-            )
-        if not (np.isfinite(self.fit_prior) and self.fit_prior > 0):
-            raise ConfigError(f"fit_prior must be > 0, got {self.fit_prior}")
-        if not (np.isfinite(self.checkpoint_seconds) and self.checkpoint_seconds >= 0):
-            raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
-        if self.eval_episodes % self.eval_designs:
-            raise ConfigError(
-                f"eval_episodes ({self.eval_episodes}) must be a multiple of eval_designs ({self.eval_designs})"
+                f"planner.fit_steps > 0 only with critic=miss and identity one of "
+                f"{FITTED_IDENTITIES} (a state that holds the plane's parameters), got {planner.fit_steps}"
             )
 
     @property

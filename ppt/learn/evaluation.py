@@ -28,12 +28,12 @@ class EvalTasks:
 
 
 def evaluation_tasks(config: TrainConfig, num_designs: int, rng: jax.Array) -> EvalTasks:
-    """The episodes an evaluation throws: ``eval_episodes`` over the designs in turn, each of
-    ``history + 1`` throws at fresh targets. A fleet of more than ``eval_designs`` designs (a large
-    training pool) is evaluated on its first ``eval_designs``. Deterministic in ``rng``; the
+    """The episodes an evaluation throws: ``evaluation.episodes`` over the designs in turn, each of
+    ``history + 1`` throws at fresh targets. A fleet of more than ``evaluation.designs`` designs (a
+    large training pool) is evaluated on its first ``evaluation.designs``. Deterministic in ``rng``; the
     best-launch search (``ppt.oracle``) scores exactly these."""
-    count = min(num_designs, config.eval_designs)
-    design = jnp.tile(jnp.arange(count, dtype=jnp.int32), config.eval_episodes // count)
+    count = min(num_designs, config.evaluation.designs)
+    design = jnp.tile(jnp.arange(count, dtype=jnp.int32), config.evaluation.episodes // count)
     E = design.shape[0]
 
     def draw(key):
@@ -48,17 +48,18 @@ def planned_action(
     agent: sac.SACState, obs: jax.Array, previous: residual.Previous, launch, target, config: TrainConfig
 ) -> tuple[jax.Array, jax.Array]:
     """The deterministic policy's action (E, 3) for one throw of each episode and the state (E,
-    ``obs_dim``) it acts on: the action on ``obs``; where ``config.fit_steps`` says so, the action on
-    the state whose plane is fitted to the episode's ``previous`` throws; where
-    ``config.refine_steps`` does, that action refined on the miss critic (corrected by the previous
-    throws where ``config.residual_width`` does). Launch points and targets (E, 3)."""
+    ``obs_dim``) it acts on: the action on ``obs``; where ``config.planner.fit_steps`` says so, the
+    action on the state whose plane is fitted to the episode's ``previous`` throws; where
+    ``planner.refine_steps`` does, that action refined on the miss critic (corrected by the previous
+    throws where ``planner.residual_width`` does). Launch points and targets (E, 3)."""
+    planner = config.planner
     action = sac.act(agent, obs, None, config.sac)
-    if config.fit_steps:
+    if planner.fit_steps:
         obs = residual.fitted_states(agent, obs, previous, launch, target, action, config)
         action = sac.act(agent, obs, None, config.sac)
-    if config.refine_steps:
-        correct = residual.correction(agent, obs, previous, launch, target, config) if config.residual_width else None
-        action = sac.refine_to_zero_outcome(agent, obs, action, config.sac, config.refine_steps, correction=correct)
+    if planner.refine_steps:
+        correct = residual.correction(agent, obs, previous, launch, target, config) if planner.residual_width else None
+        action = sac.refine_to_zero_outcome(agent, obs, action, config.sac, planner.refine_steps, correction=correct)
     return action, obs
 
 
@@ -67,9 +68,9 @@ def evaluation_flights(
 ) -> tuple[jax.Array, Flight, jax.Array]:
     """The deterministic policy's rewards (T, E), flights (T, E, ...) and the states it acted on
     (T, E, ``obs_dim``) on ``tasks``, its actions refined on the miss critic where
-    ``config.refine_steps`` says so (and corrected by the episode's previous throws where
-    ``config.residual_width`` does), on states whose plane is first fitted to those throws where
-    ``config.fit_steps`` says so; the history of each episode starts empty and fills throw by
+    ``config.planner.refine_steps`` says so (and corrected by the episode's previous throws where
+    ``planner.residual_width`` does), on states whose plane is first fitted to those throws where
+    ``planner.fit_steps`` says so; the history of each episode starts empty and fills throw by
     throw, through a replay of its own."""
     E, throws, n = tasks.design.shape[0], config.history + 1, config.history
     replay = updates.new_replay(E * throws, config)

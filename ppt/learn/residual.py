@@ -87,8 +87,8 @@ def correction(
 ) -> Callable[[jax.Array], jax.Array]:
     """Actions (N, A) -> (N, K): the residuals of the outcome critics' prediction at states (N, O)
     for the previous throws turned to each action's heading, weighted by a Gaussian of
-    ``config.residual_width`` (action units) in pitch and speed from the action."""
-    width = config.residual_width
+    ``config.planner.residual_width`` (action units) in pitch and speed from the action."""
+    width = config.planner.residual_width
 
     def residual(action: jax.Array) -> jax.Array:
         tried, actual = at_heading(previous, action, launch, target, config)
@@ -126,13 +126,13 @@ def fit_plane(
     available: jax.Array,
     config: TrainConfig,
 ) -> jax.Array:
-    """States (N, O) after ``config.fit_steps`` Gauss-Newton steps on their plane parts (P,) over
+    """States (N, O) after ``config.planner.fit_steps`` Gauss-Newton steps on their plane parts (P,) over
     the squared residuals of the critics' predictions for actions ``tried`` (N, n, A) against
-    outcomes ``actual`` (N, n, K) where ``available`` (N, n), plus ``config.fit_prior`` times the
+    outcomes ``actual`` (N, n, K) where ``available`` (N, n), plus ``config.planner.fit_prior`` times the
     squared distance (design half-widths) from where the plane started. Each step at most
     ``FIT_STEP`` long; with no throw available the state is unchanged."""
     part = task.design_slice(config.ranges)
-    ridge = jnp.sqrt(config.fit_prior)
+    ridge = jnp.sqrt(config.planner.fit_prior)
 
     def residuals(plane, o, tr, act, avail):  # (P,), (O,), (n, A), (n, K), (n,) -> (n K + P,)
         off = jnp.where(avail[:, None], _predicted(sac_state, o.at[part].set(plane), tr, config) - act, 0.0)
@@ -146,4 +146,4 @@ def fit_plane(
         length = jnp.linalg.norm(delta, axis=-1, keepdims=True)
         return plane + delta * jnp.minimum(1.0, FIT_STEP / jnp.maximum(length, 1e-12)), None
 
-    return obs.at[:, part].set(jax.lax.scan(step, obs[:, part], None, length=config.fit_steps)[0])
+    return obs.at[:, part].set(jax.lax.scan(step, obs[:, part], None, length=config.planner.fit_steps)[0])

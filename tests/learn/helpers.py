@@ -106,7 +106,7 @@ def _plain_parameters(vertices, config):
 LEARNER = (
     "identity=vae+estimate", "estimator.histories=8", "estimator.throws=6",
     "critic=miss", "action_frame=target", "bank_share=0.25", "relabel=0.9",
-    "refine_steps=2", "residual_width=0.25", "fit_steps=2", "fit_prior=10",
+    "planner.refine_steps=2", "planner.residual_width=0.25", "planner.fit_steps=2", "planner.fit_prior=10",
 )  # fmt: skip
 
 

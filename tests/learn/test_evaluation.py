@@ -41,7 +41,7 @@ def test_evaluation_history_is_built_as_a_plain_loop_builds_it():
     rng = jax.random.PRNGKey(5)
     got = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], rng))
     np.testing.assert_allclose(got, _reference_evaluation(state, fleets[1], config, rng), rtol=1e-4, atol=1e-4)
-    assert got.shape == (config.eval_episodes, config.history + 1)
+    assert got.shape == (config.evaluation.episodes, config.history + 1)
 
 
 @reads_run("multistep")
@@ -56,16 +56,16 @@ def test_evaluation_is_deterministic_across_programs():
 
 
 def test_evaluation_tasks_cycle_the_designs_and_draw_fresh_targets_per_throw():
-    config = _config("multistep", eval_episodes=6, eval_designs=3)
+    config = _config("multistep", **{"evaluation.episodes": 6, "evaluation.designs": 3})
     tasks = evaluation.evaluation_tasks(config, 3, jax.random.PRNGKey(0))
     np.testing.assert_array_equal(tasks.design, [0, 1, 2, 0, 1, 2])
     assert tasks.target.shape == (3, 6, 3) and tasks.launch.shape == (3, 6, 3)
     assert len({tuple(np.round(t, 6)) for t in np.asarray(tasks.target).reshape(-1, 3)}) == 18
 
 
-def test_evaluation_tasks_of_a_large_training_pool_take_its_first_eval_designs():
-    """A pool of more designs than episodes (design_draw=fresh) still evaluates eval_episodes."""
-    config = _config("multistep", eval_episodes=6, eval_designs=3)
+def test_evaluation_tasks_of_a_large_training_pool_take_its_first_evaluation_designs():
+    """A pool of more designs than episodes (design_draw=fresh) still evaluates evaluation.episodes."""
+    config = _config("multistep", **{"evaluation.episodes": 6, "evaluation.designs": 3})
     tasks = evaluation.evaluation_tasks(config, 4096, jax.random.PRNGKey(0))
     np.testing.assert_array_equal(tasks.design, [0, 1, 2, 0, 1, 2])
     smaller = evaluation.evaluation_tasks(config, 2, jax.random.PRNGKey(0))  # fewer designs: each more often
@@ -78,7 +78,7 @@ def test_evaluate_estimates_scores_each_evaluation_states_estimate_against_its_d
     state, _ = trained("onestep", "identity=estimate")
     rng = jax.random.PRNGKey(2)
     rewards, errors = (np.asarray(x) for x in evaluation.evaluate_estimates(state, fleets[1], rng, config))
-    assert errors.shape == (config.eval_episodes, config.history + 1) and np.all(errors > 0)
+    assert errors.shape == (config.evaluation.episodes, config.history + 1) and np.all(errors > 0)
     np.testing.assert_array_equal(rewards, evaluation.evaluate(state, fleets[1], rng, config))  # the same flights
     tasks = evaluation.evaluation_tasks(config, fleets[1].num_designs, rng)
     true = _plain_parameters(fleets[1].vertices[np.asarray(tasks.design)], config)  # (E, P)
@@ -117,7 +117,9 @@ def _reference_planned_evaluation(state, fleet, config, rng):
         obs = residual.fitted_states(state.sac, obs, previous, launch, target, action, config)
         action = sac.act(state.sac, obs, None, config.sac)
         correct = residual.correction(state.sac, obs, previous, launch, target, config)
-        action = sac.refine_to_zero_outcome(state.sac, obs, action, config.sac, config.refine_steps, correction=correct)
+        action = sac.refine_to_zero_outcome(
+            state.sac, obs, action, config.sac, config.planner.refine_steps, correction=correct
+        )
         flight = fly(action, launch, target)
         for e in range(E):
             kept[e].append((np.asarray(flight.trajectory[e]), np.asarray(flight.mask[e]), np.asarray(action[e])))
@@ -135,4 +137,4 @@ def test_the_default_learners_planned_throw_reads_only_the_episodes_earlier_thro
     got = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], rng))
     want = _reference_planned_evaluation(state, fleets[1], config, rng)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
-    assert np.all(np.isfinite(got)) and got.shape == (config.eval_episodes, config.history + 1)
+    assert np.all(np.isfinite(got)) and got.shape == (config.evaluation.episodes, config.history + 1)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ppt import checkpoint
-from ppt.config import override, preset
+from ppt.config import config_keys, override, preset
 from ppt.host import build_fleets
 from ppt.learn import observation, task, updates
 from ppt.learn import replay as rb
@@ -133,7 +133,7 @@ def test_history_zero_trains_and_evaluates():
     assert observation.obs_dim(config) == task.TASK_FEATURES and state.replay.history.shape[1] == 0
     assert np.isfinite(metrics["critic_loss"][-1])
     rewards = np.asarray(jax.jit(trainer.evaluate)(state, fleets[1], jax.random.PRNGKey(0)))
-    assert rewards.shape == (config.eval_episodes, 1) and np.all(np.isfinite(rewards))
+    assert rewards.shape == (config.evaluation.episodes, 1) and np.all(np.isfinite(rewards))
     # Nothing reads the VAE, so it is never trained: it ends as it started.
     start = jax.jit(trainer.init)(jax.random.PRNGKey(0), trainer.data)
     for a, b in zip(jax.tree.leaves(state.vae), jax.tree.leaves(start.vae)):
@@ -176,7 +176,7 @@ def test_training_planes_pass_the_design_filter():
 
     config = override(preset("tiny", "multistep"), ["design_filter=1.5", "filter_grid=(2, 3, 2)"])
     train, unseen, info = sample_plane_sets(config)
-    assert train.vertices.shape[0] == config.designs and unseen.vertices.shape[0] == config.eval_designs
+    assert train.vertices.shape[0] == config.designs and unseen.vertices.shape[0] == config.evaluation.designs
     assert info["train"]["candidates"] > info["train"]["accepted"] >= config.designs  # some were refused
     unfiltered = sample_plane_sets(override(config, ["design_filter=0"]))[0]
     assert not np.array_equal(np.asarray(train.vertices), np.asarray(unfiltered.vertices))
@@ -234,15 +234,16 @@ def test_the_presets_users_run_are_the_default_learner_and_paper_the_papers(sett
 
     for name in ("cpu", "fast"):
         config = preset(name, setting)
-        for key, value in DEFAULT.items():
-            if key != "estimator":
-                assert getattr(config, key) == value, (name, key)
+        keys = config_keys(config)
+        for key, value in config_keys(DEFAULT).items():
+            if not key.startswith("estimator."):
+                assert keys[key] == value, (name, key)
         assert config.estimates and updates.trains_vae(config) and config.estimator.designs > 0  # planes of its own
     paper = preset("paper", setting)
     assert (paper.identity, paper.critic, paper.action_frame, paper.relabel, paper.bank_share) == (
         "vae", "reward", "world", 0.0, 0.0
     )  # fmt: skip
-    assert not (paper.refine_steps or paper.residual_width or paper.fit_steps)
+    assert not (paper.planner.refine_steps or paper.planner.residual_width or paper.planner.fit_steps)
 
 
 def test_the_default_learner_without_history_learns_from_the_prior_estimate():

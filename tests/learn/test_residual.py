@@ -17,7 +17,7 @@ COUNT = 6
 def _throws():
     """Tiny planes thrown in the target frame (``one``), and the same actions at the targets turned
     40 degrees about the vertical (``other``): launches of headings 40 degrees apart."""
-    config = override(preset("tiny", "onestep"), ["action_frame=target", "critic=miss", "refine_steps=2"])
+    config = override(preset("tiny", "onestep"), ["action_frame=target", "critic=miss", "planner.refine_steps=2"])
     fleet = build_fleets(config)[0]
     design = jnp.arange(COUNT) % fleet.num_designs
     action = jax.random.uniform(jax.random.PRNGKey(0), (COUNT, 3), minval=-0.8, maxval=0.8)
@@ -68,7 +68,7 @@ def test_the_correction_is_the_previous_throws_residuals_weighted_by_pitch_and_s
     the critics' prediction for its pitch and speed at that heading, weighted by a Gaussian in pitch
     and speed, over the weights plus ``PRIOR_WEIGHT``; nothing where no throw is held."""
     config, action, launch, target, turned_target, one, other = _throws()
-    config = override(config, ["residual_width=0.3"])
+    config = override(config, ["planner.residual_width=0.3"])
     obs_dim = observation.obs_dim(config)
     agent = sac.init(jax.random.PRNGKey(3), obs_dim, relabel.ACTION_DIM, config.sac, learner.MISS_DIM)
     obs = jax.random.normal(jax.random.PRNGKey(4), (COUNT, obs_dim))
@@ -105,7 +105,7 @@ def test_the_correction_is_the_previous_throws_residuals_weighted_by_pitch_and_s
 def _fit_case():
     """A random outcome critic, states (N, O) and two previous throws per state (N, 2, A), some not
     held, whose outcomes (N, 2, K) are the critic's own for the same states of other planes."""
-    config = override(preset("tiny", "onestep"), ["identity=estimate", "critic=miss", "fit_steps=1"])
+    config = override(preset("tiny", "onestep"), ["identity=estimate", "critic=miss", "planner.fit_steps=1"])
     obs_dim, part = observation.obs_dim(config), task.design_slice(config.ranges)
     agent = sac.init(jax.random.PRNGKey(3), obs_dim, relabel.ACTION_DIM, config.sac, learner.MISS_DIM)
     obs = jax.random.uniform(jax.random.PRNGKey(4), (COUNT, obs_dim), minval=-0.5, maxval=0.5)
@@ -131,7 +131,7 @@ def test_a_step_of_the_planes_fit_solves_the_ridge_regression_of_the_held_throws
         holds = override(config, [f"identity={identity}"])
         assert part.start == task.TASK_FEATURES and part.stop <= observation.obs_dim(holds)
         assert part.stop - part.start == task.design_parameters(jnp.zeros((10, 3)), holds.ranges).shape[-1]
-    config = override(config, ["fit_prior=0.3"])
+    config = override(config, ["planner.fit_prior=0.3"])
     got = np.asarray(residual.fit_plane(agent, obs, tried, actual, available, config))
     others = np.setdiff1d(np.arange(obs.shape[-1]), np.arange(part.start, part.stop))
     np.testing.assert_array_equal(got[:, others], np.asarray(obs)[:, others])
@@ -158,9 +158,8 @@ def test_the_fitted_plane_explains_the_previous_throws_as_far_as_its_prior_lets_
     held, keep = np.asarray(available)[..., None], [0, 1, 2, 4, 5]
 
     def fit(prior):
-        return residual.fit_plane(
-            agent, obs, tried, actual, available, override(config, ["fit_steps=5", f"fit_prior={prior}"])
-        )
+        fitting = override(config, ["planner.fit_steps=5", f"planner.fit_prior={prior}"])
+        return residual.fit_plane(agent, obs, tried, actual, available, fitting)
 
     def off(states):  # (kept N,) the largest held residual
         return np.abs(np.where(held, _predicted(agent, states, tried, config) - actual, 0.0)).max(axis=(1, 2))[keep]
