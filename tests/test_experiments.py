@@ -423,8 +423,10 @@ def test_tuning_evaluates_the_same_agents_with_refined_corrected_and_fitted_laun
     assert corrected["changes"]["residual_width"] == 0.3 and finite(per_throw["refined_residual"])
     assert [fitted["changes"][k] for k in ("fit_steps", "fit_prior", "residual_width")] == [2, 5.0, 0.3]
     for plain, fixed, fit in zip(per_throw["refined"], per_throw["refined_residual"], per_throw["fitted"]):
-        assert fixed[0] == plain[0] and fixed[1:] != plain[1:]  # no previous throw before the first
-        assert fit[0] == fixed[0] and fit[1:] != fixed[1:]  # nor a plane to fit to it
+        # no previous throw before the first, nor a plane to fit to it: the same miss, up to the
+        # rounding of another compiled program
+        assert fixed[0] == pytest.approx(plain[0], rel=1e-6) and fixed[1:] != plain[1:]
+        assert fit[0] == pytest.approx(fixed[0], rel=1e-6) and fit[1:] != fixed[1:]
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
