@@ -508,12 +508,11 @@ def distinct(values: list[int], flag: str) -> list[int]:
 
 def figures(results: list[dict], folder: Path) -> list[Path]:
     """Each learner's curves of ``results`` (this program's JSONs), the last throw's mean miss over the
-    sets against its clock and against its throws, one line per seed, the paper's n = 5 miss and each
-    set's best launch (where searched) beside: two PNGs in ``folder``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    sets against its clock and against its throws, one line per seed, the paper's n = 5 miss beside:
+    two PNGs in ``folder``."""
     import matplotlib.pyplot as plt
+
+    from ppt.report import finish_figure
 
     folder.mkdir(parents=True, exist_ok=True)
     colours = dict(zip(LEARNERS, ("tab:blue", "tab:orange", "tab:green")))
@@ -524,19 +523,13 @@ def figures(results: list[dict], folder: Path) -> list[Path]:
         for result in results:
             for learner_name, entry in result["learners"].items():
                 for i, run in enumerate(entry["runs"]):
-                    x = [p[axis] for p in run["curve"]]
-                    y = [p["miss_mean"] for p in run["curve"]]
-                    label_ = f"{learner_name} ({len(entry['runs'])} seeds)" if i == 0 else None
-                    ax.plot(x, y, ".-", color=colours.get(learner_name), alpha=0.7, label=label_)
+                    label_ = f"{learner_name}, seeds {entry['summary']['seeds']}" if i == 0 else None
+                    curve = run["curve"]
+                    ax.plot([p[axis] for p in curve], [p["miss_mean"] for p in curve], ".-",
+                            color=colours.get(learner_name), alpha=0.7, label=label_)  # fmt: skip
         ax.axhline(THRESHOLDS["paper_n5"], color="k", ls=":", label="paper, one-step n = 5")
         ax.set_yscale("log")
-        ax.set_xlabel(label)
-        ax.set_ylabel("mean miss of the last throw, unseen sets (m)")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        paths.append(folder / name)
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        paths.append(finish_figure(fig, ax, folder / name, label, "mean miss of the last throw, unseen sets (m)"))
     return paths
 
 
