@@ -215,10 +215,9 @@ def bench(planes: int, config, template, prior, fit, search, repeats: int = 3) -
 def figures(results: list[dict], folder: Path) -> list[Path]:
     """Miss against n (beside the true plane's best launch) and parameter error against n, every
     set and condition of ``results`` (this program's JSONs): two PNGs in ``folder``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from ppt.report import finish_figure
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -239,15 +238,9 @@ def figures(results: list[dict], folder: Path) -> list[Path]:
                     if "agent_mean_miss" in s:  # the agent's own episodes of the set (--agent-json)
                         agent = s["agent_mean_miss"]
                         ax.plot(range(len(agent)), agent, "s:", label=f"set {s['eval_seed']} agent")
-        ax.set_xlabel("n previous throws")
-        ax.set_ylabel(label)
         if metric == "miss":  # n = 0 misses by a metre, the rest by centimetres
             ax.set_yscale("log")
-        ax.legend(fontsize=6)
-        fig.tight_layout()
-        paths.append(folder / name)
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        paths.append(finish_figure(fig, ax, folder / name, "n previous throws", label))
     return paths
 
 
