@@ -68,7 +68,16 @@ import numpy as np
 from ppt import checkpoint, oracle
 from ppt.config import PRESETS, configure, override, split_overrides, to_dict
 from ppt.envs import core
-from ppt.host import best_launch_misses, build_fleets, compiled_chunk, load_vae, practice_source, run_keys, unseen_fleet
+from ppt.host import (
+    best_launch_misses,
+    bound,
+    build_fleets,
+    compiled_chunk,
+    load_vae,
+    practice_beside,
+    run_keys,
+    unseen_fleet,
+)
 from ppt.learn import learner
 from ppt.learn import vae as vae_lib
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
@@ -252,11 +261,21 @@ def run_ppt(
     clock = Stopwatch()
     phases = {}
     train_fleet, _ = build_fleets(config)
-    trainer = learner.make_train(config, train_fleet, load_vae(config), practice_source(config, train_fleet))
-    state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(config.seed), trainer.data))
+    vae_init, rng = load_vae(config), jax.random.PRNGKey(config.seed)
     phases["setup_s"] = clock.elapsed()
-    chunk = compiled_chunk(trainer.chunk, state, trainer.data)
-    phases["compile_s"] = clock.elapsed() - phases["setup_s"]
+
+    def compiled(practice):  # from the bank's shapes, the bank simulated meanwhile (``practice_beside``)
+        trainer = learner.make_train(config, train_fleet, vae_init, practice)
+        like = jax.eval_shape(trainer.init, rng, trainer.data)
+        return jax.jit(trainer.init).lower(rng, trainer.data).compile(), compiled_chunk(
+            trainer.chunk, like, trainer.data
+        )
+
+    practice, (init, program) = practice_beside(config, train_fleet, compiled)
+    trainer = learner.make_train(config, train_fleet, vae_init, practice)
+    state = jax.block_until_ready(init(rng, trainer.data))
+    chunk = bound(program, trainer.data)
+    phases["compile_s"] = clock.elapsed() - phases["setup_s"]  # with the bank and the initial state
     with clock.paused():
         programs = {}  # by the fleet's shapes: sets whose planes vary in the same fields share one program
         for s in sets:

@@ -35,6 +35,7 @@ from ppt.config import PRESETS, configure, keys_help, split_overrides, to_dict
 from ppt.host import (
     SPLITS,
     RunLog,
+    bound,
     build_fleets,
     compiled_chunk,
     load_vae,
@@ -101,7 +102,9 @@ def run_sweep(
     with stage("compiling the training step and the evaluation (cached after the first time)", process_zero):
         data = jax.device_put(trainer.data, NamedSharding(mesh, PartitionSpec()))
         states = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)), out_shardings=sharded)(keys, data)
-        chunk = compiled_chunk(jax.vmap(trainer.chunk, in_axes=(0, None)), states, data, out_shardings=sharded)
+        chunk = bound(
+            compiled_chunk(jax.vmap(trainer.chunk, in_axes=(0, None)), states, data, out_shardings=sharded), data
+        )
         evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None)), out_shardings=sharded)
         evaluations = [evaluate.lower(states, fleet, eval_rng).compile() for fleet in fleets]
     logs = [RunLog(out / f"seed_{s}", config.envs) for s in seeds] if out is not None and process_zero else []

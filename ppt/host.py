@@ -6,6 +6,7 @@ logs, evaluates and checkpoints between them.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import csv
 import dataclasses
@@ -195,14 +196,22 @@ def practice_fleet(config: TrainConfig, progress: bool = False) -> Fleet | None:
 
 
 def bank_of_throws(
-    fleet: Fleet, throws: int, rng: jax.Array, config: TrainConfig, chunk: int = 2048
+    fleet: Fleet,
+    throws: int,
+    rng: jax.Array,
+    config: TrainConfig,
+    chunk: int = 2048,
+    stop: threading.Event | None = None,
 ) -> bank.PracticeBank:
     """``throws`` throws of every design of ``fleet`` with uniform random actions, simulated about
-    ``chunk`` throws at a time (``bank.simulated_histories``), as a ``bank.PracticeBank``."""
+    ``chunk`` throws at a time (``bank.simulated_histories``), as a ``bank.PracticeBank``. Once
+    ``stop`` is set it stops between two of those calls (``concurrent.futures.CancelledError``)."""
     per = max(1, chunk // throws)
     fly = jax.jit(functools.partial(bank.simulated_histories, config=config))  # a config is not hashable
     trajectories, masks, actions = [], [], []
     for i, start in enumerate(range(0, fleet.num_designs, per)):
+        if stop is not None and stop.is_set():
+            raise concurrent.futures.CancelledError("the bank was stopped")
         design = jnp.arange(start, min(fleet.num_designs, start + per), dtype=jnp.int32)
         key = jax.random.fold_in(rng, i)
         action = jax.random.uniform(jax.random.fold_in(key, 1), (design.shape[0], throws, 3), minval=-1, maxval=1)
@@ -218,18 +227,73 @@ def bank_of_throws(
     )
 
 
-def practice_source(config: TrainConfig, train_fleet: Fleet, progress: bool = False) -> bank.PracticeBank | None:
+def practice_source(
+    config: TrainConfig, train_fleet: Fleet, progress: bool = False, stop: threading.Event | None = None
+) -> bank.PracticeBank | None:
     """The estimator's bank (``learner.make_train``'s ``practice``): ``estimator.throws`` throws of
     each of its own planes (``practice_fleet``), or of the training planes where it has none of its
-    own; None where the state holds no estimate."""
+    own; None where the state holds no estimate. ``stop``: see ``bank_of_throws``."""
     if not config.estimates:
         return None
     fleet = practice_fleet(config, progress)
     planes = train_fleet if fleet is None else fleet
-    message = f"simulating {config.estimator.throws} throws of each of {planes.num_designs} planes for the estimator"
-    with stage(message, progress):
+    with stage(practice_message(config, planes.num_designs), progress):
         key = jax.random.fold_in(run_keys(config).practice_designs, 1)
-        return bank_of_throws(planes, config.estimator.throws, key, config)
+        return bank_of_throws(planes, config.estimator.throws, key, config, stop=stop)
+
+
+def practice_message(config: TrainConfig, planes: int) -> str:
+    return f"simulating {config.estimator.throws} throws of each of {planes} planes for the estimator"
+
+
+def practice_shapes(config: TrainConfig, train_fleet: Fleet) -> bank.PracticeBank | None:
+    """The shapes and types of ``practice_source``'s bank (``jax.ShapeDtypeStruct`` leaves), found
+    without a throw: all that compiling the programs that read the bank needs."""
+    if not config.estimates:
+        return None
+    planes, throws = config.estimator.designs or train_fleet.num_designs, config.estimator.throws
+    trajectory, mask = jax.eval_shape(
+        functools.partial(bank.simulated_histories, config=config), train_fleet,
+        jax.ShapeDtypeStruct((planes,), jnp.int32), jax.ShapeDtypeStruct((planes, throws, 3), jnp.float32),
+        jax.random.PRNGKey(0),
+    )  # fmt: skip
+    vertices = jax.ShapeDtypeStruct((planes, *train_fleet.vertices.shape[1:]), train_fleet.vertices.dtype)
+    target = jax.eval_shape(functools.partial(task.design_parameters, ranges=config.ranges), vertices)
+    return bank.PracticeBank(trajectory, mask, jax.ShapeDtypeStruct((planes, throws, 3), jnp.float32), target)
+
+
+T = typing.TypeVar("T")
+
+
+def practice_beside(
+    config: TrainConfig,
+    train_fleet: Fleet,
+    work: Callable[[bank.PracticeBank | None], T],
+    progress: bool = False,
+    clock: Clock | None = None,
+) -> tuple[bank.PracticeBank | None, T]:
+    """The estimator's bank (``practice_source``) and ``work(its shapes)``, the bank simulated on a
+    second thread while ``work`` runs on this one. Compiling the programs that read the bank needs
+    its shapes alone (``practice_shapes``), so the bank's thousands of flights and the compiler
+    keep two cores (or the GPU and a core) busy at once instead of one after the other. A Ctrl-C
+    or an error in ``work`` stops the bank between two of its calls. ``clock``: the wait for the
+    bank after ``work``, as its phase ``bank``."""
+    shapes = practice_shapes(config, train_fleet)
+    if shapes is None:
+        return None, work(None)
+    if progress:
+        print(f"{practice_message(config, shapes.num_designs)}, meanwhile:", flush=True)
+    stop = threading.Event()
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="bank") as pool:
+        pending = pool.submit(practice_source, config, train_fleet, False, stop)
+        try:
+            done = work(shapes)
+        except BaseException:
+            stop.set()
+            raise
+        waiting = clock.phase("bank") if clock is not None else contextlib.nullcontext()
+        with waiting, stage("finishing the estimator's bank", progress and not pending.done()):
+            return pending.result(), done
 
 
 def default_search() -> oracle.SearchConfig:
@@ -468,12 +532,17 @@ def evaluating(bar, step: int) -> contextlib.AbstractContextManager:
     return ticking(lambda seconds: print(f"  {what}: {seconds:.0f} s so far", flush=True), HEARTBEAT, after=QUIET_WAIT)
 
 
-def compiled_chunk(chunk: Callable, state: Any, data: Any, **jit_options) -> Callable[[Any], tuple[Any, dict]]:
-    """``chunk`` (state, data) -> (state, metrics) compiled once for ``state`` (donated) and bound to
-    ``data``, the run's planes and bank, as ``run_chunks`` calls it: with the state alone. The data
-    stay an argument of the program rather than constants compiled into it (``learner.TrainData``)."""
-    program = jax.jit(chunk, donate_argnums=0, **jit_options).lower(state, data).compile()
-    return lambda s: program(s, data)  # a compiled program takes no keywords
+def compiled_chunk(chunk: Callable, state: Any, data: Any, **jit_options) -> Callable[[Any, Any], tuple[Any, dict]]:
+    """``chunk`` (state, data) -> (state, metrics) compiled once for ``state`` (donated) and ``data``,
+    the run's planes and bank, arrays or their shapes (``jax.ShapeDtypeStruct``: it can compile
+    before the bank exists, ``practice_beside``). The data stay an argument of the program rather
+    than constants compiled into it (``learner.TrainData``); ``bound`` gives it them."""
+    return jax.jit(chunk, donate_argnums=0, **jit_options).lower(state, data).compile()
+
+
+def bound(program: Callable[[Any, Any], Any], data: Any) -> Callable[[Any], Any]:
+    """A compiled chunk with its data, as ``run_chunks`` calls it: with the state alone."""
+    return lambda state: program(state, data)  # a compiled program takes no keywords
 
 
 def run_chunks(

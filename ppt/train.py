@@ -39,11 +39,12 @@ from ppt.host import (
     CSVLog,
     RunLog,
     best_launch_misses,
+    bound,
     build_fleets,
     compiled_chunk,
     default_search,
     load_vae,
-    practice_source,
+    practice_beside,
     read_log,
     run_chunks,
     run_keys,
@@ -52,7 +53,7 @@ from ppt.host import (
     truncate_csv,
 )
 from ppt.learn.config import SETTINGS, ConfigError, TrainConfig
-from ppt.learn.learner import Trainer, make_train
+from ppt.learn.learner import TrainData, Trainer, make_train
 from ppt.learn.updates import TrainState
 from ppt.sim.model import Fleet
 from ppt.versions import versions
@@ -95,10 +96,17 @@ def folder_problem(path: Path, err: OSError) -> str:
 class Runner:
     """One run folder and the compiled programs that advance it."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path, trainer: Trainer, fleets: tuple[Fleet, Fleet]):
+    def __init__(
+        self,
+        config: TrainConfig,
+        run_dir: Path,
+        trainer: Trainer,
+        fleets: tuple[Fleet, Fleet],
+        clock: Clock | None = None,
+    ):
         self.config, self.run_dir, self.trainer, self.fleets = config, Path(run_dir), trainer, fleets
         self.eval_rng = run_keys(config).evaluation
-        self.clock = Clock()
+        self.clock = Clock() if clock is None else clock
 
     @functools.cached_property
     def eval_fleets(self) -> tuple[Fleet, Fleet]:
@@ -153,22 +161,34 @@ class Runner:
             truncate_csv(self.run_dir / name, step)
         return state, step
 
-    def compile(self, state: TrainState | None) -> tuple[TrainState, dict]:
-        """The initial state where none was restored, and the compiled chunk and evaluations."""
+    def compile(self, state: TrainState | None) -> dict:
+        """The compiled programs: the chunk and the evaluations, and the initial state's where
+        ``state`` is None (none restored). They compile for the trainer's data as it stands, which
+        may be shapes alone (``practice_beside``): ``start`` runs them on the data."""
         with (
             self.clock.phase("compile"),
             stage("compiling the training step and the evaluation (cached after the first time)"),
         ):
-            if state is None:
-                state = jax.jit(self.trainer.init)(jax.random.PRNGKey(self.config.seed), self.trainer.data)
-            programs = {"chunk": compiled_chunk(self.trainer.chunk, state, self.trainer.data)}
+            rng, data = jax.random.PRNGKey(self.config.seed), self.trainer.data
+            programs = {} if state is not None else {"init": jax.jit(self.trainer.init).lower(rng, data).compile()}
+            like = state if state is not None else jax.eval_shape(self.trainer.init, rng, data)
+            programs["chunk"] = compiled_chunk(self.trainer.chunk, like, data)
             compiled = {}  # by the fleet's shapes: one program where the splits' shapes agree
             for split, fleet in zip(SPLITS, self.eval_fleets):
                 shapes = (jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet)))
                 if shapes not in compiled:
-                    compiled[shapes] = jax.jit(self.trainer.evaluate).lower(state, fleet, self.eval_rng).compile()
+                    compiled[shapes] = jax.jit(self.trainer.evaluate).lower(like, fleet, self.eval_rng).compile()
                 programs[split] = compiled[shapes]
-        return state, programs
+        return programs
+
+    def start(self, state: TrainState | None, programs: dict, data: TrainData) -> TrainState:
+        """Hand the trainer its data (the bank once simulated) and return the state to train from:
+        ``state``, or the initial state where none was restored."""
+        self.trainer = self.trainer._replace(data=data)
+        if state is None:
+            with self.clock.phase("compile"), stage("building the initial state", tick=False):
+                state = jax.block_until_ready(programs["init"](jax.random.PRNGKey(self.config.seed), data))
+        return state
 
     def evaluate(self, programs: dict, state: TrainState) -> dict[str, np.ndarray]:
         """Rewards (episodes, throws) on the training and the unseen planes."""
@@ -182,7 +202,8 @@ class Runner:
         log = RunLog(self.run_dir, self.config.envs, resumed_at=step if resumed else None)
         evaluate = functools.partial(self.evaluate, programs)
         try:
-            return run_chunks(self.config, programs["chunk"], evaluate, state, step, [log], save=self.save,
+            chunk = bound(programs["chunk"], self.trainer.data)
+            return run_chunks(self.config, chunk, evaluate, state, step, [log], save=self.save,
                               timing=CSVLog(self.run_dir / "timing.csv"), progress=progress, clock=self.clock)  # fmt: skip
         finally:
             log.close()
@@ -284,9 +305,10 @@ def resume_command(run_dir: Path) -> str:
 
 
 def write_timing(run_dir: Path, clock: Clock, planes_seconds: float, total_seconds: float) -> None:
-    """``timing.json``: this invocation's wall seconds per phase (the planes' MuJoCo models,
-    compile, train, evaluate, checkpoint, best_launch, clip) and in all; ``timing.csv`` has each
-    chunk's. A resumed run rewrites it with its own invocation's."""
+    """``timing.json``: this invocation's wall seconds per phase (the planes' models; compile, the
+    estimator's bank simulated meanwhile, and ``bank``, the wait for it after; train, evaluate,
+    checkpoint, best_launch, clip) and in all; ``timing.csv`` has each chunk's. A resumed run
+    rewrites it with its own invocation's."""
     phases = {"planes": planes_seconds, **clock.seconds}
     report.write_json(run_dir / "timing.json", {**phases, "total": total_seconds})
 
@@ -298,13 +320,17 @@ def train(config: TrainConfig, run_dir: Path, args: argparse.Namespace) -> int:
     print(f"run folder: {run_dir}  ({config.setting}, {config.throws} throws, {jax.default_backend()})", flush=True)
     started = time.perf_counter()
     fleets = build_fleets(config, progress=True)
-    practice = practice_source(config, fleets[0], progress=True)
-    planes_seconds = time.perf_counter() - started
-    runner = Runner(config, run_dir, make_train(config, fleets[0], vae_state, practice), fleets)
-    state, step = runner.restore(args.from_step) if args.resume else (None, 0)
-    if state is not None:
-        print(f"resumed from step {step}", flush=True)
-    state, programs = runner.compile(state)
+    planes_seconds, clock = time.perf_counter() - started, Clock()
+
+    def compiled(practice) -> tuple[Runner, TrainState | None, int, dict]:  # the bank's shapes only
+        runner = Runner(config, run_dir, make_train(config, fleets[0], vae_state, practice), fleets, clock)
+        state, step = runner.restore(args.from_step) if args.resume else (None, 0)
+        if state is not None:
+            print(f"resumed from step {step}", flush=True)
+        return runner, state, step, runner.compile(state)
+
+    practice, (runner, state, step, programs) = practice_beside(config, fleets[0], compiled, True, clock)
+    state = runner.start(state, programs, TrainData(fleets[0], practice))
     state, rewards = runner.run(state, step, programs, resumed=bool(args.resume), progress=not args.no_progress)
     if rewards is None:  # a finished run resumed: its final evaluation again
         with stage("evaluating the finished run on the training and unseen planes"):

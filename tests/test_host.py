@@ -1,8 +1,11 @@
 """ppt.host: the unseen planes alone, and the best-launch cache (runs that evaluate on the same episodes share one search)."""
 
+import concurrent.futures
 import dataclasses
+import threading
 import types
 
+import jax
 import numpy as np
 import pytest
 
@@ -75,3 +78,60 @@ def test_the_unseen_planes_alone_are_the_second_of_both_fleets(setup):
     np.testing.assert_array_equal(np.asarray(host.unseen_fleet(config).vertices), np.asarray(fleet.vertices))
     other = host.unseen_fleet(override(config, ["evaluation.seed=9"]))
     assert not np.array_equal(np.asarray(other.vertices), np.asarray(fleet.vertices))
+
+
+BANKED = ("identity=vae+estimate", "history=2", "estimator.designs=3", "estimator.throws=4", "estimator.histories=4")
+
+
+@pytest.fixture(scope="module")
+def banked():
+    config = override(preset("tiny", "onestep"), list(BANKED))
+    return config, host.build_fleets(config)[0]
+
+
+def test_the_bank_is_simulated_beside_work_that_sees_its_shapes_alone(banked):
+    """``practice_beside`` hands ``work`` the bank's shapes (``practice_shapes``), nothing flown, and
+    returns the bank that ``practice_source`` simulates, array for array."""
+    config, fleet = banked
+    seen = []
+
+    def work(shapes):
+        seen.append(shapes)
+        return "compiled"
+
+    bank, done = host.practice_beside(config, fleet, work)
+    alone = host.practice_source(config, fleet)
+    assert done == "compiled" and len(seen) == 1
+    assert all(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves(seen[0]))
+    for like, got, want in zip(jax.tree.leaves(seen[0]), jax.tree.leaves(bank), jax.tree.leaves(alone), strict=True):
+        assert (like.shape, like.dtype) == (got.shape, got.dtype)
+        np.testing.assert_array_equal(got, want)
+    assert bank.num_designs == 3 and bank.trajectory.shape[1] == 4
+    assert host.practice_beside(override(config, ["identity=vae"]), fleet, lambda shapes: shapes) == (None, None)
+
+
+def test_a_failure_beside_the_bank_stops_it_and_is_raised(banked, monkeypatch):
+    """An error (or a Ctrl-C) in the work beside the bank reaches the caller, and the bank is told to
+    stop, which it does between two of its calls."""
+    config, fleet = banked
+    told = []
+
+    def bank_of_throws(*args, stop=None, **kwargs):
+        told.append(stop.wait(30))  # True once told, well before 30 s
+        raise concurrent.futures.CancelledError
+
+    def work(shapes):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(host, "bank_of_throws", bank_of_throws)
+    with pytest.raises(KeyboardInterrupt):
+        host.practice_beside(config, fleet, work)
+    assert told == [True]
+
+
+def test_a_stopped_bank_flies_nothing_more(banked):
+    config, fleet = banked
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(concurrent.futures.CancelledError):
+        host.bank_of_throws(fleet, 2, jax.random.PRNGKey(0), config, stop=stop)

@@ -17,8 +17,8 @@ import pytest
 
 from ppt import render
 from ppt import train as train_module
-from ppt.config import from_dict, override, preset
-from ppt.host import SPLITS, run_keys, sample_plane_sets, unseen_fleet
+from ppt.config import from_dict, override, preset, read_config
+from ppt.host import SPLITS, build_fleets, practice_source, run_keys, sample_plane_sets, unseen_fleet
 from ppt.learn.config import ConfigError
 from ppt.train import checkpoints, main, resume_command
 
@@ -57,7 +57,7 @@ def straight_run(tmp_path_factory):
         flown[name].append(np.asarray(fleet.vertices))
 
     def compiled(self, state):
-        state, programs = compile_(self, state)
+        programs = compile_(self, state)
 
         def recorded(split, program):
             def call(state, fleet, rng):
@@ -66,7 +66,7 @@ def straight_run(tmp_path_factory):
 
             return call
 
-        return state, {k: recorded(k, p) if k in SPLITS else p for k, p in programs.items()}
+        return {k: recorded(k, p) if k in SPLITS else p for k, p in programs.items()}
 
     def noting(name, function, at):  # ``function``, noting its positional argument ``at`` (a fleet) first
         def call(*args, **kwargs):
@@ -155,6 +155,38 @@ def test_resume_from_an_earlier_checkpoint_reproduces_the_run(straight, tmp_path
     assert timing == [str(s) for s in range(2, 19, 2)]  # no chunk twice
     shown = _scalar_steps(run / "tensorboard")
     assert len(shown) == len(set(shown)) and set(shown) == set(_scalar_steps(straight / "tensorboard"))
+
+
+@pytest.mark.smoke  # a run with the estimator's bank compiles the default learner's programs (make smoke)
+def test_a_run_with_a_bank_trains_on_the_bank_simulated_while_it_compiled(tmp_path, monkeypatch):
+    """The default learner's run compiles from the bank's shapes while the bank is simulated
+    (``practice_beside``), then trains on that bank: ``practice_source``'s, array for array; resumed
+    from its first checkpoint it ends as it did straight."""
+    banked = ["identity=vae+estimate", "history=2", "estimator.designs=3", "estimator.throws=4", "checkpoints.keep=9"]
+    handed = []
+    start = train_module.Runner.start
+
+    def noting(self, state, programs, data):
+        handed.append(data.practice)
+        return start(self, state, programs, data)
+
+    monkeypatch.setattr(train_module.Runner, "start", noting)
+    run = tmp_path / "run"
+    _run([*TINY, *QUIET, *banked, "--run-dir", str(run)])
+    config = read_config(run / "config.json")
+    want = practice_source(config, build_fleets(config)[0])
+    for got, expected in zip(jax.tree.leaves(handed[0]), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(got, expected)
+    assert {"planes", "compile"} <= set(json.loads((run / "timing.json").read_text()))
+    again = tmp_path / "again"
+    shutil.copytree(run, again)
+    for _, path in checkpoints(again)[1:]:
+        shutil.rmtree(path)
+    _run(["--resume", str(again), *QUIET])
+    assert (again / "eval.csv").read_text() == (run / "eval.csv").read_text()
+    assert len(handed) == 2 and all(
+        np.array_equal(a, b) for a, b in zip(jax.tree.leaves(handed[1]), jax.tree.leaves(want), strict=True)
+    )
 
 
 @STRAIGHT
