@@ -485,7 +485,11 @@ def device() -> dict:
     cpu = next(
         (line.split(":", 1)[1].strip() for line in _cpuinfo() if line.startswith("model name")), platform.processor()
     )
-    return {"jax_device": str(jax.devices()[0]), "cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform()}
+    first = jax.devices()[0]
+    return {
+        "jax_device": str(first), "kind": first.device_kind, "cpu": cpu, "cores": os.cpu_count(),
+        "platform": platform.platform(),
+    }  # fmt: skip
 
 
 def _cpuinfo() -> list[str]:
