@@ -1,0 +1,190 @@
+"""A 7-DoF arm that swings and lets the plane go, in MJX: its model, a swing, the release.
+
+The arm is written here from the Franka Emika Panda's published kinematics and limits (Franka's
+robot documentation: the modified (Craig) Denavit-Hartenberg parameters, the joints' position,
+velocity and torque limits; the links' masses as identified by Gaz et al., "Dynamic Identification
+of the Franka Emika Panda Robot", RA-L 2019). Its links are capsules whose inertia MuJoCo computes
+from their geometry (the identified inertias are not used), it has no collisions (a swing in free
+space), and a hand at the flange holds the plane at the site ``release``, whose frame is the
+plane's launch frame of ``ppt.sim.throw``: its y axis is the plane's nose (the hand's approach
+axis), its z axis the plane's up. The plane's few grams are left out of the swing.
+
+Each joint has one servo, a position actuator with velocity feedback (``kp``, ``kv``), limited to
+the joint's torque (its ``forcerange``): driven with ``servo_control`` it tracks a profile's angle
+and velocity, ``kp (q* - q) + kv (dq* - dq)``. ``swing`` flies a minimum-jerk profile from one
+posture to another (``minimum_jerk``) with ``mjx.step`` and returns the hand's state at the
+release time; batched over arms with ``vmap`` (the model shared, ``in_axes=None``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+# Franka's modified DH parameters, joint i's (a_{i-1}, d_i, alpha_{i-1}) in metres and radians,
+# and the flange's.
+DH = (
+    (0.0, 0.333, 0.0),
+    (0.0, 0.0, -np.pi / 2),
+    (0.0, 0.316, np.pi / 2),
+    (0.0825, 0.0, np.pi / 2),
+    (-0.0825, 0.384, -np.pi / 2),
+    (0.0, 0.0, np.pi / 2),
+    (0.088, 0.0, np.pi / 2),
+)
+FLANGE = (0.0, 0.107, 0.0)
+LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])  # rad
+UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+VELOCITY = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])  # rad/s
+TORQUE = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])  # N m
+MASS = (4.970684, 0.646926, 3.228604, 3.587895, 1.225946, 1.666555, 0.735522)  # kg, links 1 to 7
+HAND_MASS = 0.73  # kg
+HAND_REACH = 0.1034  # m, the flange to the fingertips' centre, where the plane is held
+KP = np.array([3000.0, 3000.0, 3000.0, 3000.0, 300.0, 300.0, 300.0])  # N m / rad
+KV = np.array([60.0, 60.0, 60.0, 60.0, 6.0, 6.0, 6.0])  # N m s / rad
+TIMESTEP = 0.002  # s
+RELEASE_SITE = 0  # the model's only site
+HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])  # a posture well inside the limits
+
+
+def dh_frame(a: float, d: float, alpha: float) -> tuple[np.ndarray, np.ndarray]:
+    """Joint i's body frame in link i-1's, (pos, quat): RotX(alpha) TransX(a) TransZ(d), the joint
+    turning about its own z axis at the origin."""
+    pos = np.array([a, -d * np.sin(alpha), d * np.cos(alpha)])
+    return pos, np.array([np.cos(alpha / 2), np.sin(alpha / 2), 0.0, 0.0])
+
+
+def build_arm_spec() -> mujoco.MjSpec:
+    """The arm's MJCF as an ``MjSpec``; ``.compile()`` gives MuJoCo C's model."""
+    spec = mujoco.MjSpec()
+    spec.modelname = "ppt_arm"
+    spec.compiler.degree = False  # the joint ranges are in radians
+    spec.option.timestep = TIMESTEP
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT  # free space: no collisions
+    frames = [dh_frame(*row) for row in DH]
+    parent = spec.worldbody
+    for i, ((pos, quat), mass) in enumerate(zip(frames, MASS)):
+        body = parent.add_body(name=f"link{i + 1}", pos=list(pos), quat=list(quat))
+        body.add_joint(
+            name=f"joint{i + 1}", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1],
+            range=[LOWER[i], UPPER[i]], armature=0.1,
+        )  # fmt: skip
+        end = frames[i + 1][0] if i + 1 < len(frames) else np.array([0.0, 0.0, FLANGE[1]])
+        radius = 0.06 if i < 4 else 0.045
+        shape = dict(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[radius, 0, 0])
+        if np.linalg.norm(end) > 1e-9:
+            shape = dict(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[radius, 0, 0], fromto=[0, 0, 0, *end])
+        body.add_geom(**shape, mass=mass, contype=0, conaffinity=0, rgba=[0.9, 0.9, 0.9, 1])
+        parent = body
+    hand = parent.add_body(name="hand", pos=[0, 0, FLANGE[1]], quat=[np.cos(-np.pi / 8), 0, 0, np.sin(-np.pi / 8)])
+    hand.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03, 0.1, 0.03], pos=[0, 0, 0.03], mass=HAND_MASS,
+        contype=0, conaffinity=0, rgba=[0.2, 0.2, 0.2, 1],
+    )  # fmt: skip
+    # The plane's frame: its nose (y) along the hand's approach axis (z), its up (z) along -y.
+    hand.add_site(name="release", pos=[0, 0, HAND_REACH], quat=[np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0])
+    for i in range(len(DH)):
+        spec.add_actuator(
+            name=f"servo{i + 1}", target=f"joint{i + 1}", trntype=mujoco.mjtTrn.mjTRN_JOINT,
+            gainprm=[KP[i]] + [0.0] * 9, biasprm=[0.0, -KP[i], -KV[i]] + [0.0] * 7,
+            biastype=mujoco.mjtBias.mjBIAS_AFFINE, forcerange=[-TORQUE[i], TORQUE[i]],
+            forcelimited=mujoco.mjtLimited.mjLIMITED_TRUE,
+        )  # fmt: skip
+    return spec
+
+
+def build_arm() -> tuple[mujoco.MjModel, mjx.Model]:
+    """MuJoCo C's model of the arm and the same model for MJX."""
+    model = build_arm_spec().compile()
+    assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "release") == RELEASE_SITE
+    return model, mjx.put_model(model)
+
+
+def servo_control(q: jax.Array, dq: jax.Array) -> jax.Array:
+    """The servos' controls (7,) that track angle ``q`` and velocity ``dq``: the actuator's force is
+    ``kp (ctrl - q) - kv dq``, so a control of ``q* + (kv / kp) dq*`` gives ``kp (q* - q) + kv (dq* - dq)``."""
+    return q + jnp.asarray(KV / KP, q.dtype) * dq
+
+
+def minimum_jerk(start: jax.Array, end: jax.Array, duration: jax.Array, t: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The minimum-jerk profile from ``start`` to ``end`` (7,) over ``duration`` s: angle and
+    velocity at time ``t`` (held at ``end`` after it). Its peak speed is 15/8 |end - start| / duration."""
+    u = jnp.clip(t / duration, 0.0, 1.0)
+    s = u**3 * (10 - 15 * u + 6 * u**2)
+    ds = 30 * u**2 * (1 - u) ** 2 / duration
+    return start + (end - start) * s, (end - start) * ds
+
+
+def shortest_duration(start: np.ndarray, end: np.ndarray) -> float:
+    """The shortest minimum-jerk duration from ``start`` to ``end`` within every joint's velocity limit."""
+    return float(np.max(15 / 8 * np.abs(np.asarray(end) - np.asarray(start)) / VELOCITY))
+
+
+@struct.dataclass
+class Release:
+    """The hand's ``release`` site when the plane leaves it, (..., n) each: position, orientation
+    (the plane's launch quaternion), linear and angular velocity in the world frame; and the arm's."""
+
+    position: jax.Array  # (3,)
+    quat: jax.Array  # (4,)
+    velocity: jax.Array  # (3,)
+    angular_velocity: jax.Array  # (3,)
+    qpos: jax.Array  # (7,)
+    qvel: jax.Array  # (7,)
+    peak_torque: jax.Array  # (7,) the largest |servo force| of the swing so far, N m
+
+
+def release_state(m: mjx.Model, d: mjx.Data, site: int) -> tuple[jax.Array, ...]:
+    """(position, quat, velocity, angular velocity) of site ``site``, from the data's kinematics."""
+    position = d.site_xpos[site]
+    jacp, jacr = mjx.jac(m, d, position, m.site_bodyid[site])  # (nv, 3) each
+    return position, _mat_to_quat(d.site_xmat[site]), d.qvel @ jacp, d.qvel @ jacr
+
+
+def _mat_to_quat(mat: jax.Array) -> jax.Array:
+    """A rotation matrix's unit quaternion (w, x, y, z), w >= 0 (the trace is positive near the
+    frames a throw uses; elsewhere the largest diagonal element's branch)."""
+    m = mat
+    t = jnp.trace(m)
+    candidates = jnp.stack([
+        jnp.array([1 + t, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]),
+        jnp.array([m[2, 1] - m[1, 2], 1 + m[0, 0] - m[1, 1] - m[2, 2], m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]]),
+        jnp.array([m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1 - m[0, 0] + m[1, 1] - m[2, 2], m[1, 2] + m[2, 1]]),
+        jnp.array([m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 - m[0, 0] - m[1, 1] + m[2, 2]]),
+    ])  # fmt: skip
+    pick = jnp.argmax(jnp.array([t, m[0, 0], m[1, 1], m[2, 2]]))
+    q = candidates[pick]
+    q = q / jnp.linalg.norm(q)
+    return q * jnp.where(q[0] < 0, -1.0, 1.0)
+
+
+@functools.partial(jax.jit, static_argnames=("steps",))
+def swing(
+    m: mjx.Model, start: jax.Array, end: jax.Array, duration: jax.Array, release_time: jax.Array, steps: int
+) -> Release:
+    """One arm from rest at ``start`` driven along the minimum-jerk profile to ``end`` over
+    ``duration`` s until the physics step at or after ``release_time``, which must come within
+    ``steps`` steps (the arm's data stay as they were then for the remaining steps, so that a batch
+    of arms releasing at different times is one program); the release site's state then. ``jax.vmap``
+    it over arms, ``m`` shared."""
+    d = mjx.forward(m, mjx.make_data(m).replace(qpos=start))
+    release_step = jnp.ceil(release_time / m.opt.timestep - 1e-6).astype(jnp.int32)
+
+    def step(carry, i):
+        d, peak = carry
+        q, dq = minimum_jerk(start, end, duration, i * m.opt.timestep)
+        moved = mjx.step(m, d.replace(ctrl=servo_control(q, dq)))
+        going = i < release_step
+        d = jax.tree.map(lambda new, old: jnp.where(going, new, old), moved, d)
+        return (d, jnp.where(going, jnp.maximum(peak, jnp.abs(moved.actuator_force)), peak)), None
+
+    (d, peak), _ = jax.lax.scan(step, (d, jnp.zeros_like(start)), jnp.arange(steps))
+    d = mjx.forward(m, d)  # the site's kinematics at the released state (a step leaves them one behind)
+    return Release(*release_state(m, d, RELEASE_SITE), d.qpos, d.qvel, peak)

@@ -1,0 +1,128 @@
+"""ppt.sim.arm: the arm's chain against Franka's DH parameters, the swing's profile and servos, and
+MJX's swing against MuJoCo C's."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from ppt.sim import arm
+
+
+@pytest.fixture(scope="module")
+def model():
+    return arm.build_arm_spec().compile()
+
+
+def dh_chain(q: np.ndarray) -> np.ndarray:
+    """The flange's 4x4 pose by the textbook product of modified DH transforms,
+    RotX(alpha) TransX(a) RotZ(q) TransZ(d) per joint, then the flange's TransZ(d)."""
+
+    def link(a, d, alpha, theta):
+        ca, sa, ct, st = np.cos(alpha), np.sin(alpha), np.cos(theta), np.sin(theta)
+        return np.array([
+            [ct, -st, 0, a],
+            [st * ca, ct * ca, -sa, -d * sa],
+            [st * sa, ct * sa, ca, d * ca],
+            [0, 0, 0, 1],
+        ])  # fmt: skip
+
+    pose = np.eye(4)
+    for (a, d, alpha), theta in zip(arm.DH, q):
+        pose = pose @ link(a, d, alpha, theta)
+    return pose @ link(*arm.FLANGE, 0.0)
+
+
+def test_the_arm_is_frankas_dh_chain_and_holds_the_plane_along_the_hands_axis(model):
+    """At postures across the joint ranges, MuJoCo's hand sits at the flange of the DH chain
+    computed by hand, turned -45 degrees about it, and the release site lies along the hand's
+    approach axis with the plane's nose (its y) along that axis."""
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    hand = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "hand")
+    for q in [np.zeros(7), arm.HOME, *rng.uniform(arm.LOWER, arm.UPPER, (20, 7))]:
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        pose = dh_chain(q)
+        np.testing.assert_allclose(data.xpos[hand], pose[:3, 3], atol=1e-9)
+        turned = pose[:3, :3] @ np.array(
+            [[np.cos(np.pi / 4), np.sin(np.pi / 4), 0], [-np.sin(np.pi / 4), np.cos(np.pi / 4), 0], [0, 0, 1]]
+        )
+        np.testing.assert_allclose(data.xmat[hand].reshape(3, 3), turned, atol=1e-9)
+        site = data.site_xmat[arm.RELEASE_SITE].reshape(3, 3)
+        np.testing.assert_allclose(site[:, 1], pose[:3, 2], atol=1e-9)  # the nose along the approach axis
+        np.testing.assert_allclose(
+            data.site_xpos[arm.RELEASE_SITE], pose[:3, 3] + arm.HAND_REACH * pose[:3, 2], atol=1e-9
+        )
+    assert np.isclose(dh_chain(np.zeros(7))[2, 3], 0.333 + 0.316 + 0.384 - 0.107)  # straight up, folded at the wrist
+    np.testing.assert_allclose(model.jnt_range, np.stack([arm.LOWER, arm.UPPER], axis=1))  # radians, as given
+
+
+def test_the_minimum_jerk_profile_starts_and_ends_at_rest_within_the_velocity_limits():
+    start, end = arm.HOME, arm.HOME + np.array([0.9, 0.5, 0.0, 0.8, 0.0, -0.6, 0.3])
+    duration = arm.shortest_duration(start, end)
+    times = np.linspace(0.0, duration, 401)
+    q, dq = jax.vmap(lambda t: arm.minimum_jerk(jnp.asarray(start), jnp.asarray(end), duration, t))(times)
+    np.testing.assert_allclose(q[0], start, atol=1e-6) and np.testing.assert_allclose(q[-1], end, atol=1e-6)
+    np.testing.assert_allclose(dq[0], 0, atol=1e-6) and np.testing.assert_allclose(dq[-1], 0, atol=1e-6)
+    np.testing.assert_allclose(np.gradient(np.asarray(q), times, axis=0), dq, atol=2e-3)  # dq is q's derivative
+    peak = np.abs(np.asarray(dq)).max(axis=0)
+    np.testing.assert_allclose(peak, 15 / 8 * np.abs(end - start) / duration, rtol=1e-4)
+    assert np.all(peak <= arm.VELOCITY * (1 + 1e-6)) and np.isclose(np.max(peak / arm.VELOCITY), 1.0, atol=1e-4)
+    after, rest = arm.minimum_jerk(jnp.asarray(start), jnp.asarray(end), duration, 2 * duration)
+    np.testing.assert_allclose(after, end, atol=1e-6) and np.testing.assert_allclose(rest, 0, atol=1e-9)
+
+
+def test_each_servo_pushes_towards_the_profiles_angle_and_velocity_within_its_torque(model):
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        data.qpos[:], data.qvel[:] = rng.uniform(arm.LOWER, arm.UPPER), rng.normal(0, 1, 7)
+        want_q, want_dq = rng.uniform(arm.LOWER, arm.UPPER), rng.normal(0, 1, 7)
+        data.ctrl[:] = np.asarray(arm.servo_control(jnp.asarray(want_q), jnp.asarray(want_dq)))
+        mujoco.mj_forward(model, data)
+        law = arm.KP * (want_q - data.qpos) + arm.KV * (want_dq - data.qvel)
+        np.testing.assert_allclose(data.actuator_force, np.clip(law, -arm.TORQUE, arm.TORQUE), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.smoke  # MJX's step compiles for about a minute on two cores (make smoke)
+def test_mjx_swings_the_arm_as_mujoco_c_does(model):
+    """Three arms, each its own swing and release time, in one vmapped MJX program: at the release
+    the joints are within 1e-4 rad of MuJoCo C's (float32 against float64), the site's position,
+    orientation and velocities agree, and no servo went past its torque limit."""
+    m = arm.mjx.put_model(model)
+    rng = np.random.default_rng(2)
+    starts = np.stack([arm.HOME] * 3) + rng.uniform(-0.2, 0.2, (3, 7))
+    ends = starts + rng.uniform(-0.8, 0.8, (3, 7))
+    durations = np.array([arm.shortest_duration(s, e) for s, e in zip(starts, ends)]) * np.array([1.0, 1.2, 1.5])
+    releases = durations * np.array([0.5, 0.4, 0.6])
+    steps = int(np.ceil(releases.max() / arm.TIMESTEP)) + 5
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    got = jax.vmap(arm.swing, in_axes=(None, 0, 0, 0, 0, None))(
+        m, f32(starts), f32(ends), f32(durations), f32(releases), steps
+    )
+    data = mujoco.MjData(model)
+    for k in range(3):
+        mujoco.mj_resetData(model, data)
+        data.qpos[:] = starts[k]
+        mujoco.mj_forward(model, data)
+        peak = np.zeros(7)
+        for i in range(int(np.ceil(releases[k] / arm.TIMESTEP - 1e-6))):
+            q, dq = arm.minimum_jerk(starts[k], ends[k], durations[k], i * arm.TIMESTEP)
+            data.ctrl[:] = np.asarray(arm.servo_control(jnp.asarray(q), jnp.asarray(dq)))
+            mujoco.mj_step(model, data)
+            peak = np.maximum(peak, np.abs(data.actuator_force))
+        mujoco.mj_forward(model, data)
+        velocity = np.zeros(6)
+        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, arm.RELEASE_SITE, velocity, 0)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, data.site_xmat[arm.RELEASE_SITE])
+        np.testing.assert_allclose(got.qpos[k], data.qpos, atol=1e-4)
+        np.testing.assert_allclose(got.qvel[k], data.qvel, atol=1e-3)
+        np.testing.assert_allclose(got.position[k], data.site_xpos[arm.RELEASE_SITE], atol=1e-5)
+        np.testing.assert_allclose(got.quat[k], quat * np.sign(quat[0]), atol=1e-5)
+        np.testing.assert_allclose(got.velocity[k], velocity[3:], atol=1e-3)
+        np.testing.assert_allclose(got.angular_velocity[k], velocity[:3], atol=1e-3)
+        np.testing.assert_allclose(got.peak_torque[k], peak, rtol=1e-3, atol=1e-3)
+        assert np.all(peak <= arm.TORQUE + 1e-9) and np.linalg.norm(velocity[3:]) > 0.3
