@@ -72,7 +72,7 @@ from ppt.host import (
     best_launch_misses,
     bound,
     build_fleets,
-    compiled_chunk,
+    compiled_training,
     load_vae,
     practice_beside,
     run_keys,
@@ -265,16 +265,12 @@ def run_ppt(
     phases["setup_s"] = clock.elapsed()
 
     def compiled(practice):  # from the bank's shapes, the bank simulated meanwhile (``practice_beside``)
-        trainer = learner.make_train(config, train_fleet, vae_init, practice)
-        like = jax.eval_shape(trainer.init, rng, trainer.data)
-        return jax.jit(trainer.init).lower(rng, trainer.data).compile(), compiled_chunk(
-            trainer.chunk, like, trainer.data
-        )
+        return compiled_training(learner.make_train(config, train_fleet, vae_init, practice), rng)[0]
 
-    practice, (init, program) = practice_beside(config, train_fleet, compiled)
+    practice, programs = practice_beside(config, train_fleet, compiled)
     trainer = learner.make_train(config, train_fleet, vae_init, practice)
-    state = jax.block_until_ready(init(rng, trainer.data))
-    chunk = bound(program, trainer.data)
+    state = jax.block_until_ready(programs["init"](rng, trainer.data))
+    chunk = bound(programs["chunk"], trainer.data)
     phases["compile_s"] = clock.elapsed() - phases["setup_s"]  # with the bank and the initial state
     with clock.paused():
         programs = {}  # by the fleet's shapes: sets whose planes vary in the same fields share one program

@@ -540,6 +540,18 @@ def compiled_chunk(chunk: Callable, state: Any, data: Any, **jit_options) -> Cal
     return jax.jit(chunk, donate_argnums=0, **jit_options).lower(state, data).compile()
 
 
+def compiled_training(trainer: Any, rng: jax.Array, state: Any = None) -> tuple[dict, Any]:
+    """The compiled ``chunk`` of ``trainer`` (a ``learner.Trainer``), and its ``init`` where no
+    ``state`` was restored, for the trainer's data as they stand (arrays or shapes:
+    ``practice_beside``); and the state's shapes they were compiled for, which the evaluation's
+    programs compile for too. ``init`` runs with key ``rng``."""
+    like = state if state is not None else jax.eval_shape(trainer.init, rng, trainer.data)
+    programs = {"chunk": compiled_chunk(trainer.chunk, like, trainer.data)}
+    if state is None:
+        programs["init"] = jax.jit(trainer.init).lower(rng, trainer.data).compile()
+    return programs, like
+
+
 def bound(program: Callable[[Any, Any], Any], data: Any) -> Callable[[Any], Any]:
     """A compiled chunk with its data, as ``run_chunks`` calls it: with the state alone."""
     return lambda state: program(state, data)  # a compiled program takes no keywords

@@ -41,7 +41,7 @@ from ppt.host import (
     best_launch_misses,
     bound,
     build_fleets,
-    compiled_chunk,
+    compiled_training,
     default_search,
     load_vae,
     practice_beside,
@@ -169,10 +169,7 @@ class Runner:
             self.clock.phase("compile"),
             stage("compiling the training step and the evaluation (cached after the first time)"),
         ):
-            rng, data = jax.random.PRNGKey(self.config.seed), self.trainer.data
-            programs = {} if state is not None else {"init": jax.jit(self.trainer.init).lower(rng, data).compile()}
-            like = state if state is not None else jax.eval_shape(self.trainer.init, rng, data)
-            programs["chunk"] = compiled_chunk(self.trainer.chunk, like, data)
+            programs, like = compiled_training(self.trainer, jax.random.PRNGKey(self.config.seed), state)
             compiled = {}  # by the fleet's shapes: one program where the splits' shapes agree
             for split, fleet in zip(SPLITS, self.eval_fleets):
                 shapes = (jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet)))

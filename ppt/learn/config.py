@@ -36,6 +36,15 @@ class ConfigError(ValueError):
     """A config that cannot be built; its message is one line meant for the user."""
 
 
+def at_least(config, prefix: str, low: float, names: tuple[str, ...], unit: str = "") -> None:
+    """A one-line ``ConfigError`` for the first of ``names`` (fields of ``config``, shown after
+    ``prefix``) that is not a finite number >= ``low``."""
+    for name in names:
+        value = getattr(config, name)
+        if not (np.isfinite(value) and value >= low):
+            raise ConfigError(f"{prefix}{name} must be >= {low}{unit}, got {value}")
+
+
 @dataclasses.dataclass(frozen=True)
 class EvaluationConfig:
     """The periodic evaluation of a run (``ppt.learn.evaluation``, ``ppt.host.run_chunks``).
@@ -51,9 +60,7 @@ class EvaluationConfig:
     episodes: int = 300
 
     def __post_init__(self):
-        for name in ("every", "designs", "episodes"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"evaluation.{name} must be >= 1, got {getattr(self, name)}")
+        at_least(self, "evaluation.", 1, ("every", "designs", "episodes"))
         if self.episodes % self.designs:
             raise ConfigError(
                 f"evaluation.episodes ({self.episodes}) must be a multiple of evaluation.designs ({self.designs})"
@@ -90,11 +97,8 @@ class PlannerConfig:
     fit_prior: float = 1.0
 
     def __post_init__(self):
-        for name in ("refine_steps", "fit_steps"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"planner.{name} must be >= 0, got {getattr(self, name)}")
-        if not (np.isfinite(self.residual_width) and self.residual_width >= 0):
-            raise ConfigError(f"planner.residual_width must be >= 0 (action units), got {self.residual_width}")
+        at_least(self, "planner.", 0, ("refine_steps", "fit_steps"))
+        at_least(self, "planner.", 0, ("residual_width",), unit=" (action units)")
         if not (np.isfinite(self.fit_prior) and self.fit_prior > 0):
             raise ConfigError(f"planner.fit_prior must be > 0, got {self.fit_prior}")
 
@@ -113,11 +117,8 @@ class CheckpointConfig:
     keep: int = 3
 
     def __post_init__(self):
-        for name in ("every", "keep"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"checkpoints.{name} must be >= 1, got {getattr(self, name)}")
-        if not (np.isfinite(self.seconds) and self.seconds >= 0):
-            raise ConfigError(f"checkpoints.seconds must be >= 0, got {self.seconds}")
+        at_least(self, "checkpoints.", 1, ("every", "keep"))
+        at_least(self, "checkpoints.", 0, ("seconds",))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,9 +213,7 @@ class TrainConfig:
     def __post_init__(self):
         if self.setting not in SETTINGS:
             raise ConfigError(f"setting must be one of {SETTINGS}, got {self.setting!r}")
-        for name in ("designs", "envs", "episodes", "log_every", "vae_update_every"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        at_least(self, "", 1, ("designs", "envs", "episodes", "log_every", "vae_update_every"))
         if self.identity not in IDENTITIES:
             raise ConfigError(f"identity must be one of {IDENTITIES}, got {self.identity!r}")
         if self.estimates and self.estimator.throws < self.history:

@@ -27,6 +27,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from ppt.sim.rotation import quat_mul
+
 # Franka's modified DH parameters, joint i's (a_{i-1}, d_i, alpha_{i-1}) in metres and radians,
 # and the flange's.
 DH = (
@@ -142,27 +144,13 @@ class Release:
 
 
 def release_state(m: mjx.Model, d: mjx.Data, site: int) -> tuple[jax.Array, ...]:
-    """(position, quat, velocity, angular velocity) of site ``site``, from the data's kinematics."""
+    """(position, quat (w >= 0), velocity, angular velocity) of site ``site``, from the data's
+    kinematics: its body's orientation turned by the site's own, and the body's Jacobian at it."""
+    body = m.site_bodyid[site]
     position = d.site_xpos[site]
-    jacp, jacr = mjx.jac(m, d, position, m.site_bodyid[site])  # (nv, 3) each
-    return position, _mat_to_quat(d.site_xmat[site]), d.qvel @ jacp, d.qvel @ jacr
-
-
-def _mat_to_quat(mat: jax.Array) -> jax.Array:
-    """A rotation matrix's unit quaternion (w, x, y, z), w >= 0 (the trace is positive near the
-    frames a throw uses; elsewhere the largest diagonal element's branch)."""
-    m = mat
-    t = jnp.trace(m)
-    candidates = jnp.stack([
-        jnp.array([1 + t, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]),
-        jnp.array([m[2, 1] - m[1, 2], 1 + m[0, 0] - m[1, 1] - m[2, 2], m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]]),
-        jnp.array([m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1 - m[0, 0] + m[1, 1] - m[2, 2], m[1, 2] + m[2, 1]]),
-        jnp.array([m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 - m[0, 0] - m[1, 1] + m[2, 2]]),
-    ])  # fmt: skip
-    pick = jnp.argmax(jnp.array([t, m[0, 0], m[1, 1], m[2, 2]]))
-    q = candidates[pick]
-    q = q / jnp.linalg.norm(q)
-    return q * jnp.where(q[0] < 0, -1.0, 1.0)
+    quat = quat_mul(d.xquat[body], m.site_quat[site])
+    jacp, jacr = mjx.jac(m, d, position, body)  # (nv, 3) each
+    return position, quat * jnp.where(quat[0] < 0, -1.0, 1.0), d.qvel @ jacp, d.qvel @ jacr
 
 
 @functools.partial(jax.jit, static_argnames=("steps",))

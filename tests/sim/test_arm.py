@@ -64,14 +64,17 @@ def test_the_minimum_jerk_profile_starts_and_ends_at_rest_within_the_velocity_li
     duration = arm.shortest_duration(start, end)
     times = np.linspace(0.0, duration, 401)
     q, dq = jax.vmap(lambda t: arm.minimum_jerk(jnp.asarray(start), jnp.asarray(end), duration, t))(times)
-    np.testing.assert_allclose(q[0], start, atol=1e-6) and np.testing.assert_allclose(q[-1], end, atol=1e-6)
-    np.testing.assert_allclose(dq[0], 0, atol=1e-6) and np.testing.assert_allclose(dq[-1], 0, atol=1e-6)
+    np.testing.assert_allclose(q[0], start, atol=1e-6)
+    np.testing.assert_allclose(q[-1], end, atol=1e-6)
+    np.testing.assert_allclose(dq[0], 0, atol=1e-6)
+    np.testing.assert_allclose(dq[-1], 0, atol=1e-6)
     np.testing.assert_allclose(np.gradient(np.asarray(q), times, axis=0), dq, atol=2e-3)  # dq is q's derivative
     peak = np.abs(np.asarray(dq)).max(axis=0)
     np.testing.assert_allclose(peak, 15 / 8 * np.abs(end - start) / duration, rtol=1e-4)
     assert np.all(peak <= arm.VELOCITY * (1 + 1e-6)) and np.isclose(np.max(peak / arm.VELOCITY), 1.0, atol=1e-4)
     after, rest = arm.minimum_jerk(jnp.asarray(start), jnp.asarray(end), duration, 2 * duration)
-    np.testing.assert_allclose(after, end, atol=1e-6) and np.testing.assert_allclose(rest, 0, atol=1e-9)
+    np.testing.assert_allclose(after, end, atol=1e-6)
+    np.testing.assert_allclose(rest, 0, atol=1e-9)
 
 
 def test_each_servo_pushes_towards_the_profiles_angle_and_velocity_within_its_torque(model):
