@@ -42,11 +42,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ppt.learn.task import design_parameters, free_coordinates
+from ppt.learn.task import design_parameters, parameter_box, parameters_to_vertices
 from ppt.sim.design_model import design_fleet
 from ppt.sim.model import Fleet
-from ppt.sim.plane import DesignRanges, PaperSpec, project_mass_points, sample_designs
-from ppt.sim.throw import FlightConfig, Launch, throw
+from ppt.sim.plane import DesignRanges, PaperSpec, sample_designs
+from ppt.sim.throw import FlightConfig, Launch, recorded_launch, throw
 
 OBSERVATIONS = ("path", "landing")
 
@@ -109,13 +109,6 @@ class Throws:
         return int(self.available.shape[1])
 
 
-def launch_of(trajectory: jax.Array) -> Launch:
-    """The launch of recorded trajectories (..., T, 10): their first point holds its position,
-    velocity and attitude exactly (a launch has no spin)."""
-    first = trajectory[..., 0, :]
-    return Launch(position=first[..., :3], quat=first[..., 6:10], velocity=first[..., 3:6])
-
-
 def last_valid(points: jax.Array, mask: jax.Array) -> jax.Array:
     """(..., 3) the last valid point of paths (..., T, 3) with masks (..., T) (a prefix)."""
     index = jnp.maximum(jnp.sum(mask, axis=-1) - 1, 0)
@@ -126,7 +119,7 @@ def throws_from_replay(trajectory: jax.Array, mask: jax.Array, available: jax.Ar
     """``Throws`` from what the replay stores per throw: trajectories (N, n, T, 10), masks (N, n, T)
     and which throws exist (N, n); the landing is the last valid point (the touchdown's step)."""
     points = trajectory[..., :3]
-    return Throws(launch_of(trajectory), points, mask, last_valid(points, mask), available)
+    return Throws(recorded_launch(trajectory), points, mask, last_valid(points, mask), available)
 
 
 def throws_from_flights(launch: Launch, flight, available: jax.Array) -> Throws:
@@ -151,22 +144,10 @@ def design_prior(ranges: DesignRanges, samples: int = 4096, rng: jax.Array | Non
     theta = np.asarray(design_parameters(sample_designs(rng, samples, ranges).vertices, ranges), np.float64)
     mean, cov = theta.mean(axis=0), np.cov(theta, rowvar=False)
     chol = np.linalg.cholesky(cov + 1e-9 * np.eye(len(mean)))
-    free, _, half = free_coordinates(ranges)
-    margin = (ranges.asymmetry / half[free]) if ranges.mode == "folded" else np.zeros(int(free.sum()))
+    low, high = parameter_box(ranges)
     dtype = jnp.float64 if jax.config.x64_enabled else jnp.float32
     as_jax = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    return Prior(mean=as_jax(mean), chol=as_jax(chol), low=as_jax(-1 - margin), high=as_jax(1 + margin))
-
-
-def parameters_to_vertices(theta: jax.Array, ranges: DesignRanges) -> jax.Array:
-    """Designs' vertices (..., 10, 3) of parameters (..., P) in half-widths: the inverse of
-    ``design_parameters`` (coordinates the ranges do not draw at their midpoints, M and M' on the wing)."""
-    free, mid, half = free_coordinates(ranges)
-    dtype = theta.dtype
-    base = jnp.broadcast_to(jnp.asarray(mid, dtype), (*theta.shape[:-1], *mid.shape))
-    rows, cols = np.nonzero(free)
-    vertices = base.at[..., rows, cols].add(theta * jnp.asarray(half[rows, cols], dtype))
-    return project_mass_points(vertices)
+    return Prior(mean=as_jax(mean), chol=as_jax(chol), low=as_jax(low), high=as_jax(high))
 
 
 @struct.dataclass

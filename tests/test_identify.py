@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ppt import identify as idf
-from ppt.learn.task import design_parameters
+from ppt.learn.task import design_parameters, parameters_to_vertices
 from ppt.sim.design_model import design_fleet, template_fleet
 from ppt.sim.plane import DesignRanges, sample_designs
 from ppt.sim.throw import FlightConfig, launch_from_action, throw
@@ -44,7 +44,7 @@ def planted():
     config = idf.IdentifyConfig(starts=1, steps=3, horizons=(0.5, 1.0))
     fitted = idf.identifier(RANGES, FLIGHT, config)(template, throws, prior, jax.random.key(13))
     fresh = _launches(jax.random.key(14), 2, 8)
-    mean_design = jnp.broadcast_to(idf.parameters_to_vertices(prior.mean, RANGES), true.shape)
+    mean_design = jnp.broadcast_to(parameters_to_vertices(prior.mean, RANGES), true.shape)
     land = jax.jit(lambda v: idf.predicted_landings(template, v, fresh, FLIGHT))
     return {
         "true": true, "fitted": fitted, "prior": prior, "flight": flight,
@@ -95,7 +95,7 @@ def test_replay_throws_hold_the_launch_and_the_landing(planted):
 
 def test_parameters_to_vertices_inverts_design_parameters():
     vertices = sample_designs(jax.random.key(2), 16, RANGES).vertices
-    back = idf.parameters_to_vertices(design_parameters(vertices, RANGES), RANGES)
+    back = parameters_to_vertices(design_parameters(vertices, RANGES), RANGES)
     np.testing.assert_allclose(np.asarray(back), np.asarray(vertices), atol=1e-6)
 
 

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ppt.sim.plane import DesignRanges
+from ppt.sim.plane import DesignRanges, project_mass_points
 from ppt.sim.rotation import heading, yaw_turn
 from ppt.sim.throw import ActionBounds, Flight
 
@@ -131,6 +131,25 @@ def design_parameters(vertices: jax.Array, ranges: DesignRanges) -> jax.Array:
     free, mid, half = free_coordinates(ranges)
     scaled = (vertices - jnp.asarray(mid, vertices.dtype)) / jnp.asarray(np.where(free, half, 1.0), vertices.dtype)
     return scaled[..., free]
+
+
+def parameter_box(ranges: DesignRanges) -> tuple[np.ndarray, np.ndarray]:
+    """(P,) twice: the lowest and highest ``design_parameters`` that ``ranges`` draws, -1 and 1 widened
+    by the folds' asymmetry (a folded design's two sides may differ by that much)."""
+    free, _, half = free_coordinates(ranges)
+    margin = (ranges.asymmetry / half[free]) if ranges.mode == "folded" else np.zeros(int(free.sum()))
+    return -1 - margin, 1 + margin
+
+
+def parameters_to_vertices(theta: jax.Array, ranges: DesignRanges) -> jax.Array:
+    """Designs' vertices (..., 10, 3) of parameters (..., P) in half-widths: the inverse of
+    ``design_parameters`` (coordinates the ranges do not draw at their midpoints, M and M' on the wing)."""
+    free, mid, half = free_coordinates(ranges)
+    dtype = theta.dtype
+    base = jnp.broadcast_to(jnp.asarray(mid, dtype), (*theta.shape[:-1], *mid.shape))
+    rows, cols = np.nonzero(free)
+    vertices = base.at[..., rows, cols].add(theta * jnp.asarray(half[rows, cols], dtype))
+    return project_mass_points(vertices)
 
 
 def scale_action(action: jax.Array, bounds: ActionBounds) -> jax.Array:

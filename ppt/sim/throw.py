@@ -250,6 +250,13 @@ def upright(flight: Flight, max_bank_deg: float = 60.0) -> jax.Array:
     return jnp.all((bank < max_bank_deg) | ~flight.mask, axis=-1) & ~flight.diverged
 
 
+def recorded_launch(trajectory: jax.Array) -> Launch:
+    """The launch of recorded trajectories (..., T, 10): their first point holds its position,
+    velocity and attitude exactly (a launch has no spin)."""
+    first = trajectory[..., 0, :]
+    return Launch(position=first[..., :3], quat=first[..., 6:10], velocity=first[..., 3:6])
+
+
 def launch_heading(trajectory: jax.Array) -> jax.Array:
     """(...,) the heading (radians, in the launch yaw's sense) of trajectories' (..., T, 10) first
     point's velocity: the launch's; 0 for a throw that never moved."""
