@@ -50,26 +50,17 @@ class SetScores(NamedTuple):
     best: np.ndarray | None = None
 
 
-def evaluations_of(
-    refine_steps: int = 0,
-    residual_width: float = 0.0,
-    fit_steps: int = 0,
-    fit_prior: float = 1.0,
-    simulate_steps: int = 0,
-):
+def evaluations_of(refine_steps: int = 0, residual_width: float = 0.0, fit_steps: int = 0, fit_prior: float = 1.0):
     """The evaluations of the same agents beside the policy's launches, by name, each the planner's
     fields it changes (``planned``): ``refined`` (``planner.refine_steps``, ``critic=miss``), with
     ``residual_width`` also ``refined_residual`` (corrected by each episode's previous throws,
     ``planner.residual_width``), with ``fit_steps`` also ``fitted`` (the refined and corrected
     launches of states whose plane was fitted to those throws, ``planner.fit_steps``); the last
-    is the most complete; with ``simulate_steps`` also ``simulated`` (those launches then refined
-    through the simulator on the plane the state estimates, ``planner.simulate_steps``), the most
-    complete then (without ``refine_steps``, ``simulated`` alone, on the config's own planner). A
-    correction or fit without refinement is a ConfigError."""
+    is the most complete. A correction or fit without refinement is a ConfigError."""
     if (residual_width or fit_steps) and not refine_steps:
         raise ConfigError("--residual-width and --fit-steps evaluate refined launches: they need --refine-steps")
-    if not refine_steps:  # the config's own planner, then the simulator's steps
-        return {"simulated": {"simulate_steps": simulate_steps}} if simulate_steps else {}
+    if not refine_steps:
+        return {}
     evaluations = {"refined": {"refine_steps": refine_steps}}
     if residual_width:
         evaluations["refined_residual"] = {"refine_steps": refine_steps, "residual_width": residual_width}
@@ -77,8 +68,6 @@ def evaluations_of(
         evaluations["fitted"] = {
             "refine_steps": refine_steps, "residual_width": residual_width, "fit_steps": fit_steps, "fit_prior": fit_prior
         }  # fmt: skip
-    if simulate_steps:
-        evaluations["simulated"] = {**list(evaluations.values())[-1], "simulate_steps": simulate_steps}
     return evaluations
 
 

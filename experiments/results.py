@@ -24,7 +24,7 @@ main choices. ``--from-json PATH --summary FILE`` merges an earlier run's ``--js
 different ``--eval-seeds``, e.g. one cut short and one for the rest) it joins their sets first
 (``join_results``), and ``--json`` writes the joined record.
 ``--best-launch-cache DIR`` lets runs that differ only in their training search each set once.
-``--refine-steps``, ``--residual-width``, ``--fit-steps``, ``--fit-prior``, ``--simulate-steps`` (``record.evaluations_of``)
+``--refine-steps``, ``--residual-width``, ``--fit-steps``, ``--fit-prior`` (``record.evaluations_of``)
 evaluate the same agents' launches under those planners too (the record's ``evaluations``), and the
 summary scores the most complete of them; the JSON is rewritten after every set, so a run cut short
 keeps the sets it finished.
@@ -170,21 +170,12 @@ def add_evaluation_options(p: argparse.ArgumentParser) -> None:
         help="with --refine-steps: those launches on states whose plane is fitted to the previous throws in this many steps",
     )
     p.add_argument("--fit-prior", type=float, default=1.0, help="with --fit-steps: the fit's prior weight")
-    p.add_argument(
-        "--simulate-steps",
-        type=int,
-        default=0,
-        help="the most complete of those launches (without --refine-steps: the config's planner's) then refined "
-        "through the simulator on the plane the state estimates, in this many steps",
-    )
 
 
 def checked_evaluations(args: argparse.Namespace, configs: list[TrainConfig]) -> dict[str, dict]:
     """``record.evaluations_of`` the options of ``add_evaluation_options``, each checked against
     every config now (a ConfigError), not after the training."""
-    evaluations = evaluations_of(
-        args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior, args.simulate_steps
-    )
+    evaluations = evaluations_of(args.refine_steps, args.residual_width, args.fit_steps, args.fit_prior)
     for config in configs:
         for changes in evaluations.values():
             planned(config, changes)

@@ -266,23 +266,14 @@ MOVED = {
 }  # fmt: skip
 
 
-# Settings added since runs were recorded, each at the value that does what those runs did.
-ADDED = {"planner.simulate_steps": 0}
-
-
 def upgrade_config(values: Mapping) -> dict:
-    """A config dict (``to_dict``'s shape) with each key of ``MOVED`` under its name now and each
-    of ``ADDED`` that it lacks at its value there, so that the configs which run folders and results
-    JSONs recorded before the keys moved or came read as today's."""
+    """A config dict (``to_dict``'s shape) with each key of ``MOVED`` under its name now, so that the
+    configs which run folders and results JSONs recorded before the keys moved read as today's."""
     out = dict(values)
     for old, new in MOVED.items():
         if old in out:
             group, name = new.split(".")
             out[group] = {**out.get(group, {}), name: out.pop(old)}
-    for key, value in ADDED.items():
-        group, name = key.split(".")
-        if isinstance(out.get(group), Mapping) and name not in out[group]:
-            out[group] = {**out[group], name: value}
     return out
 
 

@@ -199,16 +199,6 @@ def test_a_config_recorded_before_the_groups_reads_as_the_one_built_from_the_new
     assert read_config(path) == new  # a run folder's, as --resume and ppt.render read it
 
 
-def test_a_config_recorded_before_a_setting_came_reads_it_as_what_that_run_did(tmp_path):
-    recorded = to_dict(TrainConfig())
-    del recorded["planner"]["simulate_steps"]
-    path = tmp_path / "config.json"
-    path.write_text(json.dumps(recorded))
-    assert read_config(path) == TrainConfig() and TrainConfig().planner.simulate_steps == 0
-    with pytest.raises(ConfigError, match="simulate_steps > 0 only with identity one of"):
-        override(TrainConfig(), ["planner.simulate_steps=2"])  # the paper's latents hold no plane to fly
-
-
 @pytest.mark.parametrize(
     "assignment, message",
     [
@@ -222,7 +212,6 @@ def test_a_config_recorded_before_a_setting_came_reads_it_as_what_that_run_did(t
         ("planner.fit_steps=-1", "planner.fit_steps must be >= 0, got -1"),
         ("planner.residual_width=-0.5", "planner.residual_width must be >= 0 (action units), got -0.5"),
         ("planner.fit_prior=0", "planner.fit_prior must be > 0, got 0.0"),
-        ("planner.simulate_steps=-1", "planner.simulate_steps must be >= 0, got -1"),
     ],
 )
 def test_each_group_refuses_its_own_out_of_range_settings_in_one_line(assignment, message):

@@ -93,12 +93,6 @@ def test_replay_throws_hold_the_launch_and_the_landing(planted):
     np.testing.assert_allclose(np.asarray(throws.launch.quat), np.asarray(first[..., 6:10]))
 
 
-def test_parameters_to_vertices_inverts_design_parameters():
-    vertices = sample_designs(jax.random.key(2), 16, RANGES).vertices
-    back = parameters_to_vertices(design_parameters(vertices, RANGES), RANGES)
-    np.testing.assert_allclose(np.asarray(back), np.asarray(vertices), atol=1e-6)
-
-
 def test_the_continuation_fits_ever_longer_prefixes():
     """``stage_points``: the points each stage fits, one stage per horizon, the whole record last;
     landings alone: one stage."""

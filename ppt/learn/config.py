@@ -89,21 +89,15 @@ class PlannerConfig:
     fit_prior: the weight, per squared design half-width, of the plane's distance from where the
       fit started, beside the throws' squared residuals (metres squared): how far a few throws
       may move it.
-    simulate_steps: with a state that holds the plane's parameters (``identity`` ``vae+estimate``,
-      ``estimate`` or ``privileged``), the launch planned so far is then moved by this many Gauss-Newton
-      steps towards a zero miss of the plane that the state estimates, flown in the simulator
-      (``ppt.learn.simulated``), each prediction corrected by the previous throws as
-      ``residual_width`` says; 0: none.
     """
 
     refine_steps: int = 0
     residual_width: float = 0.0
     fit_steps: int = 0
     fit_prior: float = 1.0
-    simulate_steps: int = 0
 
     def __post_init__(self):
-        at_least(self, "planner.", 0, ("refine_steps", "fit_steps", "simulate_steps"))
+        at_least(self, "planner.", 0, ("refine_steps", "fit_steps"))
         at_least(self, "planner.", 0, ("residual_width",), unit=" (action units)")
         if not (np.isfinite(self.fit_prior) and self.fit_prior > 0):
             raise ConfigError(f"planner.fit_prior must be > 0, got {self.fit_prior}")
@@ -277,11 +271,6 @@ class TrainConfig:
         if planner.residual_width and not planner.refine_steps:
             raise ConfigError(
                 "planner.residual_width corrects the refined launches by previous throws: it needs planner.refine_steps > 0"
-            )
-        if planner.simulate_steps and self.identity not in FITTED_IDENTITIES:
-            raise ConfigError(
-                f"planner.simulate_steps > 0 only with identity one of {FITTED_IDENTITIES} (a state that holds "
-                f"the plane's parameters), got identity={self.identity}"
             )
         if planner.fit_steps and not (self.critic == "miss" and self.identity in FITTED_IDENTITIES):
             raise ConfigError(

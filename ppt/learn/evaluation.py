@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ppt.learn import observation, relabel, residual, sac, simulated, task, updates
+from ppt.learn import observation, relabel, residual, sac, task, updates
 from ppt.learn import replay as rb
 from ppt.learn.config import TrainConfig
 from ppt.sim.model import Fleet
@@ -45,21 +45,13 @@ def evaluation_tasks(config: TrainConfig, num_designs: int, rng: jax.Array) -> E
 
 
 def planned_action(
-    agent: sac.SACState,
-    obs: jax.Array,
-    previous: residual.Previous,
-    launch,
-    target,
-    template: Fleet,
-    config: TrainConfig,
+    agent: sac.SACState, obs: jax.Array, previous: residual.Previous, launch, target, config: TrainConfig
 ) -> tuple[jax.Array, jax.Array]:
     """The deterministic policy's action (E, 3) for one throw of each episode and the state (E,
     ``obs_dim``) it acts on: the action on ``obs``; where ``config.planner.fit_steps`` says so, the
     action on the state whose plane is fitted to the episode's ``previous`` throws; where
     ``planner.refine_steps`` does, that action refined on the miss critic (corrected by the previous
-    throws where ``planner.residual_width`` does); where ``planner.simulate_steps`` does, that action
-    refined through the simulator on the plane the state estimates (``ppt.learn.simulated``, on
-    ``template``'s shared physics). Launch points and targets (E, 3)."""
+    throws where ``planner.residual_width`` does). Launch points and targets (E, 3)."""
     planner = config.planner
     action = sac.act(agent, obs, None, config.sac)
     if planner.fit_steps:
@@ -68,8 +60,6 @@ def planned_action(
     if planner.refine_steps:
         correct = residual.correction(agent, obs, previous, launch, target, config) if planner.residual_width else None
         action = sac.refine_to_zero_outcome(agent, obs, action, config.sac, planner.refine_steps, correction=correct)
-    if planner.simulate_steps:
-        action = simulated.refine_in_simulator(obs, action, previous, launch, target, template, config)
     return action, obs
 
 
@@ -93,7 +83,7 @@ def evaluation_flights(
         state_features = observation.state_task(fleet, tasks.design, launch, target, config)
         previous = residual.previous_throws(replay, history)
         obs = observation.observe(state.vae, state.estimator, state_features, *previous[:3], config)
-        action, obs = planned_action(state.sac, obs, previous, launch, target, fleet, config)
+        action, obs = planned_action(state.sac, obs, previous, launch, target, config)
         flight = relabel.fly(fleet, tasks.design, action, launch, target, config)
         reward = task.reward(flight, features)
         done = jnp.zeros(E, bool)

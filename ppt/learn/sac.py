@@ -165,11 +165,9 @@ def refine_to_zero_outcome(
 
 def gauss_newton_step(action: jax.Array, J: jax.Array, outcome: jax.Array, max_step: float) -> jax.Array:
     """Actions (N, A) one damped Gauss-Newton step towards a zero ``outcome`` (N, K) of Jacobian
-    ``J`` (N, K, A), the step at most ``max_step`` long and kept inside (-1, 1); a row whose step
-    is not finite (a diverged prediction) stays where it was."""
+    ``J`` (N, K, A), the step at most ``max_step`` long and kept inside (-1, 1)."""
     JtJ = jnp.einsum("nka,nkb->nab", J, J) + 1e-4 * jnp.eye(action.shape[-1])
     delta = -jnp.linalg.solve(JtJ, jnp.einsum("nka,nk->na", J, outcome)[..., None])[..., 0]
-    delta = jnp.where(jnp.all(jnp.isfinite(delta), axis=-1, keepdims=True), delta, 0.0)
     length = jnp.linalg.norm(delta, axis=-1, keepdims=True)
     delta = delta * jnp.minimum(1.0, max_step / jnp.maximum(length, 1e-12))
     return jnp.clip(action + delta, -1.0 + 1e-6, 1.0 - 1e-6)

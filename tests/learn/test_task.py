@@ -243,3 +243,13 @@ def test_action_of_undoes_scale_action_and_reads_launches_beyond_the_bounds():
     np.testing.assert_allclose(task.action_of(task.scale_action(action, bounds), bounds), action, atol=1e-6)
     beyond = task.action_of(jnp.array([[0.0, 2 * bounds.yaw[1], 0.0]]), bounds)  # twice the widest yaw
     np.testing.assert_allclose(beyond[0, 1], 2.0, rtol=1e-6)  # 90 deg of -45..45 reads as 2
+
+
+def test_parameters_to_vertices_inverts_design_parameters_inside_the_box():
+    ranges = DesignRanges()
+    vertices = sample_designs(jax.random.key(2), 16, ranges).vertices
+    theta = task.design_parameters(vertices, ranges)
+    np.testing.assert_allclose(np.asarray(task.parameters_to_vertices(theta, ranges)), np.asarray(vertices), atol=1e-6)
+    low, high = task.parameter_box(ranges)
+    assert np.all(np.asarray(theta) >= low - 1e-6) and np.all(np.asarray(theta) <= high + 1e-6)
+    assert np.all(low < -1) and np.all(high > 1)  # folded: the sides may differ by the asymmetry
