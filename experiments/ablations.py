@@ -17,8 +17,7 @@ overrides, and ``REFERENCES`` names the variant the others are compared with):
   latents, a trivial summary of each previous throw, the true design parameters, those parameters as
   an estimator regresses them from the previous throws, nothing;
 - ``kl``: the VAE's KL weight ``vae.beta`` = 0.1, 0.3, 1, 3;
-- ``designs``: a store of 10, 100 or 1,000 training designs, and (multistep) a fresh design every episode
-  (``design_draw=fresh`` with as many designs as the run has episodes);
+- ``designs``: a store of 10, 100 or 1,000 training designs;
 - ``learner``: the default learner (``ppt.config.LEARNER``, docs/method.md) with one part switched off
   at a time: the latents, the estimate, the bank's rows, relabelling, the target frame, the fit, the
   correction, the refinement, the miss critics (critics of Q, planning off), the store of 1,000.
@@ -43,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -94,11 +92,6 @@ def learner_variants(config: TrainConfig) -> dict[str, list[str]]:
     }
 
 
-def fresh_designs(config: TrainConfig) -> int:
-    """Designs enough for a new plane in every episode the run throws (its rounds of ``envs``)."""
-    return math.ceil(config.steps / config.episode_throws) * config.envs
-
-
 def study_variants(study: str, config: TrainConfig) -> dict[str, list[str]]:
     """The variants of ``study`` as overrides of ``config`` (the preset and the command line's)."""
     if study == "parts":
@@ -114,10 +107,7 @@ def study_variants(study: str, config: TrainConfig) -> dict[str, list[str]]:
     if study == "kl":
         return {f"beta_{b:g}": [f"vae.beta={b}"] for b in (0.1, 0.3, 1.0, 3.0)}
     if study == "designs":
-        variants = {"store_10": ["designs=10"], "store_100": ["designs=100"], "store_1000": ["designs=1000"]}
-        if config.setting == "multistep":
-            variants["fresh"] = ["design_draw=fresh", f"designs={fresh_designs(config)}"]
-        return variants
+        return {f"store_{d}": [f"designs={d}"] for d in (10, 100, 1000)}
     raise ValueError(f"unknown study {study!r}")
 
 

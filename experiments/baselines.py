@@ -159,8 +159,8 @@ def episode_spec(config: TrainConfig, planes: Fleet) -> core.Spec:
     a single slot of previous throws, empty at its start, so throw k of an episode sees that episode's
     throws 0..k-1 and no other in either setting, as ppt's evaluation sees them."""
     return core.Spec(
-        setting="multistep", history=config.history, designs=planes.num_designs, design_draw="store",
-        task=config.task, flight=config.flight, vae=config.vae,
+        setting="multistep", history=config.history, designs=planes.num_designs, task=config.task,
+        flight=config.flight, vae=config.vae,
     )  # fmt: skip
 
 

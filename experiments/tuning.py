@@ -41,7 +41,6 @@ VARIANTS: dict[str, list[str]] = {
     "base": [],
     "designs_100": ["designs=100"],
     "designs_1000": ["designs=1000"],
-    "fresh_designs": ["design_draw=fresh", "designs=4096"],  # multistep: a new plane every episode
     "gradient_steps_x4": ["gradient_steps=512"],  # x4 the fast preset's
     "gradient_steps_64": ["gradient_steps=64"],  # x4 the cpu preset's: one gradient step per throw
     "learning_rate_3e-4": ["sac.learning_rate=3e-4"],

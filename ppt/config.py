@@ -253,6 +253,7 @@ REMOVED = {
     "vae.features": "the VAE reads the simulator's 10 numbers per point, or vae.parts of them",
     "vae.heads": "the VAE's attention has 2 heads (ppt.learn.vae.HEADS)",
     "ranges.scale": "set the intervals themselves (ranges.wing_tip_z, ranges.winglet_z, ranges.intervals)",
+    "design_draw": "an episode's plane is one of the store's designs at random: a fresh one every episode did no better",
 }
 
 # Keys that moved into a group of the settings one part of the programs reads

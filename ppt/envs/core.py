@@ -46,7 +46,6 @@ class Spec:
     setting: str
     history: int
     designs: int
-    design_draw: str
     task: ppt_task.TaskConfig
     flight: FlightConfig
     vae: VAEConfig
@@ -62,8 +61,8 @@ class Spec:
     def learner_config(self) -> TrainConfig:
         """The learner's config of one environment, for ``ppt.learn.learner``'s functions."""
         return TrainConfig(
-            setting=self.setting, history=self.history, designs=self.designs, design_draw=self.design_draw,
-            envs=1, gradient_steps=0, vae_update_every=1, task=self.task, flight=self.flight, vae=self.vae,
+            setting=self.setting, history=self.history, designs=self.designs, envs=1, gradient_steps=0,
+            vae_update_every=1, task=self.task, flight=self.flight, vae=self.vae,
         )  # fmt: skip
 
 
@@ -125,8 +124,8 @@ def make_setup(
     if vae_state is None:
         vae_state = host.load_vae(config)
     spec = Spec(
-        setting=setting, history=config.history, designs=fleet.num_designs, design_draw=config.design_draw,
-        task=config.task, flight=config.flight, vae=config.vae,
+        setting=setting, history=config.history, designs=fleet.num_designs, task=config.task,
+        flight=config.flight, vae=config.vae,
     )  # fmt: skip
     return Setup(config=config, spec=spec, fleet=commit(fleet), vae=commit(vae_state))
 
@@ -137,8 +136,7 @@ class EnvState:
 
     design: (B,) int32 the episode's plane, an index into the fleet.
     launch, target: (B, 3) the next throw's.
-    throw: (B,) int32 throws done in this episode; episode: (B,) int32 episodes begun since the last
-      seeded reset (``design_draw=fresh`` takes the designs in turn).
+    throw: (B,) int32 throws done in this episode.
     key: (B, 2) uint32 each environment's JAX key.
     trajectory, mask, available: (B, S, n, T, 10), (B, S, n, T), (B, S, n) each slot's previous
       throws, oldest first, zero (mask and availability False) where there is none; a throw's
@@ -149,7 +147,6 @@ class EnvState:
     launch: jax.Array
     target: jax.Array
     throw: jax.Array
-    episode: jax.Array
     key: jax.Array
     trajectory: jax.Array
     mask: jax.Array
@@ -167,7 +164,7 @@ def empty(spec: Spec, count: int) -> EnvState:
     S, n, T = spec.slots, spec.history, spec.flight.record_points
     zeros_i = jnp.zeros((count,), jnp.int32)
     return EnvState(
-        design=zeros_i, launch=jnp.zeros((count, 3)), target=jnp.zeros((count, 3)), throw=zeros_i, episode=zeros_i,
+        design=zeros_i, launch=jnp.zeros((count, 3)), target=jnp.zeros((count, 3)), throw=zeros_i,
         key=jnp.zeros((count, 2), jnp.uint32), trajectory=jnp.zeros((count, S, n, T, TRAJECTORY_FEATURES)),
         mask=jnp.zeros((count, S, n, T), bool), available=jnp.zeros((count, S, n), bool),
     )  # fmt: skip
@@ -179,10 +176,10 @@ def _select(where: jax.Array, new, old):
     return jax.tree.map(pick, new, old)
 
 
-def _draw(spec: Spec, keys: jax.Array, episode: jax.Array) -> updates.Envs:
-    """The learner's new environment of round ``episode`` for each key (B, 2): fields (B, ...)."""
+def _draw(spec: Spec, keys: jax.Array) -> updates.Envs:
+    """The learner's new environment for each key (B, 2): fields (B, ...)."""
     config = spec.learner_config()
-    fresh = jax.vmap(lambda k, e: updates.new_envs(k, config, e))(keys, episode)
+    fresh = jax.vmap(lambda k: updates.new_envs(k, config))(keys)
     return jax.tree.map(lambda x: x[:, 0], fresh)
 
 
@@ -199,11 +196,10 @@ def start(spec: Spec, state: EnvState, keys: jax.Array, restart: jax.Array, clea
     ``keys`` (B, 2) as the learner draws them. ``clear`` (B,) also empties the plane store (a seeded
     reset starts over); a multistep episode always begins with an empty history."""
     split = jax.vmap(jax.random.split)(keys)  # (B, 2, 2)
-    episode = jnp.where(clear, 0, state.episode)
-    fresh = _draw(spec, split[:, 0], episode)
+    fresh = _draw(spec, split[:, 0])
     begun = state.replace(
         design=fresh.design, launch=fresh.launch, target=fresh.target, throw=jnp.zeros_like(state.throw),
-        episode=episode + 1, key=split[:, 1],
+        key=split[:, 1],
     )  # fmt: skip
     wipe = clear | (spec.setting == "multistep")
     return _select(restart, _select(wipe, _emptied(begun), begun), state)
@@ -254,7 +250,7 @@ def step(
     flight = relabel.fly(fleet, state.design, action, state.launch, state.target, config)
     reward = ppt_task.reward(flight, ppt_task.task_features(state.launch, state.target))
     split = jax.vmap(jax.random.split)(state.key)
-    fresh = _draw(spec, split[:, 0], state.episode)
+    fresh = _draw(spec, split[:, 0])
     stepped = state.replace(launch=fresh.launch, target=fresh.target, throw=state.throw + 1, key=split[:, 1])
     if spec.history:
         rows, slot = jnp.arange(state.design.shape[0]), _slot(spec, state)
@@ -271,7 +267,7 @@ def step(
         )  # a non-finite action threw nothing: no history
     done = stepped.throw >= spec.episode_throws
     if restart:
-        begun = stepped.replace(design=fresh.design, throw=jnp.zeros_like(state.throw), episode=state.episode + 1)
+        begun = stepped.replace(design=fresh.design, throw=jnp.zeros_like(state.throw))
         stepped = _select(done, _emptied(begun) if spec.setting == "multistep" else begun, stepped)
     return _select(active, stepped, state), flight, reward, done & active
 

@@ -23,7 +23,6 @@ from ppt.sim.plane import DesignRanges
 from ppt.sim.throw import FlightConfig
 
 SETTINGS = ("onestep", "multistep")
-DESIGN_DRAWS = ("store", "fresh")
 IDENTITIES = ("vae+estimate", "vae", "summary", "privileged", "estimate", "none")
 LATENT_IDENTITIES = ("vae+estimate", "vae")  # the states that hold the VAE's latents of the previous throws
 ESTIMATED_IDENTITIES = ("vae+estimate", "estimate")  # the states that hold the estimator's reading of the plane
@@ -127,7 +126,8 @@ class TrainConfig:
 
     setting: ``onestep`` (episodes of one throw; each of the ``designs`` planes in the store keeps
       its previous throws across episodes) or ``multistep`` (episodes of ``history + 1`` throws of
-      one plane, the history empty at the start of each episode).
+      one plane, the history empty at the start of each episode). Either way an episode's plane is
+      one of the ``designs`` training planes at random.
     history: n, the number of previous throws whose latents the agent sees.
     identity: what the agent's state tells of its plane besides the task features: ``vae+estimate``
       (the default: the VAE latents of the n previous throws and the estimate of ``estimate`` from
@@ -167,9 +167,6 @@ class TrainConfig:
       its plane: the critics learn launches across the whole action box, not only the policy's,
       so that a search on them (``planner.refine_steps``, ``planner.fit_steps``) meets fewer launches they never
       saw. 0: none (the replay alone).
-    design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
-      training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
-      with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
     design_filter: keep only designs whose median best miss over random targets, by a grid of
       ``filter_grid`` launches, is below this (metres; 0: keep all); see ``ppt.oracle``.
     vae_checkpoint: a pretrained VAE (``experiments/pretrain_vae.py``'s ``vae`` folder) or "".
@@ -184,7 +181,6 @@ class TrainConfig:
     identity: str = "vae"
     designs: int = 10
     design_seed: int = 0
-    design_draw: str = "store"
     design_filter: float = 0.0
     filter_grid: tuple[int, int, int] = (8, 10, 7)
     envs: int = 64
@@ -220,12 +216,6 @@ class TrainConfig:
             raise ConfigError(
                 f"estimator.throws ({self.estimator.throws}) must be at least history ({self.history}):"
                 " a banked history is n throws of one plane"
-            )
-        if self.design_draw not in DESIGN_DRAWS:
-            raise ConfigError(f"design_draw must be one of {DESIGN_DRAWS}, got {self.design_draw!r}")
-        if self.design_draw == "fresh" and self.setting == "onestep":
-            raise ConfigError(
-                "design_draw=fresh needs the multistep setting: a one-step episode would never see its plane again"
             )
         if not (0 <= self.history <= 64):
             raise ConfigError(f"history must be in [0, 64], got {self.history}")

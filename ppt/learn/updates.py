@@ -286,21 +286,13 @@ def vae_updates(state: TrainState, rng: jax.Array, config: TrainConfig) -> tuple
     return v, state.vae_updates + jnp.where(due, ids.shape[0], 0), {"vae_loss": loss}
 
 
-def episode_designs(rng: jax.Array, episode: jax.Array, config: TrainConfig) -> jax.Array:
-    """(B,) training designs of the ``episode``-th round of episodes: random ones from the store,
-    or (``design_draw=fresh``) the next B of the pool in turn."""
-    B = config.envs
-    if config.design_draw == "fresh":
-        return ((episode * B + jnp.arange(B)) % config.designs).astype(jnp.int32)
-    return jax.random.randint(rng, (B,), 0, config.designs)
-
-
-def new_envs(rng: jax.Array, config: TrainConfig, episode: jax.Array | int = 0) -> Envs:
-    """Environments at the start of round ``episode``: its designs, empty histories, new tasks."""
+def new_envs(rng: jax.Array, config: TrainConfig) -> Envs:
+    """Environments at the start of a round of episodes: training designs drawn at random from the
+    store, empty histories, new tasks."""
     d_rng, l_rng, t_rng = jax.random.split(rng, 3)
     B = config.envs
     return Envs(
-        design=episode_designs(d_rng, jnp.asarray(episode), config),
+        design=jax.random.randint(d_rng, (B,), 0, config.designs),
         history=jnp.full((B, config.history), rb.MISSING, jnp.int32),
         launch=task.sample_launches(l_rng, B, config.task),
         target=task.sample_targets(t_rng, B, config.task),
@@ -334,7 +326,7 @@ def env_step(state: TrainState, fleet: Fleet, rng: jax.Array, config: TrainConfi
     reward = task.reward(flight, features)
 
     done = throw_number == config.episode_throws - 1
-    fresh = new_envs(env_rng, config, (state.step + 1) // config.episode_throws)
+    fresh = new_envs(env_rng, config)
     next_design = jnp.where(done, fresh.design, envs.design)  # as advance_envs draws it
     next_features = observation.state_task(fleet, next_design, fresh.launch, fresh.target, config)
     replay, ids = rb.add(

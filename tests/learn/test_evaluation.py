@@ -64,7 +64,7 @@ def test_evaluation_tasks_cycle_the_designs_and_draw_fresh_targets_per_throw():
 
 
 def test_evaluation_tasks_of_a_large_training_pool_take_its_first_evaluation_designs():
-    """A pool of more designs than episodes (design_draw=fresh) still evaluates evaluation.episodes."""
+    """A pool of more designs than episodes still evaluates evaluation.episodes."""
     config = _config("multistep", **{"evaluation.episodes": 6, "evaluation.designs": 3})
     tasks = evaluation.evaluation_tasks(config, 4096, jax.random.PRNGKey(0))
     np.testing.assert_array_equal(tasks.design, [0, 1, 2, 0, 1, 2])

@@ -161,14 +161,6 @@ def test_fleet_size_must_match_the_config():
         make_train(config, fleets[1])
 
 
-def test_fresh_design_mode_trains():
-    config, _, _ = tiny("multistep", "design_draw=fresh", "designs=8")
-    state, metrics = trained("multistep", "design_draw=fresh", "designs=8")
-    rounds = config.steps // config.episode_throws
-    np.testing.assert_array_equal(state.envs.design, (rounds * config.envs + np.arange(config.envs)) % 8)
-    assert np.all(np.isfinite(metrics["reward"]))
-
-
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_training_planes_pass_the_design_filter():
     """design_filter > 0: the planes are the ones the filter kept, not the unfiltered draw."""

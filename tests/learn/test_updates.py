@@ -287,15 +287,10 @@ def test_zero_gradient_steps_leave_the_agent_untouched():
     assert np.all(np.isnan(metrics["critic_loss"])) and int(state.replay.count) == config.throws
 
 
-def test_fresh_designs_walk_the_pool_one_episode_each():
-    config = _config("multistep", designs=10, envs=4, design_draw="fresh")
-    rounds = [np.asarray(updates.episode_designs(jax.random.PRNGKey(e), jnp.asarray(e), config)) for e in range(5)]
-    np.testing.assert_array_equal(np.concatenate(rounds)[:10], np.arange(10))  # no design twice before the pool ends
-    first = updates.new_envs(jax.random.PRNGKey(0), config)  # training's first round starts the walk
-    np.testing.assert_array_equal(first.design, np.arange(config.envs))
-    store = _config("multistep", designs=10, envs=4)
-    drawn = np.asarray(updates.episode_designs(jax.random.PRNGKey(0), jnp.asarray(0), store))
-    assert drawn.min() >= 0 and drawn.max() < 10
+def test_new_episodes_draw_their_planes_from_the_whole_store():
+    config = _config("multistep", designs=10, envs=4)
+    drawn = np.concatenate([np.asarray(updates.new_envs(jax.random.PRNGKey(e), config).design) for e in range(25)])
+    assert drawn.shape == (100,) and set(drawn.tolist()) == set(range(10))
 
 
 def test_the_latent_table_and_the_encoded_states_see_only_the_vaes_parts():
