@@ -44,8 +44,8 @@ QUICK_SAC = {"initial_temperature": 0.1, "learning_rate": 1e-3}
 
 # The parameter-range search (experiments/range_search.py): about a third of the report's designs
 # cannot get near most targets, and no single parameter separates them, so the paper preset keeps
-# the designs that a fine grid of launches can bring within 0.3 m (median).
-REACHABLE = {"design_filter": 0.3, "filter_grid": (14, 19, 13)}
+# the designs that a fine grid of launches (ppt.oracle.FILTER_GRID) can bring within 0.3 m (median).
+REACHABLE = {"design_filter": 0.3}
 
 # The default learner, both settings (docs/method.md): the VAE's latents of the previous throws and
 # an estimate of the design read from the same throws; an estimator practised on a bank of random
@@ -254,6 +254,7 @@ REMOVED = {
     "vae.heads": "the VAE's attention has 2 heads (ppt.learn.vae.HEADS)",
     "ranges.scale": "set the intervals themselves (ranges.wing_tip_z, ranges.winglet_z, ranges.intervals)",
     "design_draw": "an episode's plane is one of the store's designs at random: a fresh one every episode did no better",
+    "filter_grid": "the design filter searches a grid of 14 x 19 x 13 launches (ppt.oracle.FILTER_GRID)",
 }
 
 # Keys that moved into a group of the settings one part of the programs reads

@@ -152,9 +152,8 @@ def sample_plane_set(config: TrainConfig, name: str, progress: bool = False) -> 
     with stage(message, progress, tick=False):  # the filter prints a line per batch
         try:
             designs, seen = oracle.usable_designs(
-                rng, count, config.ranges, config.task, config.design_filter,
-                config.filter_grid, progress=progress,
-            )  # fmt: skip
+                rng, count, config.ranges, config.task, config.design_filter, progress=progress
+            )
         except ValueError as err:
             raise ConfigError(f"design_filter: {err}") from err
     return designs, {k: v for k, v in seen.items() if k != "median_best_miss"}

@@ -285,21 +285,26 @@ def best_launch_episodes(
     return jax.tree.map(lambda x: x.reshape(throws, -1, *x.shape[1:]), found)
 
 
+# The design filter's grid of launches (pitch x yaw x speed), ``THOROUGH``'s: the paper preset's
+# filter (``ppt.config.REACHABLE``) searched with it, the only grid a preset ever gave it.
+FILTER_GRID = (14, 19, 13)
+
+
 def usable_designs(
     rng: jax.Array,
     count: int,
     ranges: DesignRanges,
     task_config: TaskConfig,
     threshold: float,
-    grid: tuple[int, int, int],
+    grid: tuple[int, int, int] = FILTER_GRID,
     targets: int = 32,
     candidates: int = 16,
     max_candidates: int = 4096,
     flight: FlightConfig = FlightConfig(),
     progress: bool = False,
 ) -> tuple[PlaneDesign, dict]:
-    """``count`` designs from ``ranges`` whose median grid miss (stage 1) over ``targets`` launches
-    and targets of the task, drawn afresh for every candidate, is below ``threshold`` metres: the
+    """``count`` designs from ``ranges`` whose median miss by the best of a ``grid`` of launches
+    (stage 1) over ``targets`` launches and targets of the task, drawn afresh for every candidate, is below ``threshold`` metres: the
     designs that can reach the task's targets at all. Fresh draws per design, because a fixed set
     of targets passes designs that happen to suit it. Draws ``candidates`` at a time (a line per
     batch on stderr with ``progress``); returns the designs and what the filter saw. Deterministic

@@ -219,6 +219,7 @@ def test_the_design_filter_draws_as_the_recorded_runs_did():
     draws: other defaults would give recorded runs other planes."""
     defaults = {k: v.default for k, v in inspect.signature(oracle.usable_designs).parameters.items()}
     assert (defaults["targets"], defaults["candidates"], defaults["max_candidates"]) == (32, 16, 4096)
+    assert defaults["grid"] == oracle.FILTER_GRID == (14, 19, 13)  # the paper preset's filter searched this grid
     assert defaults["progress"] is False
 
 

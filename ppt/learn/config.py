@@ -168,7 +168,7 @@ class TrainConfig:
       so that a search on them (``planner.refine_steps``, ``planner.fit_steps``) meets fewer launches they never
       saw. 0: none (the replay alone).
     design_filter: keep only designs whose median best miss over random targets, by a grid of
-      ``filter_grid`` launches, is below this (metres; 0: keep all); see ``ppt.oracle``.
+      launches (``ppt.oracle.FILTER_GRID``), is below this (metres; 0: keep all); see ``ppt.oracle``.
     vae_checkpoint: a pretrained VAE (``experiments/pretrain_vae.py``'s ``vae`` folder) or "".
     evaluation: the periodic evaluation's unseen planes, episodes and period (``EvaluationConfig``).
     planner: the decision-time planner around the policy in every evaluation: the refinement, the
@@ -182,7 +182,6 @@ class TrainConfig:
     designs: int = 10
     design_seed: int = 0
     design_filter: float = 0.0
-    filter_grid: tuple[int, int, int] = (8, 10, 7)
     envs: int = 64
     episodes: int = 3072
     gradient_steps: int = 16
@@ -221,8 +220,6 @@ class TrainConfig:
             raise ConfigError(f"history must be in [0, 64], got {self.history}")
         if not (np.isfinite(self.design_filter) and self.design_filter >= 0):
             raise ConfigError(f"design_filter must be >= 0 metres, got {self.design_filter}")
-        if min(self.filter_grid) < 2:
-            raise ConfigError(f"filter_grid needs >= 2 points per axis, got {self.filter_grid}")
         if self.gradient_steps < 0 or self.learning_starts < 0:
             raise ConfigError("gradient_steps and learning_starts must be >= 0")
         k, b = self.vae_update_every, self.envs

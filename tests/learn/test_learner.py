@@ -1,12 +1,14 @@
 """``ppt.learn.learner``: the assembled program on the tiny preset: the fused step, ``train`` as init and
 chunks, determinism, checkpoints, and the numbers of the code before the ablations."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ppt import checkpoint
+from ppt import checkpoint, oracle
 from ppt.config import config_keys, override, preset
 from ppt.host import build_fleets
 from ppt.learn import observation, task, updates
@@ -162,11 +164,12 @@ def test_fleet_size_must_match_the_config():
 
 
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
-def test_training_planes_pass_the_design_filter():
+def test_training_planes_pass_the_design_filter(monkeypatch):
     """design_filter > 0: the planes are the ones the filter kept, not the unfiltered draw."""
     from ppt.host import sample_plane_sets
 
-    config = override(preset("tiny", "multistep"), ["design_filter=1.5", "filter_grid=(2, 3, 2)"])
+    monkeypatch.setattr(oracle, "usable_designs", functools.partial(oracle.usable_designs, grid=(2, 3, 2)))  # cheap
+    config = override(preset("tiny", "multistep"), ["design_filter=1.5"])
     train, unseen, info = sample_plane_sets(config)
     assert train.vertices.shape[0] == config.designs and unseen.vertices.shape[0] == config.evaluation.designs
     assert info["train"]["candidates"] > info["train"]["accepted"] >= config.designs  # some were refused
