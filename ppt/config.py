@@ -255,6 +255,8 @@ REMOVED = {
     "ranges.scale": "set the intervals themselves (ranges.wing_tip_z, ranges.winglet_z, ranges.intervals)",
     "design_draw": "an episode's plane is one of the store's designs at random: a fresh one every episode did no better",
     "filter_grid": "the design filter searches a grid of 14 x 19 x 13 launches (ppt.oracle.FILTER_GRID)",
+    "estimator.hidden": "the estimator's networks are 128 x 128 wide (ppt.learn.estimator.HIDDEN)",
+    "estimator.learning_rate": "the estimator's Adam rate is 1e-3 (ppt.learn.estimator.LEARNING_RATE): 1e-4 lost",
 }
 
 # Keys that moved into a group of the settings one part of the programs reads

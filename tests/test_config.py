@@ -51,7 +51,7 @@ def test_overrides_are_typed_and_nested():
     [
         ("envz=3", "unknown config key 'envz'; did you mean envs?"),
         ("sac.lr=3", "unknown config key 'sac.lr'"),
-        ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate or estimator.learning_rate?"),
+        ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate?"),
         ("flight.engine=mjx", "config key 'flight.engine' was removed: MJX's step is a check of ppt's"),
         ("envs=abc", "envs must be an integer"),
         ("envs=0", "envs must be >= 1"),
@@ -160,11 +160,20 @@ def test_a_removed_key_says_where_it_went_in_one_line(key):
     assert not any(k == key or k.startswith(f"{key}.") for k in config_keys())  # gone, not only refused
 
 
-def test_a_run_folders_config_with_a_removed_key_is_refused_by_name(tmp_path):
+@pytest.mark.parametrize("key", sorted(REMOVED))
+def test_a_run_folders_config_with_a_removed_key_is_refused_by_name(tmp_path, key):
+    """A config.json written before the removal names the key beside today's: one line, where it went."""
+    values = to_dict(TrainConfig())
+    *groups, name = key.split(".")
+    node = values
+    for group in groups:
+        node = node[group]
+    node[name] = {"integrator": "rk4"} if key == "physics" else 1
     path = tmp_path / "config.json"
-    path.write_text(json.dumps({**to_dict(TrainConfig()), "physics": {"integrator": "rk4"}}))
-    with pytest.raises(ConfigError, match=r"config.json: config key 'physics' was removed: every run flies"):
+    path.write_text(json.dumps(values))
+    with pytest.raises(ConfigError) as err:
         read_config(path)
+    assert str(err.value) == f"{path}: config key {key!r} was removed: {REMOVED[key]}"
 
 
 @pytest.mark.parametrize("key", sorted(MOVED))

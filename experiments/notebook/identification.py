@@ -56,7 +56,7 @@ def errors_by_held(reader, trajectory, mask, target, config: TrainConfig) -> np.
     out = []
     for k in range(n + 1):
         held = jnp.broadcast_to(jnp.arange(n)[None] < k, trajectory.shape[:2])
-        guess = estimator.estimate(reader, trajectory, mask, held, config.estimator)
+        guess = estimator.estimate(reader, trajectory, mask, held)
         out.append(np.asarray(jnp.mean((guess - target) ** 2, axis=0)))
     return np.stack(out)
 
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
         simulate_s = time.perf_counter() - t0
         flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
         reader = estimator.init(
-            jax.random.fold_in(rng, 1), flat(bank.trajectory), flat(bank.mask), bank.target.shape[-1], config.estimator
+            jax.random.fold_in(rng, 1), flat(bank.trajectory), flat(bank.mask), bank.target.shape[-1]
         )
         t0 = time.perf_counter()
         reader, losses = fit(reader, bank, jax.random.fold_in(rng, 2), args.steps, config)

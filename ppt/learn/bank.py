@@ -97,10 +97,10 @@ def estimator_practice(
         # four keys, as when fleets practised too, so that the bank's draws stay those measured
         d_rng, _, h_rng, _ = jax.random.split(key, 4)
         picked = bank_histories(practice, d_rng, H, n)
+        held = held_prefix(h_rng, H, n)
         reader, m = estimator.update(
-            reader, picked.trajectory, picked.mask, held_prefix(h_rng, H, n), picked.target,
-            jnp.ones(H, jnp.float32), config.estimator,
-        )  # fmt: skip
+            reader, picked.trajectory, picked.mask, held, picked.target, jnp.ones(H, jnp.float32)
+        )
         return reader, m["loss"]
 
     reader, losses = jax.lax.scan(one, estimator_state, jax.random.split(rng, updates))

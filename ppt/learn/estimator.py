@@ -34,25 +34,26 @@ from ppt.learn.networks import MLP
 from ppt.learn.vae import Normalizer
 
 POINTS = 16  # recorded points per throw in its digest
+# The widths of the per-throw network and of the network after the pooling, and Adam's rate: the
+# identification probe's (docs/notebook/07, "What throws can tell"). Varied once: at 1e-4, learning
+# from the replay then, the estimator memorized less but its agent missed more (07, the same page).
+HIDDEN = (128, 128)
+LEARNING_RATE = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
 class EstimatorConfig:
-    """hidden: the widths of the per-throw network and of the network after the pooling;
-    learning_rate: Adam's.
-
-    It practises on a bank: ``throws`` throws of each of its planes with random actions, simulated
-    once before training (``ppt.host.practice_source``). ``pretrain`` Adam steps come before the
-    first training step and ``updates`` in each, every one on ``histories`` histories drawn from
-    the bank, n of a plane's throws in a random order: many histories per plane for few flights
-    (cheap on a CPU), though not the agent's launches.
+    """How the estimator (``HIDDEN`` wide, Adam at ``LEARNING_RATE``) practises: on a bank,
+    ``throws`` throws of each of its planes with random actions, simulated once before training
+    (``ppt.host.practice_source``). ``pretrain`` Adam steps come before the first training step
+    and ``updates`` in each, every one on ``histories`` histories drawn from the bank, n of a
+    plane's throws in a random order: many histories per plane for few flights (cheap on a CPU),
+    though not the agent's launches.
     designs: the planes of the bank: 0, the training planes; more, that many drawn from the ranges
       for it alone (``ppt.host.practice_fleet``), never thrown by the agent. Telling unseen planes
       takes thousands: a thousand are learned as a lookup.
     """
 
-    hidden: tuple[int, ...] = (128, 128)
-    learning_rate: float = 1e-3
     histories: int = 128
     updates: int = 1
     pretrain: int = 0
@@ -66,10 +67,6 @@ class EstimatorConfig:
             )
         if self.designs < 0 or self.throws < 1:
             raise ValueError(f"designs must be >= 0 and throws >= 1, got {self.designs}, {self.throws}")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"hidden must be one or more positive widths, got {self.hidden}")
-        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
 
 
 def digest_indices(length: int, points: int) -> np.ndarray:
@@ -114,51 +111,47 @@ class EstimatorState:
     normalizer: Normalizer
 
 
-def _module(config: EstimatorConfig, parameters: int) -> Estimator:
-    return Estimator(tuple(config.hidden), parameters)
+def _module(parameters: int) -> Estimator:
+    return Estimator(HIDDEN, parameters)
 
 
-def _optimizer(config: EstimatorConfig) -> optax.GradientTransformation:
-    return optax.adam(config.learning_rate)
+def _optimizer() -> optax.GradientTransformation:
+    return optax.adam(LEARNING_RATE)
 
 
-def init(
-    rng: jax.Array, trajectories: jax.Array, mask: jax.Array, parameters: int, config: EstimatorConfig
-) -> EstimatorState:
+def init(rng: jax.Array, trajectories: jax.Array, mask: jax.Array, parameters: int) -> EstimatorState:
     """A fresh estimator of ``parameters`` numbers, its normalization fitted to (a sample of)
     trajectories (N, T, F) with masks (N, T)."""
     normalizer = Normalizer.fit(trajectories, mask)
     digests = digest(trajectories[:1, None], mask[:1, None], normalizer, POINTS)  # (1, 1, D)
-    params = _module(config, parameters).init(rng, digests, jnp.ones((1, 1), bool))["params"]
-    return EstimatorState(params=params, opt_state=_optimizer(config).init(params), normalizer=normalizer)
+    params = _module(parameters).init(rng, digests, jnp.ones((1, 1), bool))["params"]
+    return EstimatorState(params=params, opt_state=_optimizer().init(params), normalizer=normalizer)
 
 
 def _parameters(params) -> int:
     return jax.tree.leaves(params["design"])[-1].shape[-1]  # the last layer's kernel (H, P)
 
 
-def _apply(params, normalizer, trajectory, mask, held, config: EstimatorConfig) -> jax.Array:
+def _apply(params, normalizer, trajectory, mask, held) -> jax.Array:
     digests = digest(trajectory, mask, normalizer, POINTS)
-    return _module(config, _parameters(params)).apply({"params": params}, digests, held)
+    return _module(_parameters(params)).apply({"params": params}, digests, held)
 
 
-def estimate(state: EstimatorState, trajectory, mask, held, config: EstimatorConfig) -> jax.Array:
+def estimate(state: EstimatorState, trajectory, mask, held) -> jax.Array:
     """(..., P) the design parameters estimated from n throws (..., n, T, F) with masks
     (..., n, T), of which those where ``held`` (..., n) is True count."""
-    return _apply(state.params, state.normalizer, trajectory, mask, held, config)
+    return _apply(state.params, state.normalizer, trajectory, mask, held)
 
 
-def loss(params, normalizer, trajectory, mask, held, target, weight, config: EstimatorConfig) -> jax.Array:
+def loss(params, normalizer, trajectory, mask, held, target, weight) -> jax.Array:
     """The ``weight`` (N,)-weighted mean over histories of the squared error, averaged over the P
     parameters, of the estimates from throws (N, n, T, F) against the true parameters (N, P)."""
-    error = jnp.mean((_apply(params, normalizer, trajectory, mask, held, config) - target) ** 2, axis=-1)
+    error = jnp.mean((_apply(params, normalizer, trajectory, mask, held) - target) ** 2, axis=-1)
     return jnp.sum(error * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
-def update(state: EstimatorState, trajectory, mask, held, target, weight, config: EstimatorConfig):
+def update(state: EstimatorState, trajectory, mask, held, target, weight):
     """One Adam step on a batch of histories (see ``loss``): pure, for a training step's scan."""
-    value, grads = jax.value_and_grad(loss)(
-        state.params, state.normalizer, trajectory, mask, held, target, weight, config
-    )
-    updates, opt_state = _optimizer(config).update(grads, state.opt_state, state.params)
+    value, grads = jax.value_and_grad(loss)(state.params, state.normalizer, trajectory, mask, held, target, weight)
+    updates, opt_state = _optimizer().update(grads, state.opt_state, state.params)
     return state.replace(params=optax.apply_updates(state.params, updates), opt_state=opt_state), {"loss": value}

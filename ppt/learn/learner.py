@@ -87,7 +87,7 @@ def init_state(
     reader = None
     if estimates:
         design = task.design_slice(config.ranges).stop - task.TASK_FEATURES
-        reader = estimator.init(jax.random.fold_in(rng, 1), flight.trajectory, flight.mask, design, config.estimator)
+        reader = estimator.init(jax.random.fold_in(rng, 1), flight.trajectory, flight.mask, design)
     n = config.history
     replay = updates.new_replay(config.replay_capacity, config)
     if estimates and config.estimator.pretrain:

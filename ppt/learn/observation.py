@@ -77,7 +77,7 @@ def estimated_state(
     the design estimated from the n throws (N, n, T, F) of its history, held where ``available``
     (N, n), and the fraction held. The agent does not train the estimator: no gradient flows back.
     With ``vae+estimate`` the state's latents (``throw_features``) come after these."""
-    guess = jax.lax.stop_gradient(estimator.estimate(estimator_state, trajectory, mask, available, config.estimator))
+    guess = jax.lax.stop_gradient(estimator.estimate(estimator_state, trajectory, mask, available))
     held = jnp.sum(available.astype(jnp.float32), axis=-1, keepdims=True) / max(available.shape[-1], 1)  # n = 0: 0
     return jnp.concatenate([features, guess, held], axis=-1)
 

@@ -158,7 +158,7 @@ def test_the_estimator_practises_on_a_bank_of_throws():
     trajectory, mask, target = picked.trajectory, picked.mask, picked.target
     held = held_prefix(h_rng, config.estimator.histories, config.history)
     weight = jnp.ones(config.estimator.histories)
-    want, m = estimator.update(state.estimator, trajectory, mask, held, target, weight, config.estimator)
+    want, m = estimator.update(state.estimator, trajectory, mask, held, target, weight)
     np.testing.assert_allclose(float(loss), float(m["loss"]), rtol=1e-4)
     for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(want.params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
@@ -182,9 +182,7 @@ def test_bank_transitions_score_what_their_launch_flies_on_their_plane(frame, cr
     )
     plane = build_fleets(config)[0].take(jnp.array([0]))  # one plane: every transition is of it
     bank = bank_of_throws(plane, config.estimator.throws, jax.random.PRNGKey(1), config)
-    reader = estimator.init(
-        jax.random.PRNGKey(2), bank.trajectory[0], bank.mask[0], bank.target.shape[-1], config.estimator
-    )
+    reader = estimator.init(jax.random.PRNGKey(2), bank.trajectory[0], bank.mask[0], bank.target.shape[-1])
     N = 64
     batch = jax.jit(functools.partial(bank_transitions, count=N, config=config))(bank, reader, jax.random.PRNGKey(3))
     obs, action = np.asarray(batch.obs), np.asarray(batch.action)
@@ -222,7 +220,7 @@ def test_a_bank_transitions_history_is_other_throws_of_its_plane(monkeypatch):
     trajectory = np.zeros((P, K, T, TRAJECTORY_FEATURES), np.float32)
     trajectory[..., 2], trajectory[..., 4] = ids[:, :, None], 1.0  # height: the throw's number; flying along +y
     bank = PracticeBank(jnp.asarray(trajectory), jnp.ones((P, K, T), bool), jnp.zeros((P, K, 3)), jnp.zeros((P, 2)))
-    reader = estimator.init(jax.random.PRNGKey(0), bank.trajectory[0], bank.mask[0], 2, config.estimator)
+    reader = estimator.init(jax.random.PRNGKey(0), bank.trajectory[0], bank.mask[0], 2)
     seen = {}
     real_state, real_distance = observation.estimated_state, task.path_distance
     monkeypatch.setattr(

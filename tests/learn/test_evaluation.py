@@ -82,7 +82,7 @@ def test_evaluate_estimates_scores_each_evaluation_states_estimate_against_its_d
     np.testing.assert_array_equal(rewards, evaluation.evaluate(state, fleets[1], rng, config))  # the same flights
     tasks = evaluation.evaluation_tasks(config, fleets[1].num_designs, rng)
     true = _plain_parameters(fleets[1].vertices[np.asarray(tasks.design)], config)  # (E, P)
-    monkeypatch.setattr(estimator, "estimate", lambda s, t, m, held, c: jnp.zeros((*held.shape[:-1], 16)))
+    monkeypatch.setattr(estimator, "estimate", lambda s, t, m, held: jnp.zeros((*held.shape[:-1], 16)))
     zero = np.asarray(evaluation.evaluate_estimates(state, fleets[1], rng, config)[1])  # estimate 0: the design's error
     np.testing.assert_allclose(zero, np.repeat((true**2).mean(-1, keepdims=True), config.history + 1, 1), rtol=1e-5)
     with pytest.raises(ValueError, match="no estimate"):

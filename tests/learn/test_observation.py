@@ -136,7 +136,7 @@ def test_estimated_states_hold_the_estimate_from_the_history_in_training_and_eva
 
     def expected(reader, replay, features, history):
         trajectory, mask, held = rb.lookup(replay, history)
-        guess = estimator.estimate(reader, trajectory, mask, held, config.estimator)
+        guess = estimator.estimate(reader, trajectory, mask, held)
         share = np.asarray(held).mean(-1, keepdims=True)
         return np.concatenate([np.asarray(features), np.asarray(guess), share], -1)
 
@@ -196,7 +196,7 @@ def test_the_default_learners_state_holds_the_estimate_and_the_latents(setting):
     batch = updates.sac_batch(state.vae, state.replay, ids, config, estimator_state=state.estimator)
     history = state.replay.history[ids % state.replay.capacity]
     trajectory, mask, available = rb.lookup(state.replay, history)
-    guess = estimator.estimate(state.estimator, trajectory, mask, available, config.estimator)
+    guess = estimator.estimate(state.estimator, trajectory, mask, available)
     z = jnp.where(available[..., None], vae.encode(state.vae, trajectory, mask, config.vae)[0], 0.0)
     part = task.design_slice(config.ranges)
     np.testing.assert_allclose(batch.obs[:, part], guess, rtol=1e-5, atol=1e-6)

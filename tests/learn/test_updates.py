@@ -80,8 +80,7 @@ def test_estimated_states_whose_history_was_overwritten_get_weight_zero():
     config = _config("multistep", identity="estimate")
     r = _replay(4, histories)
     trajs, masks = zip(*(_trajectory(i) for i in range(16)))
-    reader = estimator.init(jax.random.PRNGKey(0), jnp.asarray(np.stack(trajs)), jnp.asarray(np.stack(masks)), 16,
-                            config.estimator)  # fmt: skip
+    reader = estimator.init(jax.random.PRNGKey(0), jnp.asarray(np.stack(trajs)), jnp.asarray(np.stack(masks)), 16)
     batch = updates.sac_batch(None, r, jnp.array([2, 3, 4, 5], jnp.int32), config, estimator_state=reader)
     np.testing.assert_array_equal(batch.weight, [0.0, 1.0, 1.0, 1.0])
     assert observation.reads_history(config) and not observation.reads_history(
