@@ -6,7 +6,7 @@
     python experiments/baselines.py --preset fast --learners ppt brax --vae-checkpoint ... --json PATH   # GPU
 
 Every learner trains on the same task (``--setting``, the preset's history: n = 5 by default) and
-training planes (``design_seed``), one after the other in this process, seed after seed
+training planes (``ppt.host.run_keys``), one after the other in this process, seed after seed
 (``--seeds``), each for at most ``--budget-seconds`` of its own clock, and all are scored by ppt's
 evaluation on the same unseen sets (``--eval-seeds``): per set the 300 episodes of
 ``ppt.learn.evaluation.evaluation_tasks``, each of which throws one unseen plane n + 1 times at fresh

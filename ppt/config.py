@@ -257,6 +257,7 @@ REMOVED = {
     "filter_grid": "the design filter searches a grid of 14 x 19 x 13 launches (ppt.oracle.FILTER_GRID)",
     "estimator.hidden": "the estimator's networks are 128 x 128 wide (ppt.learn.estimator.HIDDEN)",
     "estimator.learning_rate": "the estimator's Adam rate is 1e-3 (ppt.learn.estimator.LEARNING_RATE): 1e-4 lost",
+    "design_seed": "every run trains on the planes of seed 0 (ppt.host.run_keys); runs differ by seed",
 }
 
 # Keys that moved into a group of the settings one part of the programs reads

@@ -41,7 +41,9 @@ SPLITS = {"train": 0, "unseen": 1}
 
 class RunKeys(NamedTuple):
     """The keys of what a run draws besides the agent (whose key is ``PRNGKey(seed)``): each
-    folded from its seed with its own tag, so no two uses share a key even where seeds coincide."""
+    folded from its seed with its own tag, so no two uses share a key even where seeds coincide.
+    The training planes and the estimator's practice planes come from seed 0 in every run (every
+    recorded run drew them so): runs differ by ``seed`` and the unseen sets by ``evaluation.seed``."""
 
     train_designs: jax.Array
     unseen_designs: jax.Array
@@ -51,10 +53,10 @@ class RunKeys(NamedTuple):
 
 def run_keys(config: TrainConfig) -> RunKeys:
     return RunKeys(
-        jax.random.fold_in(jax.random.PRNGKey(config.design_seed), 1),
+        jax.random.fold_in(jax.random.PRNGKey(0), 1),
         jax.random.fold_in(jax.random.PRNGKey(config.evaluation.seed), 2),
         jax.random.fold_in(jax.random.PRNGKey(config.evaluation.seed), 3),
-        jax.random.fold_in(jax.random.PRNGKey(config.design_seed), 4),
+        jax.random.fold_in(jax.random.PRNGKey(0), 4),
     )
 
 
@@ -142,7 +144,7 @@ PLANE_SETS = {"train": ("train_designs", "designs"), "unseen": ("unseen_designs"
 
 
 def sample_plane_set(config: TrainConfig, name: str, progress: bool = False) -> tuple[PlaneDesign, dict]:
-    """The ``train`` designs (``design_seed``) or the ``unseen`` ones (``evaluation.seed``), through the
+    """The ``train`` designs (``run_keys``) or the ``unseen`` ones (``evaluation.seed``), through the
     reachability filter when ``design_filter`` > 0, and the filter's record ({} without one)."""
     key, count_field = PLANE_SETS[name]
     rng, count = getattr(run_keys(config), key), operator.attrgetter(count_field)(config)

@@ -107,7 +107,7 @@ def test_run_folder_has_everything(straight):
 def test_the_run_evaluates_searches_and_films_the_unseen_planes_and_trains_on_the_others(straight_run):
     """By their designs: every evaluation of the unseen split, the best-launch search and the clip
     fly ``host.unseen_fleet``'s planes (``evaluation.seed``), the training split the planes the agent
-    trains on (``design_seed``), and the two sets differ."""
+    trains on (seed 0's, ``run_keys``), and the two sets differ."""
     run, flown = straight_run
     config = from_dict(json.loads((run / "config.json").read_text()))
     unseen = np.asarray(unseen_fleet(config).vertices)
@@ -285,7 +285,7 @@ def test_no_command_prints_the_warp_probe():
 
 
 def test_each_draw_has_its_own_key():
-    config = override(preset("tiny"), ["seed=1", "design_seed=1", "evaluation.seed=1"])
+    config = override(preset("tiny"), ["seed=0", "evaluation.seed=0"])  # every draw from seed 0
     keys = [np.asarray(k).tobytes() for k in (*run_keys(config), jax.random.PRNGKey(config.seed))]
     assert len(set(keys)) == len(keys)
 

@@ -87,7 +87,6 @@ def make_setup(
     *,
     designs: int | PlaneDesign | None = None,
     history: int | None = None,
-    design_seed: int | None = None,
     ranges: DesignRanges | None = None,
     planes: str = "train",
     vae_checkpoint: str | Path | None = None,
@@ -99,8 +98,8 @@ def make_setup(
 ) -> Setup:
     """Resolve an environment's settings: ``config`` (default ``TrainConfig()``) with the given ones
     replacing its fields. ``designs``: a count drawn as ppt's runs draw them (``planes="train"``: the
-    run's training planes of ``design_seed``; ``"unseen"``: its unseen planes of ``evaluation.seed``), or
-    the designs themselves. A VAE comes from ``vae_state`` or, loaded as ``ppt.host.load_vae`` does,
+    run's training planes; ``"unseen"``: its unseen planes of ``evaluation.seed``), or the designs
+    themselves. A VAE comes from ``vae_state`` or, loaded as ``ppt.host.load_vae`` does,
     from ``vae_checkpoint``. ``physics`` builds the planes' models (a training run's are the default's)."""
     if planes not in PLANES:
         raise ValueError(f"planes must be one of {PLANES}, got {planes!r}")
@@ -110,8 +109,7 @@ def make_setup(
         unseen = dataclasses.replace(base.evaluation, designs=designs, episodes=designs)
         count = {"evaluation": unseen} if planes == "unseen" else {"designs": designs}
     fields = {
-        "history": history, "design_seed": design_seed, "ranges": ranges, "vae": vae, "task": task,
-        "flight": flight, **count,
+        "history": history, "ranges": ranges, "vae": vae, "task": task, "flight": flight, **count,
         "vae_checkpoint": None if vae_checkpoint is None else str(vae_checkpoint),
     }  # fmt: skip
     config = dataclasses.replace(base, setting=setting, **{k: v for k, v in fields.items() if v is not None})

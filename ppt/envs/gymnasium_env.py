@@ -3,10 +3,9 @@
 ``OneStepEnv``: an episode is one throw of a plane drawn from a store of ``designs`` planes, each
 keeping its last n throws across episodes (the paper's one-step setting). ``MultistepEnv``: an
 episode is n + 1 throws of one plane, its history empty when the episode begins. Both take the
-keyword arguments of ``ppt.envs.core.make_setup`` (``designs``, ``history``, ``design_seed``,
-``ranges``, ``planes``, ``vae_checkpoint``/``vae_state``, ``vae``, ``task``, ``flight``: the
-defaults are ``TrainConfig()``'s; ``physics``: ``PhysicsConfig()``), or a whole ``config``, and
-``render_mode``.
+keyword arguments of ``ppt.envs.core.make_setup`` (``designs``, ``history``, ``ranges``,
+``planes``, ``vae_checkpoint``/``vae_state``, ``vae``, ``task``, ``flight``: the defaults are
+``TrainConfig()``'s; ``physics``: ``PhysicsConfig()``), or a whole ``config``, and ``render_mode``.
 
 Observation: with a VAE, the paper's state exactly as ppt's learner builds it, a Box
 (6 + n * latent,); without one (and n > 0) a Dict of the task features ``task`` (6,), the previous

@@ -180,7 +180,6 @@ class TrainConfig:
     history: int = 5
     identity: str = "vae"
     designs: int = 10
-    design_seed: int = 0
     design_filter: float = 0.0
     envs: int = 64
     episodes: int = 3072
