@@ -258,6 +258,8 @@ REMOVED = {
     "estimator.hidden": "the estimator's networks are 128 x 128 wide (ppt.learn.estimator.HIDDEN)",
     "estimator.learning_rate": "the estimator's Adam rate is 1e-3 (ppt.learn.estimator.LEARNING_RATE): 1e-4 lost",
     "design_seed": "every run trains on the planes of seed 0 (ppt.host.run_keys); runs differ by seed",
+    "checkpoints.keep": "a run folder keeps its latest 3 checkpoints (ppt.train.KEEP_CHECKPOINTS)",
+    "keep_checkpoints": "a run folder keeps its latest 3 checkpoints (ppt.train.KEEP_CHECKPOINTS)",
 }
 
 # Keys that moved into a group of the settings one part of the programs reads
@@ -267,7 +269,6 @@ MOVED = {
     "eval_episodes": "evaluation.episodes", "refine_steps": "planner.refine_steps",
     "residual_width": "planner.residual_width", "fit_steps": "planner.fit_steps", "fit_prior": "planner.fit_prior",
     "checkpoint_every": "checkpoints.every", "checkpoint_seconds": "checkpoints.seconds",
-    "keep_checkpoints": "checkpoints.keep",
 }  # fmt: skip
 
 

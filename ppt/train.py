@@ -62,6 +62,7 @@ from ppt.versions import versions
 __all__ = ["SPLITS", "Runner", "build_fleets", "checkpoints", "default_preset", "load_vae", "main", "sample_plane_sets"]
 
 LOGS = ("metrics.csv", "eval.csv", "timing.csv")
+KEEP_CHECKPOINTS = 3  # the latest checkpoints a run folder keeps
 
 
 def check_step(run_dir: Path, step: int) -> None:
@@ -117,13 +118,13 @@ class Runner:
         return self.fleets[0].take(evaluated), self.fleets[1]
 
     def save(self, state: TrainState, step: int) -> None:
-        """Checkpoint ``step`` and drop those beyond ``checkpoints.keep``; a Ctrl-C meanwhile stops
+        """Checkpoint ``step`` and drop those beyond ``KEEP_CHECKPOINTS``; a Ctrl-C meanwhile stops
         the run after both (``checkpoint.uninterrupted``)."""
         folder = self.run_dir / "checkpoints"
         with checkpoint.uninterrupted():
             folder.mkdir(exist_ok=True)
             checkpoint.save(folder / f"step_{step:08d}", state)
-            for _, old in checkpoints(self.run_dir)[: -self.config.checkpoints.keep]:
+            for _, old in checkpoints(self.run_dir)[:-KEEP_CHECKPOINTS]:
                 shutil.rmtree(old)
 
     def restore(self, from_step: int | None = None) -> tuple[TrainState | None, int]:

@@ -189,12 +189,11 @@ def test_a_moved_key_given_by_its_old_name_says_its_new_name_in_one_line(key):
 FLAT = {
     "eval_every": 2, "eval_designs": 5, "eval_seed": 7, "eval_episodes": 15, "refine_steps": 4,
     "residual_width": 0.5, "fit_steps": 2, "fit_prior": 3.0, "checkpoint_every": 6, "checkpoint_seconds": 30.0,
-    "keep_checkpoints": 9,
 }  # fmt: skip
 GROUPED = [
     "evaluation.every=2", "evaluation.designs=5", "evaluation.seed=7", "evaluation.episodes=15",
     "planner.refine_steps=4", "planner.residual_width=0.5", "planner.fit_steps=2", "planner.fit_prior=3.0",
-    "checkpoints.every=6", "checkpoints.seconds=30.0", "checkpoints.keep=9", "critic=miss", "identity=estimate",
+    "checkpoints.every=6", "checkpoints.seconds=30.0", "critic=miss", "identity=estimate",
 ]  # fmt: skip
 
 
@@ -214,7 +213,6 @@ def test_a_config_recorded_before_the_groups_reads_as_the_one_built_from_the_new
         ("evaluation.episodes=30", "evaluation.episodes (30) must be a multiple of evaluation.designs (20)"),
         ("evaluation.every=0", "evaluation.every must be >= 1, got 0"),
         ("evaluation.designs=0", "evaluation.designs must be >= 1, got 0"),
-        ("checkpoints.keep=0", "checkpoints.keep must be >= 1, got 0"),
         ("checkpoints.every=0", "checkpoints.every must be >= 1, got 0"),
         ("checkpoints.seconds=-1", "checkpoints.seconds must be >= 0, got -1.0"),
         ("planner.refine_steps=-1", "planner.refine_steps must be >= 0, got -1"),

@@ -95,7 +95,7 @@ def test_run_folder_has_everything(straight):
                  "evaluation.json", "figures/learning_curve.png", "figures/reward_per_throw.png"):  # fmt: skip
         assert (straight / name).exists(), name
     assert list((straight / "tensorboard").iterdir())
-    assert [s for s, _ in checkpoints(straight)] == [14, 16, 18]  # checkpoints.keep = 3
+    assert [s for s, _ in checkpoints(straight)] == [14, 16, 18]  # train_module.KEEP_CHECKPOINTS = 3
     assert "paper reward" in (straight / "evaluation.md").read_text()
     phases = json.loads((straight / "timing.json").read_text())  # compile apart from run time
     assert {"planes", "compile", "train", "evaluate", "checkpoint", "best_launch", "clip"} <= set(phases)
@@ -162,7 +162,8 @@ def test_a_run_with_a_bank_trains_on_the_bank_simulated_while_it_compiled(tmp_pa
     """The default learner's run compiles from the bank's shapes while the bank is simulated
     (``practice_beside``), then trains on that bank: ``practice_source``'s, array for array; resumed
     from its first checkpoint it ends as it did straight."""
-    banked = ["identity=vae+estimate", "history=2", "estimator.designs=3", "estimator.throws=4", "checkpoints.keep=9"]
+    banked = ["identity=vae+estimate", "history=2", "estimator.designs=3", "estimator.throws=4"]
+    monkeypatch.setattr(train_module, "KEEP_CHECKPOINTS", 9)  # every checkpoint, the first among them
     handed = []
     start = train_module.Runner.start
 

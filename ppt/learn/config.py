@@ -107,16 +107,15 @@ class CheckpointConfig:
     """The run loop's checkpoints (``ppt.host.checkpoint_due``, ``ppt.train.Runner.save``).
 
     every: chunks between checkpoints (and one at the end); sooner where ``seconds`` of wall time
-    would pass otherwise (0: chunks only), so an interrupted run loses less than that. keep: the
-    latest checkpoints kept in the run folder.
+    would pass otherwise (0: chunks only), so an interrupted run loses less than that. The run
+    folder keeps the latest ``ppt.train.KEEP_CHECKPOINTS``.
     """
 
     every: int = 4
     seconds: float = 60.0
-    keep: int = 3
 
     def __post_init__(self):
-        at_least(self, "checkpoints.", 1, ("every", "keep"))
+        at_least(self, "checkpoints.", 1, ("every",))
         at_least(self, "checkpoints.", 0, ("seconds",))
 
 
