@@ -44,8 +44,8 @@ QUICK_SAC = {"initial_temperature": 0.1, "learning_rate": 1e-3}
 
 # The parameter-range search (experiments/range_search.py): about a third of the report's designs
 # cannot get near most targets, and no single parameter separates them, so the paper preset keeps
-# the designs that a fine grid of launches can bring within 0.3 m (median).
-REACHABLE = {"design_filter": 0.3, "filter_grid": (14, 19, 13)}
+# the designs that a fine grid of launches (ppt.oracle.FILTER_GRID) can bring within 0.3 m (median).
+REACHABLE = {"design_filter": 0.3}
 
 # The default learner, both settings (docs/method.md): the VAE's latents of the previous throws and
 # an estimate of the design read from the same throws; an estimator practised on a bank of random
@@ -253,6 +253,13 @@ REMOVED = {
     "vae.features": "the VAE reads the simulator's 10 numbers per point, or vae.parts of them",
     "vae.heads": "the VAE's attention has 2 heads (ppt.learn.vae.HEADS)",
     "ranges.scale": "set the intervals themselves (ranges.wing_tip_z, ranges.winglet_z, ranges.intervals)",
+    "design_draw": "an episode's plane is one of the store's designs at random: a fresh one every episode did no better",
+    "filter_grid": "the design filter searches a grid of 14 x 19 x 13 launches (ppt.oracle.FILTER_GRID)",
+    "estimator.hidden": "the estimator's networks are 128 x 128 wide (ppt.learn.estimator.HIDDEN)",
+    "estimator.learning_rate": "the estimator's Adam rate is 1e-3 (ppt.learn.estimator.LEARNING_RATE): 1e-4 lost",
+    "design_seed": "every run trains on the planes of seed 0 (ppt.host.run_keys); runs differ by seed",
+    "checkpoints.keep": "a run folder keeps its latest 3 checkpoints (ppt.train.KEEP_CHECKPOINTS)",
+    "keep_checkpoints": "a run folder keeps its latest 3 checkpoints (ppt.train.KEEP_CHECKPOINTS)",
 }
 
 # Keys that moved into a group of the settings one part of the programs reads
@@ -262,7 +269,6 @@ MOVED = {
     "eval_episodes": "evaluation.episodes", "refine_steps": "planner.refine_steps",
     "residual_width": "planner.residual_width", "fit_steps": "planner.fit_steps", "fit_prior": "planner.fit_prior",
     "checkpoint_every": "checkpoints.every", "checkpoint_seconds": "checkpoints.seconds",
-    "keep_checkpoints": "checkpoints.keep",
 }  # fmt: skip
 
 

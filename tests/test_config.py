@@ -51,7 +51,7 @@ def test_overrides_are_typed_and_nested():
     [
         ("envz=3", "unknown config key 'envz'; did you mean envs?"),
         ("sac.lr=3", "unknown config key 'sac.lr'"),
-        ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate or estimator.learning_rate?"),
+        ("learning_rate=3", "did you mean sac.learning_rate or vae.learning_rate?"),
         ("flight.engine=mjx", "config key 'flight.engine' was removed: MJX's step is a check of ppt's"),
         ("envs=abc", "envs must be an integer"),
         ("envs=0", "envs must be >= 1"),
@@ -160,11 +160,20 @@ def test_a_removed_key_says_where_it_went_in_one_line(key):
     assert not any(k == key or k.startswith(f"{key}.") for k in config_keys())  # gone, not only refused
 
 
-def test_a_run_folders_config_with_a_removed_key_is_refused_by_name(tmp_path):
+@pytest.mark.parametrize("key", sorted(REMOVED))
+def test_a_run_folders_config_with_a_removed_key_is_refused_by_name(tmp_path, key):
+    """A config.json written before the removal names the key beside today's: one line, where it went."""
+    values = to_dict(TrainConfig())
+    *groups, name = key.split(".")
+    node = values
+    for group in groups:
+        node = node[group]
+    node[name] = {"integrator": "rk4"} if key == "physics" else 1
     path = tmp_path / "config.json"
-    path.write_text(json.dumps({**to_dict(TrainConfig()), "physics": {"integrator": "rk4"}}))
-    with pytest.raises(ConfigError, match=r"config.json: config key 'physics' was removed: every run flies"):
+    path.write_text(json.dumps(values))
+    with pytest.raises(ConfigError) as err:
         read_config(path)
+    assert str(err.value) == f"{path}: config key {key!r} was removed: {REMOVED[key]}"
 
 
 @pytest.mark.parametrize("key", sorted(MOVED))
@@ -180,12 +189,11 @@ def test_a_moved_key_given_by_its_old_name_says_its_new_name_in_one_line(key):
 FLAT = {
     "eval_every": 2, "eval_designs": 5, "eval_seed": 7, "eval_episodes": 15, "refine_steps": 4,
     "residual_width": 0.5, "fit_steps": 2, "fit_prior": 3.0, "checkpoint_every": 6, "checkpoint_seconds": 30.0,
-    "keep_checkpoints": 9,
 }  # fmt: skip
 GROUPED = [
     "evaluation.every=2", "evaluation.designs=5", "evaluation.seed=7", "evaluation.episodes=15",
     "planner.refine_steps=4", "planner.residual_width=0.5", "planner.fit_steps=2", "planner.fit_prior=3.0",
-    "checkpoints.every=6", "checkpoints.seconds=30.0", "checkpoints.keep=9", "critic=miss", "identity=estimate",
+    "checkpoints.every=6", "checkpoints.seconds=30.0", "critic=miss", "identity=estimate",
 ]  # fmt: skip
 
 
@@ -205,7 +213,6 @@ def test_a_config_recorded_before_the_groups_reads_as_the_one_built_from_the_new
         ("evaluation.episodes=30", "evaluation.episodes (30) must be a multiple of evaluation.designs (20)"),
         ("evaluation.every=0", "evaluation.every must be >= 1, got 0"),
         ("evaluation.designs=0", "evaluation.designs must be >= 1, got 0"),
-        ("checkpoints.keep=0", "checkpoints.keep must be >= 1, got 0"),
         ("checkpoints.every=0", "checkpoints.every must be >= 1, got 0"),
         ("checkpoints.seconds=-1", "checkpoints.seconds must be >= 0, got -1.0"),
         ("planner.refine_steps=-1", "planner.refine_steps must be >= 0, got -1"),

@@ -95,7 +95,7 @@ def test_run_folder_has_everything(straight):
                  "evaluation.json", "figures/learning_curve.png", "figures/reward_per_throw.png"):  # fmt: skip
         assert (straight / name).exists(), name
     assert list((straight / "tensorboard").iterdir())
-    assert [s for s, _ in checkpoints(straight)] == [14, 16, 18]  # checkpoints.keep = 3
+    assert [s for s, _ in checkpoints(straight)] == [14, 16, 18]  # train_module.KEEP_CHECKPOINTS = 3
     assert "paper reward" in (straight / "evaluation.md").read_text()
     phases = json.loads((straight / "timing.json").read_text())  # compile apart from run time
     assert {"planes", "compile", "train", "evaluate", "checkpoint", "best_launch", "clip"} <= set(phases)
@@ -107,7 +107,7 @@ def test_run_folder_has_everything(straight):
 def test_the_run_evaluates_searches_and_films_the_unseen_planes_and_trains_on_the_others(straight_run):
     """By their designs: every evaluation of the unseen split, the best-launch search and the clip
     fly ``host.unseen_fleet``'s planes (``evaluation.seed``), the training split the planes the agent
-    trains on (``design_seed``), and the two sets differ."""
+    trains on (seed 0's, ``run_keys``), and the two sets differ."""
     run, flown = straight_run
     config = from_dict(json.loads((run / "config.json").read_text()))
     unseen = np.asarray(unseen_fleet(config).vertices)
@@ -162,7 +162,8 @@ def test_a_run_with_a_bank_trains_on_the_bank_simulated_while_it_compiled(tmp_pa
     """The default learner's run compiles from the bank's shapes while the bank is simulated
     (``practice_beside``), then trains on that bank: ``practice_source``'s, array for array; resumed
     from its first checkpoint it ends as it did straight."""
-    banked = ["identity=vae+estimate", "history=2", "estimator.designs=3", "estimator.throws=4", "checkpoints.keep=9"]
+    banked = ["identity=vae+estimate", "history=2", "estimator.designs=3", "estimator.throws=4"]
+    monkeypatch.setattr(train_module, "KEEP_CHECKPOINTS", 9)  # every checkpoint, the first among them
     handed = []
     start = train_module.Runner.start
 
@@ -285,7 +286,7 @@ def test_no_command_prints_the_warp_probe():
 
 
 def test_each_draw_has_its_own_key():
-    config = override(preset("tiny"), ["seed=1", "design_seed=1", "evaluation.seed=1"])
+    config = override(preset("tiny"), ["seed=0", "evaluation.seed=0"])  # every draw from seed 0
     keys = [np.asarray(k).tobytes() for k in (*run_keys(config), jax.random.PRNGKey(config.seed))]
     assert len(set(keys)) == len(keys)
 

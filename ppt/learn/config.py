@@ -23,7 +23,6 @@ from ppt.sim.plane import DesignRanges
 from ppt.sim.throw import FlightConfig
 
 SETTINGS = ("onestep", "multistep")
-DESIGN_DRAWS = ("store", "fresh")
 IDENTITIES = ("vae+estimate", "vae", "summary", "privileged", "estimate", "none")
 LATENT_IDENTITIES = ("vae+estimate", "vae")  # the states that hold the VAE's latents of the previous throws
 ESTIMATED_IDENTITIES = ("vae+estimate", "estimate")  # the states that hold the estimator's reading of the plane
@@ -108,16 +107,15 @@ class CheckpointConfig:
     """The run loop's checkpoints (``ppt.host.checkpoint_due``, ``ppt.train.Runner.save``).
 
     every: chunks between checkpoints (and one at the end); sooner where ``seconds`` of wall time
-    would pass otherwise (0: chunks only), so an interrupted run loses less than that. keep: the
-    latest checkpoints kept in the run folder.
+    would pass otherwise (0: chunks only), so an interrupted run loses less than that. The run
+    folder keeps the latest ``ppt.train.KEEP_CHECKPOINTS``.
     """
 
     every: int = 4
     seconds: float = 60.0
-    keep: int = 3
 
     def __post_init__(self):
-        at_least(self, "checkpoints.", 1, ("every", "keep"))
+        at_least(self, "checkpoints.", 1, ("every",))
         at_least(self, "checkpoints.", 0, ("seconds",))
 
 
@@ -127,7 +125,8 @@ class TrainConfig:
 
     setting: ``onestep`` (episodes of one throw; each of the ``designs`` planes in the store keeps
       its previous throws across episodes) or ``multistep`` (episodes of ``history + 1`` throws of
-      one plane, the history empty at the start of each episode).
+      one plane, the history empty at the start of each episode). Either way an episode's plane is
+      one of the ``designs`` training planes at random.
     history: n, the number of previous throws whose latents the agent sees.
     identity: what the agent's state tells of its plane besides the task features: ``vae+estimate``
       (the default: the VAE latents of the n previous throws and the estimate of ``estimate`` from
@@ -167,11 +166,8 @@ class TrainConfig:
       its plane: the critics learn launches across the whole action box, not only the policy's,
       so that a search on them (``planner.refine_steps``, ``planner.fit_steps``) meets fewer launches they never
       saw. 0: none (the replay alone).
-    design_draw: where an episode's plane comes from: ``store`` (the paper: one of the ``designs``
-      training planes at random) or ``fresh`` (multistep: episodes take the designs in turn, so
-      with ``designs`` >= ``episodes`` no plane is thrown in two episodes).
     design_filter: keep only designs whose median best miss over random targets, by a grid of
-      ``filter_grid`` launches, is below this (metres; 0: keep all); see ``ppt.oracle``.
+      launches (``ppt.oracle.FILTER_GRID``), is below this (metres; 0: keep all); see ``ppt.oracle``.
     vae_checkpoint: a pretrained VAE (``experiments/pretrain_vae.py``'s ``vae`` folder) or "".
     evaluation: the periodic evaluation's unseen planes, episodes and period (``EvaluationConfig``).
     planner: the decision-time planner around the policy in every evaluation: the refinement, the
@@ -183,10 +179,7 @@ class TrainConfig:
     history: int = 5
     identity: str = "vae"
     designs: int = 10
-    design_seed: int = 0
-    design_draw: str = "store"
     design_filter: float = 0.0
-    filter_grid: tuple[int, int, int] = (8, 10, 7)
     envs: int = 64
     episodes: int = 3072
     gradient_steps: int = 16
@@ -221,18 +214,10 @@ class TrainConfig:
                 f"estimator.throws ({self.estimator.throws}) must be at least history ({self.history}):"
                 " a banked history is n throws of one plane"
             )
-        if self.design_draw not in DESIGN_DRAWS:
-            raise ConfigError(f"design_draw must be one of {DESIGN_DRAWS}, got {self.design_draw!r}")
-        if self.design_draw == "fresh" and self.setting == "onestep":
-            raise ConfigError(
-                "design_draw=fresh needs the multistep setting: a one-step episode would never see its plane again"
-            )
         if not (0 <= self.history <= 64):
             raise ConfigError(f"history must be in [0, 64], got {self.history}")
         if not (np.isfinite(self.design_filter) and self.design_filter >= 0):
             raise ConfigError(f"design_filter must be >= 0 metres, got {self.design_filter}")
-        if min(self.filter_grid) < 2:
-            raise ConfigError(f"filter_grid needs >= 2 points per axis, got {self.filter_grid}")
         if self.gradient_steps < 0 or self.learning_starts < 0:
             raise ConfigError("gradient_steps and learning_starts must be >= 0")
         k, b = self.vae_update_every, self.envs
