@@ -26,8 +26,8 @@ different ``--eval-seeds``, e.g. one cut short and one for the rest) it joins th
 ``--best-launch-cache DIR`` lets runs that differ only in their training search each set once.
 ``--refine-steps``, ``--residual-width``, ``--fit-steps``, ``--fit-prior`` (``record.evaluations_of``)
 evaluate the same agents' launches under those planners too (the record's ``evaluations``), and the
-summary scores the most complete of them; the JSON is rewritten after every set, so a run cut short
-keeps the sets it finished.
+summary scores the most complete of them (``--from-json ... --scores policy``: the run's own planner's);
+the JSON is rewritten after every set, so a run cut short keeps the sets it finished.
 """
 
 from __future__ import annotations
@@ -209,12 +209,24 @@ def preset_overrides(config: dict) -> tuple[str, list[str]]:
     return best
 
 
-def summary_entry(result: dict, source: Path | None) -> dict:
-    """A results record's summary: per evaluation set, the agent's (``record.headline``) and the best
-    launch's mean miss (the last throw for one-step, every throw for multistep), with what produced them."""
+def summary_entry(result: dict, source: Path | None, scores: str | None = None) -> dict:
+    """A results record's summary: per evaluation set, the agent's and the best launch's mean miss
+    (the last throw for one-step, every throw for multistep), with what produced them. The agent's
+    are those of the evaluation named ``scores``: ``policy`` (the launches of the run's own planner,
+    the record's ``sets``), one of the record's ``evaluations``, or by default the most complete
+    (``record.headline``)."""
     if result["search"] == "none":
         raise ValueError("it was run with --search none: no best launch to summarize")
-    config, sets = result["config"], headline(result)
+    if scores not in (None, "policy", *result["evaluations"]):
+        raise ValueError(f"--scores {scores}: the record evaluated {['policy', *result['evaluations']]}")
+    config = result["config"]
+    sets = (
+        headline(result)
+        if scores is None
+        else result["sets"]
+        if scores == "policy"
+        else result["evaluations"][scores]["sets"]
+    )
     pick = (lambda v: v) if config["setting"] == "multistep" else (lambda v: v[-1])  # the full history
     name, overrides = preset_overrides(config)
     return {
@@ -225,9 +237,16 @@ def summary_entry(result: dict, source: Path | None) -> dict:
         "training_seeds": result["seeds"], "search": result["search"], "devices": result["device"]["devices"],
         "commit": result["versions"]["commit"],
         "config": {k: config.get(k) for k in ("setting", "history", "identity", "designs", "design_filter", "gradient_steps", "relabel", "critic", "action_frame", "bank_share")},
-        "evaluation": list(result["evaluations"].values())[-1]["changes"] if result["evaluations"] else {},
+        "evaluation": evaluation_changes(result, scores), **({"scores": scores} if scores else {}),
         "preset": name, "overrides": overrides,
     }  # fmt: skip
+
+
+def evaluation_changes(result: dict, scores: str | None) -> dict:
+    """The planner's changes (``record.evaluations_of``) of the evaluation a summary scores."""
+    if scores == "policy" or not result["evaluations"]:
+        return {}
+    return result["evaluations"][scores]["changes"] if scores else list(result["evaluations"].values())[-1]["changes"]
 
 
 def run_identity(result: dict) -> tuple:
@@ -322,6 +341,11 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         help="train nothing: merge the summary of this earlier --json (several: runs of one command on other sets, joined) with --summary",
     )
+    p.add_argument(
+        "--scores",
+        help="with --from-json: the evaluation the summary scores, 'policy' (the run's own planner) or one of "
+        "its evaluations' names (default: the most complete)",
+    )
     add_evaluation_options(p)
     options, overrides = split_overrides(sys.argv[1:] if argv is None else list(argv))
     args = p.parse_args(options)
@@ -332,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error("--from-json with several runs needs --json for the joined result the summary names")
         try:
             result = join_results([load(path) for path in args.from_json])
-            entry = summary_entry(result, args.json or args.from_json[0])
+            entry = summary_entry(result, args.json or args.from_json[0], args.scores)
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
             print(
                 f"error: {' '.join(map(str, args.from_json))} are not results JSONs of one run ({err})", file=sys.stderr

@@ -26,9 +26,10 @@ def test_each_row_holds_one_number_per_evaluation_set_from_its_source(name):
         values = np.asarray(entry[key])
         assert values.shape == shape and np.all(np.isfinite(values)) and np.all(values >= 0)
     source = load(ROOT / entry["source"])
-    assert [s["eval_seed"] for s in headline(source)] == sets and source["versions"]["commit"] == entry["commit"]
+    scored = source["sets"] if entry.get("scores") == "policy" else headline(source)
+    assert [s["eval_seed"] for s in scored] == sets and source["versions"]["commit"] == entry["commit"]
     pick = (lambda v: v) if name == "multistep" else (lambda v: v[-1])
-    np.testing.assert_allclose([pick(s["agent_mean_miss"]) for s in headline(source)], entry["agent_mean_miss"])
+    np.testing.assert_allclose([pick(s["agent_mean_miss"]) for s in scored], entry["agent_mean_miss"])
     assert source["config"]["history"] == {"onestep_n0": 0, "onestep_n5": 5, "multistep": 5}[name]
 
 
@@ -38,7 +39,7 @@ def test_each_row_is_what_from_json_makes_of_its_committed_source_today(name):
     (``record.load``) and summarizes it into this very row. The preset and its overrides are left
     out: they are read against today's presets, which the test below holds for the headline rows."""
     entry = SUMMARY[name]
-    got = summary_entry(load(ROOT / entry["source"]), entry["source"])
+    got = summary_entry(load(ROOT / entry["source"]), entry["source"], entry.get("scores"))
     assert set(got) == set(entry)
     assert {k: v for k, v in got.items() if k not in ("preset", "overrides")} == {
         k: v for k, v in entry.items() if k not in ("preset", "overrides")
