@@ -19,6 +19,7 @@ release time; batched over arms with ``vmap`` (the model shared, ``in_axes=None`
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,7 @@ import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
+from scipy.optimize import linprog
 
 from ppt.sim.rotation import quat_mul
 
@@ -176,3 +178,53 @@ def swing(
     (d, peak), _ = jax.lax.scan(step, (d, jnp.zeros_like(start)), jnp.arange(steps))
     d = mjx.forward(m, d)  # the site's kinematics at the released state (a step leaves them one behind)
     return Release(*release_state(m, d, RELEASE_SITE), d.qpos, d.qvel, peak)
+
+
+class ReleaseBound(NamedTuple):
+    """The fastest release along the plane's nose at one posture, within the joints' velocity limits."""
+
+    speed: float  # m/s
+    qvel: np.ndarray  # (7,) rad/s, the joint speeds that give it
+    pitch: float  # degrees, the nose's elevation
+    yaw: float  # degrees, its heading (0 along +y, positive towards -x, as ppt.sim.throw counts it)
+    roll: float  # degrees, the wings' tilt from level (0 for every launch ppt.sim.throw.launch_from_action makes)
+    spin: float  # rad/s, the hand's angular speed at that release
+
+
+def plane_attitude(frame: np.ndarray) -> tuple[float, float, float]:
+    """(pitch, yaw, roll) in degrees of a plane whose body axes are the columns of ``frame`` (3, 3):
+    x the right wing, y the nose, z up (``ppt.sim.throw``'s launch frame)."""
+    nose, right = frame[:, 1], frame[:, 0]
+    pitch = np.degrees(np.arcsin(np.clip(nose[2], -1.0, 1.0)))
+    yaw = np.degrees(np.arctan2(-nose[0], nose[1]))
+    level = np.cross(nose, [0.0, 0.0, 1.0])
+    level /= max(np.linalg.norm(level), 1e-12)
+    roll = np.degrees(np.arctan2(np.dot(right, np.cross(level, nose)), np.dot(right, level)))
+    return float(pitch), float(yaw), float(roll)
+
+
+def release_bound(
+    model: mujoco.MjModel, data: mujoco.MjData, qpos: np.ndarray, velocity_limit: np.ndarray = VELOCITY
+) -> ReleaseBound:
+    """At posture ``qpos``, the largest speed s of the release site along the plane's nose n that
+    joint speeds within ``velocity_limit`` give: the linear programme max s, J qvel = s n, |qvel| <=
+    limit (J the site's translational Jacobian). It bounds what a swing through that posture can
+    release from above: a swing must also reach those joint speeds from rest within the joints'
+    ranges and torques. Any slower release along n is reachable too (the programme is homogeneous)."""
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    mujoco.mj_jacSite(model, data, jacp, jacr, RELEASE_SITE)
+    frame = data.site_xmat[RELEASE_SITE].reshape(3, 3)
+    nose = frame[:, 1]
+    cost = np.zeros(model.nv + 1)
+    cost[-1] = -1.0  # maximise s
+    solved = linprog(
+        cost, A_eq=np.hstack([jacp, -nose[:, None]]), b_eq=np.zeros(3),
+        bounds=[(-v, v) for v in velocity_limit] + [(0.0, None)], method="highs",
+    )  # fmt: skip
+    if solved.status != 0:
+        raise RuntimeError(f"the release programme at {qpos} did not solve: {solved.message}")
+    qvel = solved.x[:-1]
+    return ReleaseBound(float(solved.x[-1]), qvel, *plane_attitude(frame), float(np.linalg.norm(jacr @ qvel)))

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from ppt.sim import arm
+from ppt.sim.throw import launch_from_action
 
 
 @pytest.fixture(scope="module")
@@ -129,3 +130,26 @@ def test_mjx_swings_the_arm_as_mujoco_c_does(model):
         np.testing.assert_allclose(got.angular_velocity[k], velocity[:3], atol=1e-3)
         np.testing.assert_allclose(got.peak_torque[k], peak, rtol=1e-3, atol=1e-3)
         assert np.all(peak <= arm.TORQUE + 1e-9) and np.linalg.norm(velocity[3:]) > 0.3
+
+
+def test_the_release_bound_moves_along_the_nose_at_the_velocity_limits(model):
+    """At random postures the bound's joint speeds keep to their limits, move the release site
+    along the plane's nose at the bound's speed, and press at least one joint at its limit (the
+    programme is homogeneous: a faster release would need a faster joint); doubling every limit
+    doubles the speed. The attitude is read as ``launch_from_action`` builds it: a launch's frame
+    at pitch 20 and yaw -30 degrees reads back as them, level."""
+    data = mujoco.MjData(model)
+    for q in np.random.default_rng(3).uniform(arm.LOWER, arm.UPPER, (6, 7)):
+        bound = arm.release_bound(model, data, q)
+        assert np.all(np.abs(bound.qvel) <= arm.VELOCITY + 1e-9)
+        assert np.isclose(np.max(np.abs(bound.qvel) / arm.VELOCITY), 1.0, atol=1e-6)
+        jacp = np.zeros((3, model.nv))
+        mujoco.mj_jacSite(model, data, jacp, None, arm.RELEASE_SITE)
+        nose = data.site_xmat[arm.RELEASE_SITE].reshape(3, 3)[:, 1]
+        np.testing.assert_allclose(jacp @ bound.qvel, bound.speed * nose, atol=1e-6)
+        faster = arm.release_bound(model, data, q, velocity_limit=2 * arm.VELOCITY)
+        assert np.isclose(faster.speed, 2 * bound.speed, rtol=1e-6)
+    quat = np.asarray(launch_from_action(jnp.array([[20.0, -30.0, 5.0]]), jnp.zeros(3)).quat[0], np.float64)
+    frame = np.zeros(9)
+    mujoco.mju_quat2Mat(frame, quat)
+    np.testing.assert_allclose(arm.plane_attitude(frame.reshape(3, 3)), (20.0, -30.0, 0.0), atol=1e-4)
