@@ -200,6 +200,18 @@ def test_oracle_eval(tmp_path):
     assert 0 <= result["fraction_within_0.10m"] <= 1
 
 
+def test_arm_reach(tmp_path):
+    out, figure = tmp_path / "reach.json", tmp_path / "reach.png"
+    args = ["--samples", "300", "--bin", "25", "--json", str(out), "--figure", str(figure)]
+    assert script("arm_reach").main(args) == 0
+    result = read_json(out)
+    bins = result["bins"]
+    assert [b["pitch"][0] for b in bins] == [-20.0, 5.0, 30.0] and bins[-1]["pitch"][1] == 45.0  # the task's pitch
+    assert all(b["speed"] >= b["sampled_speed"] >= 0 and 0 <= b["speed_share"] <= 1 for b in bins)
+    assert np.isclose(result["reachable_share"], np.mean([b["speed_share"] for b in bins]))
+    assert 0 < result["fastest_level"] <= result["fastest"] < 12 and figure.stat().st_size > 0
+
+
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_range_search(tmp_path):
     args = ["--cpu", "--designs", "2", "--targets", "2", "--batch", "2", "--search", "cheap", "--out", str(tmp_path)]
