@@ -296,3 +296,34 @@ def test_the_normalizer_is_each_features_mean_and_spread_over_valid_points():
     assert len(set(np.round(np.asarray(norm.std), 4))) > 5  # a spread of its own per feature
     scaled = np.asarray(norm(x), np.float64)[np.asarray(mask)]
     np.testing.assert_allclose(scaled, (valid - valid.mean(0)) / (valid.std(0) + 1e-3), rtol=1e-4, atol=1e-4)
+
+
+def test_the_defaults_are_the_papers_and_the_bounds_are_where_they_say():
+    """The paper's VAE: hidden 16, latent 8, Adam at 1e-3, beta 1. A size of 1 and a beta of 0 are
+    allowed; a size of 0 and a negative beta are refused."""
+    assert (CONFIG.hidden, CONFIG.latent, CONFIG.learning_rate, CONFIG.beta) == (16, 8, 1e-3, 1.0)
+    vae.VAEConfig(hidden=2, latent=1, beta=0.0)
+    for bad, match in (({"latent": 0}, "latent must be >= 1"), ({"hidden": 0}, "hidden must be >= 1"),
+                       ({"beta": -0.5}, "beta must be >= 0")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            vae.VAEConfig(**bad)
+
+
+def test_a_normalizer_of_one_valid_point_is_centred_on_it():
+    x, mask = _batch(jax.random.PRNGKey(31), n=2)
+    one = jnp.zeros_like(mask).at[0, 3].set(True)
+    norm = vae.Normalizer.fit(x, one)
+    np.testing.assert_allclose(norm.mean, x[0, 3], rtol=1e-6)
+    np.testing.assert_allclose(norm.std, 1e-3, rtol=1e-6)
+
+
+def test_a_throw_with_no_valid_point_encodes_and_scores_finitely():
+    """An empty history slot's trajectory has no valid point: its latent and the loss's reported
+    reconstruction error stay finite (no division by a count of zero)."""
+    x, mask = _batch(jax.random.PRNGKey(32), n=4)
+    state = vae.init(jax.random.PRNGKey(33), x, mask, CONFIG)
+    empty = jnp.zeros_like(mask)
+    mu, log_var = vae.encode(state, x, empty)
+    assert np.all(np.isfinite(np.asarray(mu))) and np.all(np.isfinite(np.asarray(log_var)))
+    _, parts = vae.loss(state.params, state.normalizer, x, empty, jax.random.PRNGKey(34), CONFIG)
+    assert float(parts["mse"]) == 0.0 and np.isfinite(float(parts["reconstruction"]))
