@@ -73,15 +73,12 @@ def reach(samples: int, seed: int, roll: float, width: float, task: TaskConfig) 
     for low in np.arange(p_low, p_high, width):
         high = min(low + width, p_high)
         inside = level & (found["pitch"] >= low) & (found["pitch"] < high)
-        sampled = float(found["speed"][inside].max()) if inside.any() else 0.0
-        speed, posture = (
-            sampled,
-            postures[np.flatnonzero(inside)[np.argmax(found["speed"][inside])]] if inside.any() else None,
-        )
-        if posture is not None:
-            better, q = improved(model, data, posture, (float(low), float(high)), roll)
-            if better > speed:
-                speed, posture = better, q
+        sampled, speed, posture = 0.0, 0.0, None
+        if inside.any():
+            best = np.flatnonzero(inside)[np.argmax(found["speed"][inside])]
+            sampled = speed = float(found["speed"][best])
+            better, q = improved(model, data, postures[best], (float(low), float(high)), roll)
+            speed, posture = (better, q) if better > speed else (speed, postures[best])
         share = float(np.clip((speed - s_low) / (s_high - s_low), 0.0, 1.0))
         bins.append({
             "pitch": [float(low), float(high)], "postures": int(inside.sum()), "sampled_speed": sampled,

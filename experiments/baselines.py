@@ -267,10 +267,10 @@ def run_ppt(
     def compiled(practice):  # from the bank's shapes, the bank simulated meanwhile (``practice_beside``)
         return compiled_training(learner.make_train(config, train_fleet, vae_init, practice), rng)[0]
 
-    practice, programs = practice_beside(config, train_fleet, compiled)
+    practice, training = practice_beside(config, train_fleet, compiled)
     trainer = learner.make_train(config, train_fleet, vae_init, practice)
-    state = jax.block_until_ready(programs["init"](rng, trainer.data))
-    chunk = bound(programs["chunk"], trainer.data)
+    state = jax.block_until_ready(training["init"](rng, trainer.data))
+    chunk = bound(training["chunk"], trainer.data)
     phases["compile_s"] = clock.elapsed() - phases["setup_s"]  # with the bank and the initial state
     with clock.paused():
         programs = {}  # by the fleet's shapes: sets whose planes vary in the same fields share one program

@@ -217,16 +217,7 @@ def summary_entry(result: dict, source: Path | None, scores: str | None = None) 
     (``record.headline``)."""
     if result["search"] == "none":
         raise ValueError("it was run with --search none: no best launch to summarize")
-    if scores not in (None, "policy", *result["evaluations"]):
-        raise ValueError(f"--scores {scores}: the record evaluated {['policy', *result['evaluations']]}")
-    config = result["config"]
-    sets = (
-        headline(result)
-        if scores is None
-        else result["sets"]
-        if scores == "policy"
-        else result["evaluations"][scores]["sets"]
-    )
+    config, (sets, changes) = result["config"], scored(result, scores)
     pick = (lambda v: v) if config["setting"] == "multistep" else (lambda v: v[-1])  # the full history
     name, overrides = preset_overrides(config)
     return {
@@ -237,16 +228,23 @@ def summary_entry(result: dict, source: Path | None, scores: str | None = None) 
         "training_seeds": result["seeds"], "search": result["search"], "devices": result["device"]["devices"],
         "commit": result["versions"]["commit"],
         "config": {k: config.get(k) for k in ("setting", "history", "identity", "designs", "design_filter", "gradient_steps", "relabel", "critic", "action_frame", "bank_share")},
-        "evaluation": evaluation_changes(result, scores), **({"scores": scores} if scores else {}),
+        "evaluation": changes, **({"scores": scores} if scores else {}),
         "preset": name, "overrides": overrides,
     }  # fmt: skip
 
 
-def evaluation_changes(result: dict, scores: str | None) -> dict:
-    """The planner's changes (``record.evaluations_of``) of the evaluation a summary scores."""
-    if scores == "policy" or not result["evaluations"]:
-        return {}
-    return result["evaluations"][scores]["changes"] if scores else list(result["evaluations"].values())[-1]["changes"]
+def scored(result: dict, scores: str | None) -> tuple[list[dict], dict]:
+    """The sets a summary scores and the planner's changes that made them (``record.evaluations_of``):
+    the ``policy``'s own (the record's ``sets``, no changes), the evaluation named ``scores``, or
+    by default the most complete (``record.headline``)."""
+    evaluations = result["evaluations"]
+    if scores is None:
+        return headline(result), list(evaluations.values())[-1]["changes"] if evaluations else {}
+    if scores == "policy":
+        return result["sets"], {}
+    if scores not in evaluations:
+        raise ValueError(f"--scores {scores}: the record evaluated {['policy', *evaluations]}")
+    return evaluations[scores]["sets"], evaluations[scores]["changes"]
 
 
 def run_identity(result: dict) -> tuple:

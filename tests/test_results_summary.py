@@ -62,3 +62,16 @@ def test_a_changed_setting_is_an_override_and_the_history_is_not():
     changed = to_dict(override(preset("fast", "onestep"), ["history=0", "relabel=0.5", "sac.hidden=(64, 64)"]))
     assert preset_overrides(changed) == ("fast", ["relabel=0.5", "sac.hidden=[64, 64]"])
     assert preset_overrides(to_dict(preset("paper", "multistep"))) == ("paper", [])
+
+
+def test_a_row_scores_the_policy_or_a_named_evaluation_and_refuses_another():
+    """``--scores``: ``policy`` is the run's own planner (the record's sets, no changes); an
+    evaluation's name scores that evaluation; any other name is a one-line error."""
+    source = load(ROOT / SUMMARY["multistep"]["source"])
+    name = next(iter(source["evaluations"]))
+    policy, named = summary_entry(source, None, "policy"), summary_entry(source, None, name)
+    assert policy["evaluation"] == {} and named["evaluation"] == source["evaluations"][name]["changes"]
+    assert policy["agent_mean_miss"] == [s["agent_mean_miss"] for s in source["sets"]]
+    assert named["agent_mean_miss"] != policy["agent_mean_miss"]
+    with pytest.raises(ValueError, match="--scores elsewhere: the record evaluated"):
+        summary_entry(source, None, "elsewhere")

@@ -93,21 +93,12 @@ def correction(
     def residual(action: jax.Array) -> jax.Array:
         tried, actual = at_heading(previous, action, launch, target, config)
         predicted = jax.vmap(functools.partial(_predicted, sac_state, config=config))(obs, tried)
-        return weighted_residual(action, tried, actual, predicted, previous.available, width)
+        apart = (tried - action[:, None])[..., ::2]  # pitch and speed
+        weight = previous.available * jnp.exp(-0.5 * jnp.sum(apart**2, axis=-1) / width**2)  # (N, n)
+        off = jnp.where(weight[..., None] > 0, actual - predicted, 0.0)  # an empty slot's path is no throw
+        return jnp.sum(weight[..., None] * off, axis=1) / (PRIOR_WEIGHT + jnp.sum(weight, axis=1))[:, None]
 
     return residual
-
-
-def weighted_residual(
-    action: jax.Array, tried: jax.Array, actual: jax.Array, predicted: jax.Array, available: jax.Array, width: float
-) -> jax.Array:
-    """(N, K) the mean residual ``actual - predicted`` (N, n, K) of the previous throws ``tried``
-    (N, n, A) where ``available`` (N, n), each weighted by a Gaussian of ``width`` (action units)
-    in pitch and speed from the action (N, A), beside ``PRIOR_WEIGHT`` of a zero residual."""
-    apart = (tried - action[:, None])[..., ::2]  # pitch and speed
-    weight = available * jnp.exp(-0.5 * jnp.sum(apart**2, axis=-1) / width**2)  # (N, n)
-    off = jnp.where(weight[..., None] > 0, actual - predicted, 0.0)  # an empty slot's path is no throw
-    return jnp.sum(weight[..., None] * off, axis=1) / (PRIOR_WEIGHT + jnp.sum(weight, axis=1))[:, None]
 
 
 def fitted_states(

@@ -158,19 +158,13 @@ def refine_to_zero_outcome(
         J, m = jax.vmap(jax.jacfwd(outcome, argnums=1, has_aux=True))(obs, a)  # (N, K, A), (N, K): one pass
         if correction is not None:
             m = m + jax.lax.stop_gradient(correction(a))
-        return gauss_newton_step(a, J, m, max_step), None
+        JtJ = jnp.einsum("nka,nkb->nab", J, J) + 1e-4 * jnp.eye(a.shape[-1])
+        delta = -jnp.linalg.solve(JtJ, jnp.einsum("nka,nk->na", J, m)[..., None])[..., 0]
+        length = jnp.linalg.norm(delta, axis=-1, keepdims=True)
+        delta = delta * jnp.minimum(1.0, max_step / jnp.maximum(length, 1e-12))
+        return jnp.clip(a + delta, -1.0 + 1e-6, 1.0 - 1e-6), None
 
     return jax.lax.scan(step, action, None, length=steps)[0]
-
-
-def gauss_newton_step(action: jax.Array, J: jax.Array, outcome: jax.Array, max_step: float) -> jax.Array:
-    """Actions (N, A) one damped Gauss-Newton step towards a zero ``outcome`` (N, K) of Jacobian
-    ``J`` (N, K, A), the step at most ``max_step`` long and kept inside (-1, 1)."""
-    JtJ = jnp.einsum("nka,nkb->nab", J, J) + 1e-4 * jnp.eye(action.shape[-1])
-    delta = -jnp.linalg.solve(JtJ, jnp.einsum("nka,nk->na", J, outcome)[..., None])[..., 0]
-    length = jnp.linalg.norm(delta, axis=-1, keepdims=True)
-    delta = delta * jnp.minimum(1.0, max_step / jnp.maximum(length, 1e-12))
-    return jnp.clip(action + delta, -1.0 + 1e-6, 1.0 - 1e-6)
 
 
 def _weighted_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
