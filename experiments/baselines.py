@@ -72,8 +72,10 @@ from ppt.host import (
     best_launch_misses,
     bound,
     build_fleets,
-    compiled_training,
+    compile_together,
+    fleet_shapes,
     load_vae,
+    lowered_training,
     practice_beside,
     run_keys,
     unseen_fleet,
@@ -265,7 +267,7 @@ def run_ppt(
     phases["setup_s"] = clock.elapsed()
 
     def compiled(practice):  # from the bank's shapes, the bank simulated meanwhile (``practice_beside``)
-        return compiled_training(learner.make_train(config, train_fleet, vae_init, practice), rng)[0]
+        return compile_together(lowered_training(learner.make_train(config, train_fleet, vae_init, practice), rng)[0])
 
     practice, training = practice_beside(config, train_fleet, compiled)
     trainer = learner.make_train(config, train_fleet, vae_init, practice)
@@ -273,10 +275,11 @@ def run_ppt(
     chunk = bound(training["chunk"], trainer.data)
     phases["compile_s"] = clock.elapsed() - phases["setup_s"]  # with the bank and the initial state
     with clock.paused():
-        programs = {}  # by the fleet's shapes: sets whose planes vary in the same fields share one program
+        lowered = {}  # by the fleet's shapes: sets whose planes vary in the same fields share one program
         for s in sets:
-            if fleet_shapes(s.fleet) not in programs:
-                programs[fleet_shapes(s.fleet)] = jax.jit(trainer.evaluate).lower(state, s.fleet, s.rng).compile()
+            if fleet_shapes(s.fleet) not in lowered:
+                lowered[fleet_shapes(s.fleet)] = jax.jit(trainer.evaluate).lower(state, s.fleet, s.rng)
+        programs = compile_together(lowered)
     eval_seconds = 0.0
 
     def measure(steps: int) -> dict:
@@ -303,12 +306,6 @@ def run_ppt(
         "curve": curve, "final": curve[-1], **phases, "evaluate_s": eval_seconds, "throws": steps * config.envs,
         "finished_run": steps >= config.steps, "run_throws": config.throws,
     }  # fmt: skip
-
-
-def fleet_shapes(fleet: Fleet) -> tuple:
-    """What a program compiled for ``fleet`` depends on: which fields vary between its planes (its
-    tree) and their arrays' shapes and types."""
-    return jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet))
 
 
 def ppt_updates(config: TrainConfig, steps: int) -> int:

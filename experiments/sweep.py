@@ -37,8 +37,9 @@ from ppt.host import (
     RunLog,
     bound,
     build_fleets,
-    compiled_chunk,
+    compile_together,
     load_vae,
+    lowered_chunk,
     practice_source,
     run_chunks,
     run_keys,
@@ -102,11 +103,12 @@ def run_sweep(
     with stage("compiling the training step and the evaluation (cached after the first time)", process_zero):
         data = jax.device_put(trainer.data, NamedSharding(mesh, PartitionSpec()))
         states = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)), out_shardings=sharded)(keys, data)
-        chunk = bound(
-            compiled_chunk(jax.vmap(trainer.chunk, in_axes=(0, None)), states, data, out_shardings=sharded), data
-        )
         evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None, None)), out_shardings=sharded)
-        evaluations = [evaluate.lower(states, fleet, eval_rng).compile() for fleet in fleets]
+        programs = compile_together({
+            "chunk": lowered_chunk(jax.vmap(trainer.chunk, in_axes=(0, None)), states, data, out_shardings=sharded),
+            **{split: evaluate.lower(states, fleet, eval_rng) for split, fleet in zip(SPLITS, fleets)},
+        })  # fmt: skip
+        chunk, evaluations = bound(programs["chunk"], data), [programs[split] for split in SPLITS]
     logs = [RunLog(out / f"seed_{s}", config.envs) for s in seeds] if out is not None and process_zero else []
 
     def evaluate_all(states) -> dict[str, np.ndarray]:

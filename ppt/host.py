@@ -37,6 +37,7 @@ from ppt.sim.plane import PlaneDesign, sample_designs
 from ppt.sim.throw import TRAJECTORY_FEATURES
 
 SPLITS = {"train": 0, "unseen": 1}
+K = typing.TypeVar("K")
 
 
 class RunKeys(NamedTuple):
@@ -533,24 +534,44 @@ def evaluating(bar, step: int) -> contextlib.AbstractContextManager:
     return ticking(lambda seconds: print(f"  {what}: {seconds:.0f} s so far", flush=True), HEARTBEAT, after=QUIET_WAIT)
 
 
-def compiled_chunk(chunk: Callable, state: Any, data: Any, **jit_options) -> Callable[[Any, Any], tuple[Any, dict]]:
-    """``chunk`` (state, data) -> (state, metrics) compiled once for ``state`` (donated) and ``data``,
+def fleet_shapes(fleet: Fleet) -> tuple:
+    """What a program compiled for ``fleet`` depends on: which fields vary between its planes (its
+    tree) and their arrays' shapes and types."""
+    return jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet))
+
+
+def lowered_chunk(chunk: Callable, state: Any, data: Any, **jit_options) -> jax.stages.Lowered:
+    """``chunk`` (state, data) -> (state, metrics) lowered once for ``state`` (donated) and ``data``,
     the run's planes and bank, arrays or their shapes (``jax.ShapeDtypeStruct``: it can compile
     before the bank exists, ``practice_beside``). The data stay an argument of the program rather
     than constants compiled into it (``learner.TrainData``); ``bound`` gives it them."""
-    return jax.jit(chunk, donate_argnums=0, **jit_options).lower(state, data).compile()
+    return jax.jit(chunk, donate_argnums=0, **jit_options).lower(state, data)
 
 
-def compiled_training(trainer: Any, rng: jax.Array, state: Any = None) -> tuple[dict, Any]:
-    """The compiled ``chunk`` of ``trainer`` (a ``learner.Trainer``), and its ``init`` where no
+def lowered_training(trainer: Any, rng: jax.Array, state: Any = None) -> tuple[dict[str, jax.stages.Lowered], Any]:
+    """The lowered ``chunk`` of ``trainer`` (a ``learner.Trainer``), and its ``init`` where no
     ``state`` was restored, for the trainer's data as they stand (arrays or shapes:
-    ``practice_beside``); and the state's shapes they were compiled for, which the evaluation's
-    programs compile for too. ``init`` runs with key ``rng``."""
+    ``practice_beside``); and the state's shapes they were lowered for, which the evaluation's
+    programs are lowered for too. ``init`` runs with key ``rng``. ``compile_together`` compiles them."""
     like = state if state is not None else jax.eval_shape(trainer.init, rng, trainer.data)
-    programs = {"chunk": compiled_chunk(trainer.chunk, like, trainer.data)}
+    lowered = {"chunk": lowered_chunk(trainer.chunk, like, trainer.data)}
     if state is None:
-        programs["init"] = jax.jit(trainer.init).lower(rng, trainer.data).compile()
-    return programs, like
+        lowered["init"] = jax.jit(trainer.init).lower(rng, trainer.data)
+    return lowered, like
+
+
+def compile_together(lowered: dict[K, jax.stages.Lowered]) -> dict[K, jax.stages.Compiled]:
+    """XLA's compiles of ``lowered``, each on a thread of its own. XLA lets go of Python's lock while
+    it compiles, so where the host has a core per program (a GPU machine's) a run's programs take
+    the slowest one's time instead of their sum; tracing and lowering, which hold the lock, stay
+    with the caller. A Ctrl-C or a failed compile cancels those not started; those under way run to
+    their end at the interpreter's exit, as a compile on the main thread would before its Ctrl-C."""
+    pool = concurrent.futures.ThreadPoolExecutor(max(1, len(lowered)), thread_name_prefix="compile")
+    try:
+        pending = {name: pool.submit(program.compile) for name, program in lowered.items()}
+        return {name: future.result() for name, future in pending.items()}
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def bound(program: Callable[[Any, Any], Any], data: Any) -> Callable[[Any], Any]:

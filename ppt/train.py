@@ -41,9 +41,11 @@ from ppt.host import (
     best_launch_misses,
     bound,
     build_fleets,
-    compiled_training,
+    compile_together,
     default_search,
+    fleet_shapes,
     load_vae,
+    lowered_training,
     practice_beside,
     read_log,
     run_chunks,
@@ -170,14 +172,16 @@ class Runner:
             self.clock.phase("compile"),
             stage("compiling the training step and the evaluation (cached after the first time)"),
         ):
-            programs, like = compiled_training(self.trainer, jax.random.PRNGKey(self.config.seed), state)
-            compiled = {}  # by the fleet's shapes: one program where the splits' shapes agree
-            for split, fleet in zip(SPLITS, self.eval_fleets):
-                shapes = (jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet)))
-                if shapes not in compiled:
-                    compiled[shapes] = jax.jit(self.trainer.evaluate).lower(like, fleet, self.eval_rng).compile()
-                programs[split] = compiled[shapes]
-        return programs
+            lowered, like = lowered_training(self.trainer, jax.random.PRNGKey(self.config.seed), state)
+            fleets = dict(zip(SPLITS, self.eval_fleets))
+            sharing = {
+                split: next(s for s, f in fleets.items() if fleet_shapes(f) == fleet_shapes(fleet))
+                for split, fleet in fleets.items()
+            }  # the first split of its fleet's shapes: one program
+            for split in dict.fromkeys(sharing.values()):
+                lowered[split] = jax.jit(self.trainer.evaluate).lower(like, fleets[split], self.eval_rng)
+            programs = compile_together(lowered)
+        return {**programs, **{split: programs[first] for split, first in sharing.items()}}
 
     def start(self, state: TrainState | None, programs: dict, data: TrainData) -> TrainState:
         """Hand the trainer its data (the bank once simulated) and return the state to train from:

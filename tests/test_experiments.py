@@ -306,6 +306,11 @@ def test_bench_compile_times_each_program_of_the_main_job(tmp_path):
     assert list(programs) == ["init", "chunk", "evaluate", "best_launch"]
     for figures in programs.values():
         assert figures["lower_s"] > 0 and figures["compile_s"] > 0 and figures["lowered_chars"] > 1000
+    together = tmp_path / "together.json"
+    assert script("bench_compile").main(["--preset", "tiny", "--together", "--json", str(together)]) == 0
+    record = read_json(together)
+    assert record["together"]["programs"] == ["init", "chunk", "evaluate"] and record["together"]["compile_s"] > 0
+    assert [n for n, f in record["programs"].items() if "compile_s" in f] == ["best_launch"]
 
 
 def test_bench_main_refuses_a_cache_that_is_not_empty(tmp_path, capsys):

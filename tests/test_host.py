@@ -135,3 +135,40 @@ def test_a_stopped_bank_flies_nothing_more(banked):
     stop.set()
     with pytest.raises(concurrent.futures.CancelledError):
         host.bank_of_throws(fleet, 2, jax.random.PRNGKey(0), config, stop=stop)
+
+
+class _Waiting:
+    """A stand-in for a lowered program whose compile returns only once ``parties`` compiles are
+    under way at the same time (or raises ``failure``)."""
+
+    def __init__(self, barrier: threading.Barrier, name: str, failure: Exception | None = None):
+        self.barrier, self.name, self.failure = barrier, name, failure
+
+    def compile(self):
+        if self.failure is not None:
+            raise self.failure
+        self.barrier.wait(timeout=10)  # a BrokenBarrierError where the compiles run one after another
+        return self.name
+
+
+def test_compile_together_compiles_side_by_side_and_keeps_the_names():
+    barrier = threading.Barrier(3)
+    programs = host.compile_together({n: _Waiting(barrier, n) for n in ("chunk", "init", "unseen")})
+    assert programs == {"chunk": "chunk", "init": "init", "unseen": "unseen"}
+
+
+def test_compile_together_raises_a_failed_compile():
+    barrier = threading.Barrier(1)
+    with pytest.raises(ValueError, match="no such kernel"):
+        host.compile_together(
+            {"chunk": _Waiting(barrier, "chunk"), "init": _Waiting(barrier, "init", ValueError("no such kernel"))}
+        )
+
+
+def test_compile_together_gives_the_programs_jit_gives():
+    f = jax.jit(lambda x: x * 2 + 1)
+    g = jax.jit(lambda x: x.sum())
+    x = np.arange(6.0, dtype=np.float32)
+    programs = host.compile_together({"f": f.lower(x), "g": g.lower(x)})
+    np.testing.assert_array_equal(programs["f"](x), f(x))
+    np.testing.assert_array_equal(programs["g"](x), g(x))
