@@ -30,6 +30,7 @@ from mujoco import mjx
 from scipy.optimize import linprog
 
 from ppt.sim.rotation import quat_mul
+from ppt.sim.throw import Launch
 
 # Franka's modified DH parameters, joint i's (a_{i-1}, d_i, alpha_{i-1}) in metres and radians,
 # and the flange's.
@@ -153,6 +154,12 @@ def release_state(m: mjx.Model, d: mjx.Data, site: int) -> tuple[jax.Array, ...]
     quat = quat_mul(d.xquat[body], m.site_quat[site])
     jacp, jacr = mjx.jac(m, d, position, body)  # (nv, 3) each
     return position, quat * jnp.where(quat[0] < 0, -1.0, 1.0), d.qvel @ jacp, d.qvel @ jacr
+
+
+def release_launch(release: Release) -> Launch:
+    """The plane's launch as the hand lets it go: the release site's position, orientation,
+    velocity and spin (the site's frame is the plane's launch frame), for ``ppt.sim.throw.throw``."""
+    return Launch(release.position, release.quat, release.velocity, spin=release.angular_velocity)
 
 
 @functools.partial(jax.jit, static_argnames=("steps",))

@@ -81,11 +81,14 @@ class FlightConfig:
 
 @struct.dataclass
 class Launch:
-    """Launch states, (B, ...) each: COM position, orientation quaternion, COM velocity."""
+    """Launch states, (B, ...) each: COM position, orientation quaternion, COM velocity, and the
+    spin (angular velocity in the world frame, rad/s) where the plane leaves a hand that turns
+    (``ppt.sim.arm.release_launch``); None: no spin, as every launch of the task."""
 
     position: jax.Array  # (B, 3)
     quat: jax.Array  # (B, 4)
     velocity: jax.Array  # (B, 3)
+    spin: jax.Array | None = None  # (B, 3)
 
 
 @struct.dataclass
@@ -149,7 +152,8 @@ def _fly_one(
     dt = world.timestep
     every = config.record_every(dt)
     qpos = jnp.concatenate([launch.position, launch.quat])
-    qvel = jnp.concatenate([launch.velocity, jnp.zeros(3, launch.velocity.dtype)])
+    spin = jnp.zeros(3, launch.velocity.dtype) if launch.spin is None else quat_to_mat(launch.quat).T @ launch.spin
+    qvel = jnp.concatenate([launch.velocity, spin])  # a free joint's angular velocity is in its body's frame
 
     def physics_step(_, c: _Carry) -> _Carry:
         new_qpos, new_qvel = step(world, (c.qpos, c.qvel))

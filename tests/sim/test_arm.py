@@ -153,3 +153,17 @@ def test_the_release_bound_moves_along_the_nose_at_the_velocity_limits(model):
     frame = np.zeros(9)
     mujoco.mju_quat2Mat(frame, quat)
     np.testing.assert_allclose(arm.plane_attitude(frame.reshape(3, 3)), (20.0, -30.0, 0.0), atol=1e-4)
+
+
+def test_the_release_launches_the_plane_with_the_hands_state_and_spin():
+    rng = np.random.default_rng(0)
+    parts = {n: jnp.asarray(rng.normal(size=(2, k))) for n, k in
+             (("position", 3), ("quat", 4), ("velocity", 3), ("angular_velocity", 3), ("qpos", 7), ("qvel", 7), ("peak_torque", 7))}  # fmt: skip
+    launch = arm.release_launch(arm.Release(**parts))
+    for field, part in (
+        ("position", "position"),
+        ("quat", "quat"),
+        ("velocity", "velocity"),
+        ("spin", "angular_velocity"),
+    ):
+        np.testing.assert_array_equal(getattr(launch, field), parts[part])

@@ -4,10 +4,11 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
-from ppt.sim.model import PhysicsConfig, build_fleet
+from ppt.sim.model import PhysicsConfig, build_fleet, build_mj_model
 from ppt.sim.plane import base_design
 from ppt.sim.rotation import axis_angle, quat_mul, quat_to_mat
 from ppt.sim.throw import ActionBounds, FlightConfig, launch_from_action, throw, upright
@@ -209,3 +210,48 @@ def test_a_launch_turned_about_the_vertical_flies_the_turned_trajectory():
     np.testing.assert_allclose(same_attitude, 1.0, atol=1e-5)  # q and -q are one attitude
     np.testing.assert_allclose(turned(mine, -turn), one.trajectory, atol=1e-5)
     np.testing.assert_allclose(launch_heading(mine), launch_heading(other.trajectory), atol=1e-6)
+
+
+SPIN = np.array([[0.0, 0.0, 6.0], [3.0, -2.0, 1.0], [0.0, 0.0, 0.0]])  # rad/s, world frame
+
+
+def _spinning(spin, physics=PhysicsConfig()):
+    actions = jnp.asarray(GLIDES[: len(SPIN)])
+    fleet = build_fleet(base_design(), physics).take(jnp.zeros(len(actions), int))
+    launch = launch_from_action(actions, LAUNCH)
+    spun = launch if spin is None else launch.replace(spin=jnp.asarray(spin, launch.velocity.dtype))
+    return launch, jax.jit(throw, static_argnums=3)(fleet, spun, TARGET, FlightConfig())
+
+
+def test_a_launch_without_spin_flies_as_one_of_zero_spin():
+    _, still = _spinning(None)
+    _, zero = _spinning(np.zeros((3, 3)))
+    # Two programs (a constant zero spin against a computed one) may round apart: 0.1 mm over 6 s.
+    np.testing.assert_allclose(np.asarray(still.trajectory), np.asarray(zero.trajectory), atol=1e-4)
+
+
+def test_spin_is_the_angular_velocity_in_the_world_frame_by_mujoco_cs_reading():
+    """MuJoCo C, given the launch's state, reads the body's angular velocity in the world frame
+    as the spin asked for (a free joint holds it in the body's frame: the launch turns it there)."""
+    with jax.enable_x64(True):
+        launch = launch_from_action(jnp.asarray(GLIDES[:3]), LAUNCH)
+        m = build_mj_model(base_design(), PhysicsConfig())
+        for i, spin in enumerate(SPIN):
+            d = mujoco.MjData(m)
+            d.qpos[:] = np.concatenate([launch.position[i], launch.quat[i]])
+            d.qvel[:] = np.concatenate([launch.velocity[i], np.asarray(quat_to_mat(launch.quat[i])).T @ spin])
+            mujoco.mj_forward(m, d)
+            velocity = np.zeros(6)
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, 1, velocity, 0)  # (angular, linear), world
+            np.testing.assert_allclose(velocity[:3], spin, atol=1e-12)
+
+
+def test_a_spinning_throw_lands_where_mujoco_c_lands_in_float64():
+    with jax.enable_x64(True):
+        launch, flight = _spinning(SPIN)
+        for i, spin in enumerate(SPIN):
+            qpos = np.concatenate([launch.position[i], launch.quat[i]])
+            qvel = np.concatenate([launch.velocity[i], np.asarray(quat_to_mat(launch.quat[i])).T @ spin])
+            point, time = mujoco_throw(base_design(), PhysicsConfig(), qpos, qvel)
+            assert np.linalg.norm(np.asarray(flight.landing_position[i]) - point) < 1e-3
+            assert abs(float(flight.landing_time[i]) - time) < 1e-3
