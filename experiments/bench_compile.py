@@ -8,9 +8,11 @@ the training chunk, the evaluation and the final best-launch search (``ppt.host.
 each lowered and compiled once with the persistent compilation cache off, so every figure is a cold
 compile. Per program: seconds to lower (trace to StableHLO), seconds to compile, and the size of the
 lowered text (a program that embeds arrays as constants grows with them). ``--together`` compiles
-the first three side by side as ``ppt.train`` does before training (``ppt.host.compile_together``),
-then the best launch alone. Run each mode in a process of its own: XLA keeps what it learned of a
-kernel's speed between the compiles of one process. Config overrides size the stores: the programs' shapes follow ``designs`` and ``estimator.designs``, their structure does not.
+the first three side by side, a thread each, as ``ppt.train`` does before training beside an
+accelerator (``ppt.host.compile_together``), then the best launch alone. Run each mode in a
+process of its own: XLA keeps what it learned of a kernel's speed between the compiles of one
+process. Config overrides size the stores: the programs' shapes follow ``designs`` and
+``estimator.designs``, their structure does not.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.together:  # as ppt.train compiles them before training: side by side, a thread each
         together, alone = alone[:3], alone[3:]
         started = time.perf_counter()
-        compile_together({name: programs[name][0] for name in together})
+        compile_together({name: programs[name][0] for name in together}, threads=len(together))
         result["together"] = {"programs": together, "compile_s": time.perf_counter() - started}
         print(f"{', '.join(together)}: compiled together in {result['together']['compile_s']:.1f} s", flush=True)
     for name in alone:

@@ -560,13 +560,22 @@ def lowered_training(trainer: Any, rng: jax.Array, state: Any = None) -> tuple[d
     return lowered, like
 
 
-def compile_together(lowered: dict[K, jax.stages.Lowered]) -> dict[K, jax.stages.Compiled]:
-    """XLA's compiles of ``lowered``, each on a thread of its own. XLA lets go of Python's lock while
-    it compiles, so where the host has a core per program (a GPU machine's) a run's programs take
-    the slowest one's time instead of their sum; tracing and lowering, which hold the lock, stay
-    with the caller. A Ctrl-C or a failed compile cancels those not started; those under way run to
-    their end at the interpreter's exit, as a compile on the main thread would before its Ctrl-C."""
-    pool = concurrent.futures.ThreadPoolExecutor(max(1, len(lowered)), thread_name_prefix="compile")
+def compile_threads(programs: int, backend: str | None = None) -> int:
+    """Threads to compile ``programs`` programs on: one each beside an accelerator, whose host's
+    cores sit idle while XLA compiles (one H200: the chunk, the initial state and the evaluation in
+    51 s side by side against 66 s one by one, ``docs/benchmarks.md``); one on the CPU backend,
+    where XLA's compile already spreads over the cores (two cores: 44 s side by side against 40 s)."""
+    return 1 if (jax.default_backend() if backend is None else backend) == "cpu" else max(1, programs)
+
+
+def compile_together(lowered: dict[K, jax.stages.Lowered], threads: int | None = None) -> dict[K, jax.stages.Compiled]:
+    """XLA's compiles of ``lowered`` on ``threads`` threads (``compile_threads`` where None). XLA
+    lets go of Python's lock while it compiles, so programs on threads of their own compile side by
+    side; tracing and lowering, which hold the lock, stay with the caller. A Ctrl-C or a failed
+    compile cancels those not started; those under way run to their end at the interpreter's exit,
+    as a compile on the main thread would before its Ctrl-C."""
+    threads = compile_threads(len(lowered)) if threads is None else threads
+    pool = concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="compile")
     try:
         pending = {name: pool.submit(program.compile) for name, program in lowered.items()}
         return {name: future.result() for name, future in pending.items()}

@@ -153,8 +153,14 @@ class _Waiting:
 
 def test_compile_together_compiles_side_by_side_and_keeps_the_names():
     barrier = threading.Barrier(3)
-    programs = host.compile_together({n: _Waiting(barrier, n) for n in ("chunk", "init", "unseen")})
+    programs = host.compile_together({n: _Waiting(barrier, n) for n in ("chunk", "init", "unseen")}, threads=3)
     assert programs == {"chunk": "chunk", "init": "init", "unseen": "unseen"}
+
+
+def test_programs_compile_side_by_side_beside_an_accelerator_and_one_by_one_on_the_cpu():
+    assert host.compile_threads(3, "gpu") == 3 and host.compile_threads(3, "tpu") == 3
+    assert host.compile_threads(3, "cpu") == 1 and host.compile_threads(0, "gpu") == 1
+    assert host.compile_threads(3) == 1  # the tests' backend
 
 
 def test_compile_together_raises_a_failed_compile():
