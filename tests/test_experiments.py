@@ -313,6 +313,15 @@ def test_bench_compile_times_each_program_of_the_main_job(tmp_path):
     assert [n for n, f in record["programs"].items() if "compile_s" in f] == ["best_launch"]
 
 
+@pytest.mark.smoke  # MJX's arm step and a flight compile (make smoke)
+def test_bench_arm_times_arm_throws(tmp_path):
+    out = tmp_path / "arm.json"
+    assert script("bench_arm").main(["--arms", "2", "--repeats", "1", "--json", str(out)]) == 0
+    record = read_json(out)
+    assert record["arms"] == 2 and record["min_s"] > 0 and record["first_call_s"] >= record["min_s"]
+    assert record["release_speed_m_s"]["max"] > 0.1 and record["versions"]["jax"]
+
+
 def test_bench_main_refuses_a_cache_that_is_not_empty(tmp_path, capsys):
     (tmp_path / "cache").mkdir()
     (tmp_path / "cache" / "entry").write_text("")

@@ -13,7 +13,8 @@ Each joint has one servo, a position actuator with velocity feedback (``kp``, ``
 the joint's torque (its ``forcerange``): driven with ``servo_control`` it tracks a profile's angle
 and velocity, ``kp (q* - q) + kv (dq* - dq)``. ``swing`` flies a minimum-jerk profile from one
 posture to another (``minimum_jerk``) with ``mjx.step`` and returns the hand's state at the
-release time; batched over arms with ``vmap`` (the model shared, ``in_axes=None``).
+release time; batched over arms with ``vmap`` (the model shared, ``in_axes=None``). ``arm_throws``
+swings, releases and flies the planes in one program.
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ from flax import struct
 from mujoco import mjx
 from scipy.optimize import linprog
 
+from ppt.sim.model import Fleet
 from ppt.sim.rotation import quat_mul
-from ppt.sim.throw import Launch
+from ppt.sim.throw import Flight, FlightConfig, Launch, throw
 
 # Franka's modified DH parameters, joint i's (a_{i-1}, d_i, alpha_{i-1}) in metres and radians,
 # and the flange's.
@@ -185,6 +187,25 @@ def swing(
     (d, peak), _ = jax.lax.scan(step, (d, jnp.zeros_like(start)), jnp.arange(steps))
     d = mjx.forward(m, d)  # the site's kinematics at the released state (a step leaves them one behind)
     return Release(*release_state(m, d, RELEASE_SITE), d.qpos, d.qvel, peak)
+
+
+@functools.partial(jax.jit, static_argnames=("flight", "steps"))
+def arm_throws(
+    m: mjx.Model,
+    fleet: Fleet,
+    start: jax.Array,
+    end: jax.Array,
+    duration: jax.Array,
+    release_time: jax.Array,
+    target: jax.Array,
+    flight: FlightConfig,
+    steps: int,
+) -> tuple[Release, Flight]:
+    """B arms swing (``swing``, the model shared; ``start``, ``end`` (B, 7), ``duration``,
+    ``release_time`` (B,)) and let their planes go, and plane b of ``fleet`` flies from arm b's hand
+    (``release_launch``) to target b (B, 3): the whole throw in one program."""
+    release = jax.vmap(swing, in_axes=(None, 0, 0, 0, 0, None))(m, start, end, duration, release_time, steps)
+    return release, throw(fleet, release_launch(release), target, flight)
 
 
 class ReleaseBound(NamedTuple):

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from ppt.sim import arm
-from ppt.sim.throw import launch_from_action
+from ppt.sim.model import build_fleet
+from ppt.sim.plane import base_design
+from ppt.sim.throw import FlightConfig, launch_from_action, throw
 
 
 @pytest.fixture(scope="module")
@@ -130,6 +132,32 @@ def test_mjx_swings_the_arm_as_mujoco_c_does(model):
         np.testing.assert_allclose(got.angular_velocity[k], velocity[:3], atol=1e-3)
         np.testing.assert_allclose(got.peak_torque[k], peak, rtol=1e-3, atol=1e-3)
         assert np.all(peak <= arm.TORQUE + 1e-9) and np.linalg.norm(velocity[3:]) > 0.3
+
+
+@pytest.mark.smoke  # MJX's step and a flight compile (make smoke)
+def test_arm_throws_fly_each_plane_from_its_hand_with_its_spin():
+    """Two arms swing and let go in one program: each plane's flight starts at its hand's
+    position, velocity and orientation, and flies as a throw of that launch with the hand's spin."""
+    _, m = arm.build_arm()
+    start = np.stack([arm.HOME, arm.HOME + 0.1])
+    end = start + np.array([[0.6, -0.5, 0.3, 0.8, 0.2, -0.6, 0.4], [-0.5, 0.4, -0.2, 0.6, -0.3, 0.5, -0.4]])
+    duration = 1.2 * np.array([arm.shortest_duration(s, e) for s, e in zip(start, end)])
+    steps = int(np.ceil(0.6 * duration.max() / arm.TIMESTEP)) + 1
+    fleet = build_fleet(base_design()).take(jnp.zeros(2, int))
+    target = jnp.array([[0.0, 5.0, 0.5]] * 2)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    release, flight = arm.arm_throws(
+        m, fleet, f32(start), f32(end), f32(duration), f32(0.6 * duration), target, FlightConfig(), steps
+    )
+    first = np.asarray(flight.trajectory[:, 0])
+    np.testing.assert_allclose(first[:, :3], release.position, atol=1e-6)
+    np.testing.assert_allclose(first[:, 3:6], release.velocity, atol=1e-6)
+    np.testing.assert_allclose(first[:, 6:10], release.quat, atol=1e-6)
+    assert np.all(np.linalg.norm(np.asarray(release.angular_velocity), axis=-1) > 0.1)
+    alone = throw(fleet, arm.release_launch(release), target, FlightConfig())
+    np.testing.assert_allclose(flight.landing_position, alone.landing_position, atol=1e-4)
+    still = throw(fleet, arm.release_launch(release).replace(spin=None), target, FlightConfig())
+    assert np.abs(np.asarray(still.landing_position) - np.asarray(flight.landing_position)).max() > 1e-3
 
 
 def test_the_release_bound_moves_along_the_nose_at_the_velocity_limits(model):
