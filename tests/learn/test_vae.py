@@ -300,11 +300,12 @@ def test_the_normalizer_is_each_features_mean_and_spread_over_valid_points():
 
 def test_the_defaults_are_the_papers_and_the_bounds_are_where_they_say():
     """The paper's VAE: hidden 16, latent 8, Adam at 1e-3, beta 1. A size of 1 and a beta of 0 are
-    allowed; a size of 0 and a negative beta are refused."""
+    allowed; a size of 0, a negative beta and a learning rate of 0 or less are refused."""
     assert (CONFIG.hidden, CONFIG.latent, CONFIG.learning_rate, CONFIG.beta) == (16, 8, 1e-3, 1.0)
     vae.VAEConfig(hidden=2, latent=1, beta=0.0)
     for bad, match in (({"latent": 0}, "latent must be >= 1"), ({"hidden": 0}, "hidden must be >= 1"),
-                       ({"beta": -0.5}, "beta must be >= 0")):  # fmt: skip
+                       ({"beta": -0.5}, "beta must be >= 0"), ({"learning_rate": 0.0}, "learning_rate must be > 0"),
+                       ({"learning_rate": -0.5}, "learning_rate must be > 0")):  # fmt: skip
         with pytest.raises(ValueError, match=match):
             vae.VAEConfig(**bad)
 
@@ -314,6 +315,15 @@ def test_a_normalizer_of_one_valid_point_is_centred_on_it():
     one = jnp.zeros_like(mask).at[0, 3].set(True)
     norm = vae.Normalizer.fit(x, one)
     np.testing.assert_allclose(norm.mean, x[0, 3], rtol=1e-6)
+    np.testing.assert_allclose(norm.std, 1e-3, rtol=1e-6)
+
+
+def test_a_normalizer_of_no_valid_point_is_finite():
+    """A sample of empty history slots alone (no valid point) fits a finite normalizer: mean 0 and
+    the floor's spread, not a division of zero by zero."""
+    x, mask = _batch(jax.random.PRNGKey(37), n=2)
+    norm = vae.Normalizer.fit(x, jnp.zeros_like(mask))
+    np.testing.assert_array_equal(norm.mean, 0.0)
     np.testing.assert_allclose(norm.std, 1e-3, rtol=1e-6)
 
 
@@ -327,3 +337,23 @@ def test_a_throw_with_no_valid_point_encodes_and_scores_finitely():
     assert np.all(np.isfinite(np.asarray(mu))) and np.all(np.isfinite(np.asarray(log_var)))
     _, parts = vae.loss(state.params, state.normalizer, x, empty, jax.random.PRNGKey(34), CONFIG)
     assert float(parts["mse"]) == 0.0 and np.isfinite(float(parts["reconstruction"]))
+
+
+def test_leading_axes_are_a_batch_for_the_kl_and_the_decoder():
+    """The agent encodes histories (envs, throws, T, F): the KL sums over the latents alone, and the
+    decoder reads the path's length from the mask's last axis, whatever the axes before it."""
+    key1, key2 = jax.random.split(jax.random.PRNGKey(33))
+    mu, log_var = jax.random.normal(key1, (2, 3, CONFIG.latent)), jax.random.normal(key2, (2, 3, CONFIG.latent))
+    kl = vae.kl_divergence(mu, log_var)
+    by_hand = -0.5 * (1 + log_var - mu**2 - jnp.exp(log_var)).sum(-1)
+    assert kl.shape == (2, 3)
+    np.testing.assert_allclose(kl, by_hand, rtol=1e-6)
+    x, mask = _batch(jax.random.PRNGKey(34), n=6)
+    state = vae.init(jax.random.PRNGKey(35), x, mask, CONFIG)
+    decoder = vae.Decoder(CONFIG)
+    params = {"params": state.params["decoder"]}
+    z = jax.random.normal(jax.random.PRNGKey(36), (6, CONFIG.latent))
+    flat, _ = decoder.apply(params, z, mask)
+    folded, _ = decoder.apply(params, z.reshape(2, 3, -1), mask.reshape(2, 3, -1))
+    assert folded.shape == (2, 3, *flat.shape[1:])
+    np.testing.assert_allclose(folded.reshape(flat.shape), flat, rtol=1e-5, atol=1e-6)
