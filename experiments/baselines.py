@@ -73,7 +73,7 @@ from ppt.host import (
     bound,
     build_fleets,
     compile_together,
-    fleet_shapes,
+    first_of_shapes,
     load_vae,
     lowered_training,
     practice_beside,
@@ -275,18 +275,19 @@ def run_ppt(
     chunk = bound(training["chunk"], trainer.data)
     phases["compile_s"] = clock.elapsed() - phases["setup_s"]  # with the bank and the initial state
     with clock.paused():
-        lowered = {}  # by the fleet's shapes: sets whose planes vary in the same fields share one program
-        for s in sets:
-            if fleet_shapes(s.fleet) not in lowered:
-                lowered[fleet_shapes(s.fleet)] = jax.jit(trainer.evaluate).lower(state, s.fleet, s.rng)
-        programs = compile_together(lowered)
+        by_seed = {s.eval_seed: s for s in sets}  # sets whose planes vary in the same fields share one program
+        sharing = first_of_shapes({seed: s.fleet for seed, s in by_seed.items()})
+        programs = compile_together({
+            seed: jax.jit(trainer.evaluate).lower(state, by_seed[seed].fleet, by_seed[seed].rng)
+            for seed in dict.fromkeys(sharing.values())
+        })  # fmt: skip
     eval_seconds = 0.0
 
     def measure(steps: int) -> dict:
         nonlocal eval_seconds
         began = time.perf_counter()
         with clock.paused():
-            misses = {s.eval_seed: -np.asarray(programs[fleet_shapes(s.fleet)](state, s.fleet, s.rng)) for s in sets}
+            misses = {s.eval_seed: -np.asarray(programs[sharing[s.eval_seed]](state, s.fleet, s.rng)) for s in sets}
         eval_seconds += time.perf_counter() - began
         return point(clock, steps * config.envs, ppt_updates(config, steps), misses)
 

@@ -540,6 +540,13 @@ def fleet_shapes(fleet: Fleet) -> tuple:
     return jax.tree.structure(fleet), tuple((x.shape, x.dtype) for x in jax.tree.leaves(fleet))
 
 
+def first_of_shapes(fleets: dict[K, Fleet]) -> dict[K, K]:
+    """Each key of ``fleets`` -> the first key whose fleet has its shapes (``fleet_shapes``): the
+    fleets one compiled evaluation serves."""
+    first: dict[tuple, K] = {}
+    return {key: first.setdefault(fleet_shapes(fleet), key) for key, fleet in fleets.items()}
+
+
 def lowered_chunk(chunk: Callable, state: Any, data: Any, **jit_options) -> jax.stages.Lowered:
     """``chunk`` (state, data) -> (state, metrics) lowered once for ``state`` (donated) and ``data``,
     the run's planes and bank, arrays or their shapes (``jax.ShapeDtypeStruct``: it can compile
@@ -564,7 +571,7 @@ def compile_threads(programs: int, backend: str | None = None) -> int:
     """Threads to compile ``programs`` programs on: one each beside an accelerator, whose host's
     cores sit idle while XLA compiles (one H200: the chunk, the initial state and the evaluation in
     51 s side by side against 66 s one by one, ``docs/benchmarks.md``); one on the CPU backend,
-    where XLA's compile already spreads over the cores (two cores: 44 s side by side against 40 s)."""
+    where side by side was slower (two cores: 44 s against 40 s)."""
     return 1 if (jax.default_backend() if backend is None else backend) == "cpu" else max(1, programs)
 
 

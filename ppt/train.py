@@ -43,7 +43,7 @@ from ppt.host import (
     build_fleets,
     compile_together,
     default_search,
-    fleet_shapes,
+    first_of_shapes,
     load_vae,
     lowered_training,
     practice_beside,
@@ -174,10 +174,7 @@ class Runner:
         ):
             lowered, like = lowered_training(self.trainer, jax.random.PRNGKey(self.config.seed), state)
             fleets = dict(zip(SPLITS, self.eval_fleets))
-            sharing = {
-                split: next(s for s, f in fleets.items() if fleet_shapes(f) == fleet_shapes(fleet))
-                for split, fleet in fleets.items()
-            }  # the first split of its fleet's shapes: one program
+            sharing = first_of_shapes(fleets)  # one program where the splits' shapes agree
             for split in dict.fromkeys(sharing.values()):
                 lowered[split] = jax.jit(self.trainer.evaluate).lower(like, fleets[split], self.eval_rng)
             programs = compile_together(lowered)

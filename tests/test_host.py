@@ -178,3 +178,10 @@ def test_compile_together_gives_the_programs_jit_gives():
     programs = host.compile_together({"f": f.lower(x), "g": g.lower(x)})
     np.testing.assert_array_equal(programs["f"](x), f(x))
     np.testing.assert_array_equal(programs["g"](x), g(x))
+
+
+def test_first_of_shapes_shares_one_program_between_fleets_of_the_same_shapes(setup):
+    _, fleet = setup
+    two, three = fleet.take(np.array([0, 1])), fleet.take(np.array([0, 1, 1]))
+    sharing = host.first_of_shapes({"a": two, "b": three, "c": fleet.take(np.array([1, 0]))})
+    assert sharing == {"a": "a", "b": "b", "c": "a"}
