@@ -177,7 +177,8 @@ def run_condition(name, config, unseen, template, prior, tasks, fit, search, fre
 
 def bench(planes: int, config, template, prior, fit, search, repeats: int = 3) -> dict:
     """Wall time of one decision (identify from 5 throws + plan) for ``planes`` fresh planes,
-    drawn and built on the device: compile, then the median of ``repeats`` runs."""
+    drawn and built on the device: compile, then the median of ``repeats`` runs; the fit alone
+    likewise, so the plan's share is the difference."""
     rng = jax.random.key(0)
     n = 5
     vertices = sample_designs(rng, planes, config.ranges).vertices
@@ -204,12 +205,21 @@ def bench(planes: int, config, template, prior, fit, search, repeats: int = 3) -
         started = time.perf_counter()
         jax.block_until_ready(decide(throws, prior, launch_points, target, jax.random.fold_in(rng, i)))
         times.append(time.perf_counter() - started)
+    fit_alone = jax.jit(lambda throws, prior, rng: idf.identify(template, throws, config.ranges, prior,
+                                                                config.flight, fit, rng))  # fmt: skip
+    jax.block_until_ready(fit_alone(throws, prior, rng))
+    fit_times = []
+    for i in range(repeats):
+        started = time.perf_counter()
+        jax.block_until_ready(fit_alone(throws, prior, jax.random.fold_in(rng, i)))
+        fit_times.append(time.perf_counter() - started)
     build = jax.jit(design_fleet)
     jax.block_until_ready(build(vertices, template))
     started = time.perf_counter()
     jax.block_until_ready(build(vertices, template))
     return {"planes": planes, "previous_throws": n, "first_call_seconds": first, "decision_seconds": times,
-            "median_decision_seconds": float(np.median(times)), "build_fleet_seconds": time.perf_counter() - started}  # fmt: skip
+            "median_decision_seconds": float(np.median(times)), "fit_seconds": fit_times,
+            "median_fit_seconds": float(np.median(fit_times)), "build_fleet_seconds": time.perf_counter() - started}  # fmt: skip
 
 
 def figures(results: list[dict], folder: Path) -> list[Path]:
@@ -347,8 +357,8 @@ def main(argv: list[str] | None = None) -> int:
         template = template_fleet()
         prior = idf.design_prior(config.ranges, fit.prior_samples)
         result["bench"] = bench(args.bench_planes, config, template, prior, fit, search)
-        print(f"one decision for {args.bench_planes} planes: {result['bench']['median_decision_seconds']:.2f} s",
-              file=sys.stderr)  # fmt: skip
+        print(f"one decision for {args.bench_planes} planes: {result['bench']['median_decision_seconds']:.2f} s, "
+              f"the fit alone {result['bench']['median_fit_seconds']:.2f} s", file=sys.stderr)  # fmt: skip
     result["wall_seconds"] = time.perf_counter() - started
     if args.json:
         write_json(args.json, result)
