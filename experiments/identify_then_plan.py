@@ -293,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fresh", type=int, default=8, help="fresh launches per episode for the predicted-landing error")
     p.add_argument("--agent-json", type=Path, help="a results.py --json: the agent's misses beside")
     p.add_argument("--bench-planes", type=int, default=0, help="also time one decision for this many fresh planes")
+    p.add_argument("--bench-repeats", type=int, default=3, help="timed decisions (and fits) after the first")
     p.add_argument("--json", type=Path, help="write everything here")
     p.add_argument("--from-json", type=Path, nargs="+", help="run nothing: draw --figures from these JSONs")
     p.add_argument("--figures", type=Path, help="a folder for the figures (miss and parameter error against n)")
@@ -356,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         config = configure(args.preset, "multistep", overrides)
         template = template_fleet()
         prior = idf.design_prior(config.ranges, fit.prior_samples)
-        result["bench"] = bench(args.bench_planes, config, template, prior, fit, search)
+        result["bench"] = bench(args.bench_planes, config, template, prior, fit, search, args.bench_repeats)
         print(f"one decision for {args.bench_planes} planes: {result['bench']['median_decision_seconds']:.2f} s, "
               f"the fit alone {result['bench']['median_fit_seconds']:.2f} s", file=sys.stderr)  # fmt: skip
     result["wall_seconds"] = time.perf_counter() - started
