@@ -212,6 +212,22 @@ def test_arm_reach(tmp_path):
     assert 0 < result["fastest_level"] <= result["fastest"] < 12 and figure.stat().st_size > 0
 
 
+def test_arm_inverse(tmp_path):
+    """A few launches: the reachable ones are flown, corrected, and scored; the box share follows from
+    the drawn share and the drawn speeds' part of the task's speeds."""
+    out, figure = tmp_path / "inverse.json", tmp_path / "inverse.png"
+    args = ["--launches", "6", "--starts", "4", "--iterations", "40", "--rounds", "0", "2", "--json", str(out)]
+    assert script("arm_inverse").main([*args, "--figure", str(figure)]) == 0
+    result = read_json(out)
+    assert result["engine"] == "c" and len(result["reachable"]) == 6 and figure.stat().st_size > 0
+    reached = sum(result["reachable"])
+    assert np.isclose(result["reachable_box_share"], reached / 6 * (3.6 - 3.0) / (12.0 - 3.0))
+    for rounds in ("0", "2"):
+        assert len(result["rounds"][rounds]["within"]) == reached
+    with pytest.raises(SystemExit):
+        script("arm_inverse").main(["--top-speed", "20"])
+
+
 @pytest.mark.smoke  # keeps make test within CI's time; make smoke runs it
 def test_range_search(tmp_path):
     args = ["--cpu", "--designs", "2", "--targets", "2", "--batch", "2", "--search", "cheap", "--out", str(tmp_path)]

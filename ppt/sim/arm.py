@@ -189,6 +189,32 @@ def swing(
     return Release(*release_state(m, d, RELEASE_SITE), d.qpos, d.qvel, peak)
 
 
+def swing_c(
+    model: mujoco.MjModel, data: mujoco.MjData, start: np.ndarray, end: np.ndarray, duration: float, release_time: float
+) -> Release:
+    """``swing`` in MuJoCo C for one arm (NumPy in and out): the same profile, servos and release
+    step. It is the reference ``swing`` is tested against, and the fast way to swing one arm on a CPU
+    (MJX's step is tens of milliseconds there, MuJoCo C's a few microseconds)."""
+    mujoco.mj_resetData(model, data)
+    data.qpos[:] = start
+    mujoco.mj_forward(model, data)
+    times = np.arange(int(np.ceil(release_time / model.opt.timestep - 1e-6)))[:, None] * model.opt.timestep
+    q, dq = (np.asarray(x, np.float64) for x in minimum_jerk(jnp.asarray(start), jnp.asarray(end), duration, times))
+    peak = np.zeros(model.nu)
+    for ctrl in q + KV / KP * dq:  # servo_control, row by row
+        data.ctrl[:] = ctrl
+        mujoco.mj_step(model, data)
+        peak = np.maximum(peak, np.abs(data.actuator_force))
+    mujoco.mj_forward(model, data)
+    velocity, quat = np.zeros(6), np.zeros(4)
+    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, RELEASE_SITE, velocity, 0)
+    mujoco.mju_mat2Quat(quat, data.site_xmat[RELEASE_SITE])
+    return Release(
+        data.site_xpos[RELEASE_SITE].copy(), quat * np.where(quat[0] < 0, -1.0, 1.0), velocity[3:], velocity[:3],
+        data.qpos.copy(), data.qvel.copy(), peak,
+    )  # fmt: skip
+
+
 @functools.partial(jax.jit, static_argnames=("flight", "steps"))
 def arm_throws(
     m: mjx.Model,

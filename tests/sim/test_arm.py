@@ -110,28 +110,13 @@ def test_mjx_swings_the_arm_as_mujoco_c_does(model):
     )
     data = mujoco.MjData(model)
     for k in range(3):
-        mujoco.mj_resetData(model, data)
-        data.qpos[:] = starts[k]
-        mujoco.mj_forward(model, data)
-        peak = np.zeros(7)
-        for i in range(int(np.ceil(releases[k] / arm.TIMESTEP - 1e-6))):
-            q, dq = arm.minimum_jerk(starts[k], ends[k], durations[k], i * arm.TIMESTEP)
-            data.ctrl[:] = np.asarray(arm.servo_control(jnp.asarray(q), jnp.asarray(dq)))
-            mujoco.mj_step(model, data)
-            peak = np.maximum(peak, np.abs(data.actuator_force))
-        mujoco.mj_forward(model, data)
-        velocity = np.zeros(6)
-        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, arm.RELEASE_SITE, velocity, 0)
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, data.site_xmat[arm.RELEASE_SITE])
-        np.testing.assert_allclose(got.qpos[k], data.qpos, atol=1e-4)
-        np.testing.assert_allclose(got.qvel[k], data.qvel, atol=1e-3)
-        np.testing.assert_allclose(got.position[k], data.site_xpos[arm.RELEASE_SITE], atol=1e-5)
-        np.testing.assert_allclose(got.quat[k], quat * np.sign(quat[0]), atol=1e-5)
-        np.testing.assert_allclose(got.velocity[k], velocity[3:], atol=1e-3)
-        np.testing.assert_allclose(got.angular_velocity[k], velocity[:3], atol=1e-3)
-        np.testing.assert_allclose(got.peak_torque[k], peak, rtol=1e-3, atol=1e-3)
-        assert np.all(peak <= arm.TORQUE + 1e-9) and np.linalg.norm(velocity[3:]) > 0.3
+        want = arm.swing_c(model, data, starts[k], ends[k], durations[k], releases[k])
+        for name, atol in [("qpos", 1e-4), ("qvel", 1e-3), ("position", 1e-5), ("quat", 1e-5), ("velocity", 1e-3),
+                           ("angular_velocity", 1e-3), ("peak_torque", 1e-3)]:  # fmt: skip
+            np.testing.assert_allclose(
+                getattr(got, name)[k], getattr(want, name), rtol=1e-3 if name == "peak_torque" else 1e-7, atol=atol
+            )
+        assert np.all(want.peak_torque <= arm.TORQUE + 1e-9) and np.linalg.norm(want.velocity) > 0.3
 
 
 @pytest.mark.smoke  # MJX's step and a flight compile (make smoke)
