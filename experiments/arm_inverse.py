@@ -123,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--engine", choices=("auto", "mjx", "c"), default="auto",
                    help="who flies the swings: MJX (auto on a GPU) or MuJoCo C (auto on a CPU)")  # fmt: skip
     p.add_argument(
-        "--aim", type=float, default=0.5, help="reachable: the release state's miss within this (1 deg, 0.1 m/s)"
+        "--aim",
+        type=float,
+        default=inv.REACHABLE,
+        help="reachable: the release state's miss within this (1 deg, 0.1 m/s)",
     )
     p.add_argument("--rounds", type=int, nargs="+", default=[0, 3], help="correction rounds to measure")
     p.add_argument("--seed", type=int, default=0)

@@ -1,4 +1,5 @@
-"""Videos of throws with MuJoCo's own renderer, headless: ``python -m ppt.render RUN_FOLDER``.
+"""Videos of throws with MuJoCo's own renderer, headless: ``python -m ppt.render RUN_FOLDER``, or
+``python -m ppt.render --arm PITCH YAW SPEED`` for the arm's swing that gives a launch (``arm_clip``).
 
 A run's clip shows its trained policy's last throw of a few evaluation episodes on each of a few
 unseen planes (``ppt.learn.evaluation.evaluation_tasks``: the planes and targets the run was scored on). The
@@ -26,6 +27,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -36,9 +38,10 @@ from ppt.config import read_config
 from ppt.host import build_fleets, practice_source, run_keys, stage
 from ppt.learn import evaluation, learner, updates
 from ppt.learn.config import ConfigError, TrainConfig
-from ppt.sim.model import Fleet, build_spec
+from ppt.sim import arm, arm_inverse
+from ppt.sim.model import Fleet, build_fleet, build_spec
 from ppt.sim.plane import base_design
-from ppt.sim.throw import Flight, FlightConfig
+from ppt.sim.throw import Flight, FlightConfig, throw
 
 INSTALL = (
     "install EGL (Debian/Ubuntu: sudo apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) "
@@ -49,6 +52,7 @@ TRAIL_RGBA = (1.0, 0.75, 0.1, 1.0)
 SHADOW_RGBA = (0.1, 0.1, 0.15, 0.5)
 GEOMETRY = ("geom_size", "geom_pos", "geom_quat", "geom_rbound", "geom_aabb")  # what a design changes on screen
 CLIP_NAME = "throws.gif"
+ARM_CLIP_NAME = "arm_throw.gif"
 FOVY = 45.0  # degrees, MuJoCo's default camera
 
 
@@ -88,6 +92,7 @@ class Shot:
     interval: float
     end_time: float
     caption: str = ""
+    arm_path: np.ndarray | None = None  # (K, 7): the arm's joints at the frames of its swing, the plane in its hand
 
 
 def flight_shot(flight: Flight, index: int, design: int, target, flight_config: FlightConfig, timestep: float,
@@ -294,8 +299,21 @@ def film(shots: Sequence[Shot], fleet: Fleet, clip: ClipConfig = ClipConfig(), m
     takes each shot's design in turn."""
     model = render_model(clip) if model is None else model
     data = mujoco.MjData(model)
+    arm_model = arm.build_arm_spec().compile() if any(s.arm_path is not None for s in shots) else None
+    arm_data = None if arm_model is None else mujoco.MjData(arm_model)
     frames = []
     with open_renderer(model, clip.width, clip.height) as renderer:
+
+        def draw(q: np.ndarray, camera: mujoco.MjvCamera, trail: np.ndarray, target, caption: str) -> None:
+            data.qpos[:] = q
+            mujoco.mj_kinematics(model, data)
+            renderer.update_scene(data, camera)
+            if arm_data is not None:  # the arm's bodies in the same scene, as its data stand
+                mujoco.mjv_addGeoms(arm_model, arm_data, mujoco.MjvOption(), mujoco.MjvPerturb(),
+                                    mujoco.mjtCatBit.mjCAT_ALL, renderer.scene)  # fmt: skip
+            decorate(renderer.scene, trail, target)
+            frames.append(_caption(renderer.render(), caption))
+
         for shot in shots:
             set_design(model, fleet, shot.design)
             points = np.asarray(shot.trajectory)[np.asarray(shot.mask)]
@@ -306,12 +324,13 @@ def film(shots: Sequence[Shot], fleet: Fleet, clip: ClipConfig = ClipConfig(), m
             qpos = interpolate_qpos(points, times, at)
             target = None if shot.target is None else np.asarray(shot.target, float)
             aim = points[-1, :3] if target is None else target
+            wide = None if shot.arm_path is None else arm_camera(points, clip)
+            for joints in [] if shot.arm_path is None else shot.arm_path:
+                held = hold_in_hand(arm_model, arm_data, joints)
+                draw(held, wide, held[None, :3], target, shot.caption)
             for t, q in zip(at, qpos):
-                data.qpos[:] = q
-                mujoco.mj_kinematics(model, data)
-                renderer.update_scene(data, chase_camera(q[:3], aim, points[0, :3], clip))
-                decorate(renderer.scene, np.concatenate([points[times < t, :3], q[None, :3]]), target)
-                frames.append(_caption(renderer.render(), shot.caption))
+                trail = np.concatenate([points[times < t, :3], q[None, :3]])
+                draw(q, wide or chase_camera(q[:3], aim, points[0, :3], clip), trail, target, shot.caption)
             frames += [frames[-1]] * round(clip.hold * clip.fps)
     if not frames:
         raise ValueError("no shot has two valid points to film")
@@ -348,6 +367,69 @@ def write_clip(frames: np.ndarray, path: str | Path, fps: float) -> Path:
             writer.send(np.ascontiguousarray(f))
         writer.close()
     return path
+
+
+# --- the arm's throw -----------------------------------------------------------------------------
+
+
+def hold_in_hand(model: mujoco.MjModel, data: mujoco.MjData, joints: np.ndarray) -> np.ndarray:
+    """The arm at ``joints`` (7,) and the plane's free joint (7,) in its hand: at the release site, in its frame."""
+    data.qpos[:] = joints
+    mujoco.mj_kinematics(model, data)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, data.site_xmat[arm.RELEASE_SITE])
+    return np.concatenate([data.site_xpos[arm.RELEASE_SITE], quat])
+
+
+def arm_camera(points: np.ndarray, clip: ClipConfig) -> mujoco.MjvCamera:
+    """One camera for the arm's whole throw, from the side of the throw: the arm (its base at the origin,
+    about a metre tall) and the path (n, 3) inside a sphere that fills the picture's height."""
+    inside = np.concatenate([points[:, :3], [[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])
+    low, high = inside.min(axis=0), inside.max(axis=0)
+    heading = np.degrees(np.arctan2(points[-1, 1] - points[0, 1], points[-1, 0] - points[0, 0]))
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+    camera.lookat[:] = (low + high) / 2
+    camera.distance = max(1.0, 1.1 * float(np.linalg.norm(high - low)) / 2 / np.tan(np.radians(FOVY / 2)))
+    camera.azimuth, camera.elevation = float(heading + 90.0), clip.elevation
+    return camera
+
+
+def arm_shot(launch: Sequence[float], fleet: Fleet, design: int, flight: FlightConfig, fps: float) -> Shot:
+    """The arm's swing that gives ``launch`` (pitch deg, yaw deg, speed m/s: ``ppt.sim.arm_inverse``,
+    corrected three times through MuJoCo C's swing), sampled at ``fps``, then design ``design``'s
+    flight from the hand with the hand's spin; ``ValueError`` where the arm cannot give the launch."""
+    model = arm.build_arm_spec().compile()
+    asked = jnp.asarray([launch], jnp.float32)
+    postures = jnp.asarray(arm_inverse.starting_postures(32), jnp.float32)
+    aim = arm_inverse.solve_release(arm_inverse.chain_of(model), asked, postures, 150)
+    if not float(aim.miss[0]) <= arm_inverse.REACHABLE:
+        raise ValueError(f"the arm cannot give the launch (pitch, yaw, speed) = {tuple(launch)}: its joints' "
+                         "speeds reach about 3.3 m/s (docs/arm.md)")  # fmt: skip
+    motion = arm_inverse.realise(arm_inverse.c_swings(model), aim)
+    swing = [np.asarray(x[0], np.float64) for x in (motion.start, motion.end, motion.duration, motion.release_time)]
+    path = [swing[0]]
+    arm.swing_c(model, mujoco.MjData(model), *swing, on_step=lambda d: path.append(d.qpos.copy()))
+    release = motion.release
+    heading = np.asarray(release.velocity[0]) * np.array([1.0, 1.0, 0.0])
+    ahead = np.asarray(release.position[0]) + 5.0 * heading / max(float(np.linalg.norm(heading)), 1e-9)
+    flown = throw(
+        fleet.take(jnp.asarray([design])), arm.release_launch(release), jnp.asarray(ahead[None] * [1, 1, 0]), flight
+    )
+    errors = arm_inverse.launch_errors(release, asked)
+    caption = f"arm: {launch[0]:.0f}, {launch[1]:.0f} deg, {launch[2]:.2f} m/s; off {float(errors.speed[0]):.3f} m/s"
+    shot = flight_shot(flown, 0, design, None, flight, fleet.timestep, caption)
+    every = max(1, round(1 / (fps * arm.TIMESTEP)))
+    return dataclasses.replace(shot, arm_path=np.stack(path[::every] + [path[-1]]))
+
+
+def arm_clip(launch: Sequence[float], path: str | Path, clip: ClipConfig = ClipConfig()) -> Path:
+    """Film the arm giving ``launch`` to the base design and its flight (``arm_shot``) into ``path``."""
+    clip_path(path)
+    require_gl()
+    fleet = build_fleet(base_design())
+    frames = film([arm_shot(launch, fleet, 0, FlightConfig(), clip.fps)], fleet, clip)
+    return write_clip(frames, path, clip.fps)
 
 
 # --- the trained policy's throws -----------------------------------------------------------------
@@ -424,22 +506,32 @@ def load_run(run_dir: Path) -> tuple[TrainConfig, updates.TrainState, Fleet]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m ppt.render",
-        description="Film a training run's agent throwing unseen planes at their evaluation targets (needs EGL or OSMesa).",
+        description="Film a training run's agent throwing unseen planes at their evaluation targets, or the arm "
+        "giving a launch (needs EGL or OSMesa).",
     )
-    p.add_argument("run_dir", type=Path, help="a run folder of python -m ppt.train")
-    p.add_argument("--out", type=Path, help=f"a .gif or .mp4 (default RUN_DIR/figures/{CLIP_NAME})")
+    p.add_argument("run_dir", type=Path, nargs="?", help="a run folder of python -m ppt.train")
+    p.add_argument("--arm", type=float, nargs=3, metavar=("PITCH", "YAW", "SPEED"),
+                   help="film the arm's swing that gives this launch (degrees, m/s), the release and the flight")  # fmt: skip
+    p.add_argument(
+        "--out", type=Path, help=f"a .gif or .mp4 (default RUN_DIR/figures/{CLIP_NAME}; {ARM_CLIP_NAME} with --arm)"
+    )
     p.add_argument("--planes", type=int, default=3, help="unseen planes to film")
     p.add_argument("--targets", type=int, default=2, help="evaluation episodes (targets) per plane")
     p.add_argument("--size", type=int, nargs=2, default=(480, 360), metavar=("WIDTH", "HEIGHT"))
     p.add_argument("--fps", type=float, default=ClipConfig.fps)
     args = p.parse_args(argv)
+    if (args.run_dir is None) == (args.arm is None):
+        p.error("give a run folder or --arm PITCH YAW SPEED, one of them")
     try:
         clip_path(args.out or CLIP_NAME)
         require_gl()
-        config, state, unseen = load_run(args.run_dir)
         clip = ClipConfig(width=args.size[0], height=args.size[1], fps=args.fps)
-        out = args.out or args.run_dir / "figures" / CLIP_NAME
-        path = policy_clip(config, state, unseen, run_keys(config).evaluation, out, clip, args.planes, args.targets)
+        if args.arm is not None:
+            path = arm_clip(args.arm, args.out or ARM_CLIP_NAME, clip)
+        else:
+            config, state, unseen = load_run(args.run_dir)
+            out = args.out or args.run_dir / "figures" / CLIP_NAME
+            path = policy_clip(config, state, unseen, run_keys(config).evaluation, out, clip, args.planes, args.targets)
     except (RenderError, ConfigError, checkpoint.CheckpointError, FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -5,6 +5,7 @@ evaluation's; and without a GL backend everything says so in one line."""
 import ppt  # noqa: F401  (first: it sets MUJOCO_GL, which MuJoCo reads when it is imported)
 
 # isort: split
+import dataclasses
 import functools
 import os
 import subprocess
@@ -21,6 +22,7 @@ from ppt.host import build_fleets, run_keys
 from ppt.learn import evaluation, learner
 from ppt.sim.model import build_fleet, build_mj_model
 from ppt.sim.plane import DesignRanges, PlaneDesign, sample_designs
+from ppt.sim.throw import FlightConfig
 
 CLIP = render.ClipConfig(width=160, height=120, fps=20.0, hold=0.25)
 DESIGNS = sample_designs(jax.random.PRNGKey(0), 2, DesignRanges())
@@ -212,3 +214,41 @@ def test_a_bank_estimators_run_folder_loads_as_its_last_checkpoint(tmp_path):
     step, _ = train.checkpoints(run)[-1]
     assert config.estimates and int(state.step) == step > 0
     assert unseen.num_designs == config.evaluation.designs and state.estimator is not None
+
+
+@pytest.fixture(scope="module")
+def arm_shot():
+    return render.arm_shot((20.0, 10.0, 2.9), build_fleet(DESIGNS[0]), 0, FlightConfig(), CLIP.fps)
+
+
+def test_the_arms_shot_swings_to_the_release_and_the_plane_flies_from_its_hand(arm_shot):
+    """The swing's last frame holds the plane where its flight starts, in the flight's first
+    orientation; the swing moves the arm; a launch beyond the arm's speeds is refused in one line."""
+    from ppt.sim import arm
+
+    model = arm.build_arm_spec().compile()
+    held = render.hold_in_hand(model, mujoco.MjData(model), arm_shot.arm_path[-1])
+    first = arm_shot.trajectory[0]
+    np.testing.assert_allclose(held[:3], first[:3], atol=1e-4)
+    np.testing.assert_allclose(np.abs(held[3:] @ first[6:10]), 1.0, atol=1e-4)  # one orientation (q or -q)
+    assert len(arm_shot.arm_path) >= 3 and np.abs(arm_shot.arm_path[-1] - arm_shot.arm_path[0]).max() > 0.1
+    assert arm_shot.target is None and "2.90 m/s" in arm_shot.caption
+    with pytest.raises(ValueError, match="cannot give the launch"):
+        render.arm_shot((20.0, 10.0, 8.0), build_fleet(DESIGNS[0]), 0, FlightConfig(), CLIP.fps)
+
+
+def test_the_arms_clip_shows_the_arm_swinging_then_the_flight(arm_shot, fleet, frames):
+    """One frame per swing frame before the flight's; the arm's bodies are in the picture (the same
+    frames without them differ), and they move during the swing."""
+    with_arm = render.film([arm_shot], fleet, CLIP)
+    without = render.film([dataclasses.replace(arm_shot, arm_path=None)], fleet, CLIP)
+    swing = len(arm_shot.arm_path)
+    assert len(with_arm) == len(without) + swing
+    assert all(np.any(a != b) for a, b in zip(with_arm[swing:], without))  # the arm stands in every flight frame
+    assert np.any(with_arm[0] != with_arm[swing - 1])
+
+
+def test_render_takes_a_run_folder_or_an_arm_launch_not_both(tmp_path):
+    for args in ([], [str(tmp_path), "--arm", "20", "10", "2.9"]):
+        with pytest.raises(SystemExit):
+            render.main(args)

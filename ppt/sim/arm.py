@@ -20,6 +20,7 @@ swings, releases and flies the planes in one program.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -190,11 +191,18 @@ def swing(
 
 
 def swing_c(
-    model: mujoco.MjModel, data: mujoco.MjData, start: np.ndarray, end: np.ndarray, duration: float, release_time: float
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    start: np.ndarray,
+    end: np.ndarray,
+    duration: float,
+    release_time: float,
+    on_step: Callable[[mujoco.MjData], None] | None = None,
 ) -> Release:
     """``swing`` in MuJoCo C for one arm (NumPy in and out): the same profile, servos and release
     step. It is the reference ``swing`` is tested against, and the fast way to swing one arm on a CPU
-    (MJX's step is tens of milliseconds there, MuJoCo C's a few microseconds)."""
+    (MJX's step is tens of milliseconds there, MuJoCo C's a few microseconds). ``on_step`` sees the
+    data after every step (a film records the joints there)."""
     mujoco.mj_resetData(model, data)
     data.qpos[:] = start
     mujoco.mj_forward(model, data)
@@ -205,6 +213,8 @@ def swing_c(
         data.ctrl[:] = ctrl
         mujoco.mj_step(model, data)
         peak = np.maximum(peak, np.abs(data.actuator_force))
+        if on_step is not None:
+            on_step(data)
     mujoco.mj_forward(model, data)
     velocity, quat = np.zeros(6), np.zeros(4)
     mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, RELEASE_SITE, velocity, 0)

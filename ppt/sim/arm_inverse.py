@@ -9,12 +9,13 @@ direction (2), the roll (1), the velocity (3). The map goes in two steps, batche
    holds the asked attitude and velocity, by Levenberg-Marquardt through the arm's forward
    kinematics in JAX (``site_pose``: the chain MuJoCo compiled, equal to its kinematics; the site's
    velocity J(q) dq as the derivative of its position along dq), from several starting postures, with q kept inside ``RANGE_SHARE`` of each joint's
-   range and |dq| within ``SPEED_SHARE`` of its velocity limit by a smooth squashing. Seven
-   residuals in fourteen unknowns: a weak pull of the unknowns towards the ranges' middles and rest
-   makes the system well posed and leaves margin for the swing.
+   range and |dq| within ``SPEED_SHARE`` of its velocity limit by a smooth squashing, and each joint
+   left the room for a swing of ``MAX_DURATION`` through it (``swing_room``). Nine launch residuals
+   in fourteen unknowns: a weak pull of the unknowns towards the ranges' middles and rest makes the
+   system well posed.
 2. **The swing** (``release_swing``, ``realise``): a minimum-jerk profile released at its middle,
-   where its speed peaks, passes through (q, dq) exactly; its duration is the longest (up to
-   ``MAX_DURATION``) whose start and end stay within the ranges. The servos lag the profile a little,
+   where its speed peaks, passes through (q, dq) exactly; its duration is ``MAX_DURATION`` where the
+   room is there, else the longest whose start and end stay within the ranges. The servos lag the profile a little,
    so the swing is flown (in MJX, ``mjx_swings``, or MuJoCo C, ``c_swings``) and the commanded release
    state corrected by what it missed, ``rounds`` times: the command moves by (asked state - achieved state).
 
@@ -41,10 +42,12 @@ from ppt.sim.rotation import quat_to_mat
 
 RANGE_SHARE = 0.9  # the release posture within this share of each joint's range about its middle
 SPEED_SHARE = 0.95  # the release's joint speeds within this share of their limits (room for the correction)
-MAX_DURATION = 1.0  # s, the longest swing
+MAX_DURATION = 1.2  # s, the swing's length (shorter ones saturate the shoulder's torque; longer need more room)
 ANGLE_SCALE = np.deg2rad(1.0)  # the residuals' units: one degree ...
 SPEED_SCALE = 0.1  # ... and 0.1 m/s
 PULL = 1e-2  # the unknowns' pull towards the ranges' middles and rest, in those units
+ROOM_SCALE = 0.01  # rad: a joint's want of room for the full swing, in the residuals' units (``swing_room``)
+REACHABLE = 0.5  # a launch is reachable where the release state meets it within this, in those units
 
 
 @struct.dataclass
@@ -173,12 +176,22 @@ def release_residuals(chain: Chain, qpos: jax.Array, qvel: jax.Array, launch: ja
     )
 
 
+def swing_room(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
+    """How far each joint (7,) lacks the room for a swing of ``MAX_DURATION`` through (qpos, qvel), in
+    units of ``ROOM_SCALE`` (0 where it has it): a minimum-jerk swing at speed dq at its middle
+    turns (4/15) dq T each side, so a shorter swing must fit, whose steeper acceleration needs more
+    torque than the servos have."""
+    lower, upper = jnp.asarray(arm.LOWER, qpos.dtype), jnp.asarray(arm.UPPER, qpos.dtype)
+    need = 4 / 15 * MAX_DURATION * jnp.abs(qvel)
+    return jnp.maximum(need - jnp.minimum(qpos - lower, upper - qpos), 0.0) / ROOM_SCALE
+
+
 def _solve_one(chain: Chain, launch: jax.Array, x0: jax.Array, iterations: int) -> tuple[jax.Array, jax.Array]:
     """Levenberg-Marquardt from x0 (14,) for one launch (3,): the unknowns and their cost."""
 
     def residuals(x):
         q, dq = _squash(x, launch.dtype)
-        return jnp.concatenate([release_residuals(chain, q, dq, launch), PULL * x])
+        return jnp.concatenate([release_residuals(chain, q, dq, launch), swing_room(q, dq), PULL * x])
 
     def cost(x):
         return jnp.sum(residuals(x) ** 2)

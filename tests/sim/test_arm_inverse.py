@@ -115,6 +115,18 @@ def test_release_swing_passes_through_the_release_state_inside_the_ranges(solved
     pairs = np.asarray(duration) / (2 * arm.TIMESTEP)
     np.testing.assert_allclose(pairs, np.round(pairs), atol=1e-4)
     assert np.all(np.asarray(duration) <= inv.MAX_DURATION + 1e-6)
+    assert np.all(np.asarray(duration) >= inv.MAX_DURATION - 2 * arm.TIMESTEP)  # the solve left the room for it
+
+
+def test_swing_room_is_wanted_only_near_a_range_edge_at_speed():
+    """At rest anywhere, or at speed in the middle of the ranges, no room is wanted; at speed next to an
+    edge it is, by the swing's half-turn (4/15) dq T less the margin."""
+    middle = (arm.LOWER + arm.UPPER) / 2
+    np.testing.assert_allclose(inv.swing_room(jnp.asarray(arm.LOWER + 1e-3), jnp.zeros(7)), 0.0)
+    np.testing.assert_allclose(inv.swing_room(jnp.asarray(middle), jnp.asarray(arm.VELOCITY)), 0.0)
+    near = jnp.asarray(arm.UPPER - 0.1)
+    want = 4 / 15 * inv.MAX_DURATION * arm.VELOCITY - 0.1
+    np.testing.assert_allclose(inv.swing_room(near, jnp.asarray(-arm.VELOCITY)), want / inv.ROOM_SCALE, rtol=1e-4)
 
 
 def release_of(action: jnp.ndarray, speed_offset: float = 0.0) -> arm.Release:
