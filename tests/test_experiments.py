@@ -212,6 +212,26 @@ def test_arm_reach(tmp_path):
     assert 0 < result["fastest_level"] <= result["fastest"] < 12 and figure.stat().st_size > 0
 
 
+@pytest.mark.smoke  # a tiny run and its evaluation compiled cold, the release solve (make smoke)
+def test_arm_agent_flies_the_runs_launches_from_the_arm(tmp_path):
+    """A tiny run at the arm's speeds: per throw, the hand's misses are the run's own evaluation's, the
+    arm's are finite, and the arm gives most launches within its tolerance."""
+    from ppt import train
+
+    run, out = tmp_path / "run", tmp_path / "agent.json"
+    quiet = ["--no-progress", "--no-clip", "--no-best-launch"]
+    assert (
+        train.main(["--preset", "tiny", *quiet, "episodes=4", "--run-dir", str(run), "task.bounds.speed=(3.0, 3.2)"])
+        == 0
+    )
+    assert script("arm_agent").main([str(run), "--eval-seeds", "1", "--json", str(out)]) == 0
+    result = read_json(out)
+    (one,) = result["sets"]
+    assert len(one["mean_miss"]["hand"]) == len(one["mean_miss"]["arm"]) == 6 and finite(one["mean_miss"]["arm"])
+    assert 3.0 - 1e-4 <= one["asked_speed"]["min"] <= one["asked_speed"]["max"] <= 3.2 + 1e-4
+    assert one["within_share"] > 0.5
+
+
 def test_arm_inverse(tmp_path):
     """A few launches: the reachable ones are flown, corrected, and scored; the box share follows from
     the drawn share and the drawn speeds' part of the task's speeds."""
