@@ -8,9 +8,11 @@ them (``ppt.learn.evaluation.evaluation_flights``: the policy's launches, set by
 throw's launch (its pitch, yaw and speed, read from the flight's first state) is asked of the arm
 (``ppt.sim.arm_inverse``: the release state, three rounds of correction through MuJoCo C's swing),
 and the plane is flown from the hand's release with the hand's orientation, velocity and spin. The
-arm's base is taken to stand where its hand lets go at the task's launch point: the throw starts
-there, so what differs from the hand-set throw is what the arm gives (its attitude, speed and spin),
-not where it stands. Where the arm cannot meet a launch, it gives the release state nearest to it.
+arm is taken to stand where its hand lets go at the task's launch point, facing the target, as a
+person throwing would: the throw starts there and the arm is asked for the yaw from the target's
+bearing, so what differs from the hand-set throw is what the arm gives (its attitude, speed and
+spin), not where it stands. Where the arm cannot meet a launch, it gives the release state nearest
+to it.
 
 Open loop: each throw's launch is the one the agent chose after the hand-set throws before it, so
 the arm's misses are those of the agent's launches, not of an agent whose history held the arm's
@@ -38,6 +40,7 @@ from ppt.render import load_run
 from ppt.report import write_json
 from ppt.sim import arm
 from ppt.sim import arm_inverse as inv
+from ppt.sim.rotation import axis_angle, heading, quat_mul, yaw_turn
 from ppt.sim.throw import Launch, throw
 from ppt.versions import versions
 
@@ -53,20 +56,36 @@ def asked_launches(trajectory: np.ndarray) -> np.ndarray:
     return np.stack([pitch, np.degrees(np.arctan2(-v[:, 0], v[:, 1])), speed], -1)
 
 
+def facing(start: np.ndarray, target: np.ndarray, asked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The bearings (N,) of the targets from the launch points (radians, the launch yaw's sense) and
+    the asked launches (N, 3) with their yaw taken from that bearing (degrees, within -180 to 180)."""
+    bearing = np.asarray(heading(jnp.asarray(target - start)))
+    relative = asked.copy()
+    relative[:, 1] = (asked[:, 1] - np.degrees(bearing) + 180.0) % 360.0 - 180.0
+    return bearing, relative
+
+
 def arm_throws(fleet, design, start, target, asked, flight_config, model) -> dict:
     """The arm's throws of the asked launches (N, 3) on designs (N,) of ``fleet`` from the launch points
-    ``start`` to ``target`` (N, 3): the misses, the release states' solve misses and the launch errors."""
+    ``start`` to ``target`` (N, 3), the arm facing each target: its misses, whether each launch is
+    reachable (the release solve) and given within 0.1 m/s and 1 degree (the release flown)."""
+    bearing, relative = facing(start, target, asked)
     postures = jnp.asarray(inv.starting_postures(32), jnp.float32)
-    aim = inv.solve_release(inv.chain_of(model), jnp.asarray(asked, jnp.float32), postures, 150)
+    aim = inv.solve_release(inv.chain_of(model), jnp.asarray(relative, jnp.float32), postures, 150)
     release = inv.realise(inv.c_swings(model), aim).release
-    launch = Launch(jnp.asarray(start), release.quat, release.velocity, spin=release.angular_velocity)
+    errors = inv.launch_errors(release, jnp.asarray(relative, jnp.float32))
+    turn = jnp.asarray(bearing, jnp.float32)
+    up = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), (len(bearing), 3))
+    launch = Launch(
+        jnp.asarray(start), quat_mul(axis_angle(up, turn), release.quat), yaw_turn(release.velocity, turn),
+        spin=yaw_turn(release.angular_velocity, turn),
+    )  # fmt: skip
     flight = throw(fleet.take(jnp.asarray(design)), launch, jnp.asarray(target), flight_config)
-    errors = inv.launch_errors(release, jnp.asarray(asked, jnp.float32))
     return {
         "miss": -np.asarray(task.reward(flight, task.task_features(jnp.asarray(start), jnp.asarray(target)))),
         "reachable": np.asarray(aim.miss) <= inv.REACHABLE,
         "within": np.asarray(errors.within()),
-        "speed_error": np.asarray(errors.speed),
+        "relative": relative,
     }
 
 
@@ -89,14 +108,21 @@ def one_set(config, state, search: oracle.SearchConfig, model) -> dict:
         "arm": arm_out["miss"].reshape(throws, episodes),
         "best": np.asarray(found.miss).reshape(throws, episodes),
     }
+    within = arm_out["within"].reshape(throws, episodes)
+    relative = arm_out["relative"]
     return {
         "eval_seed": config.evaluation.seed,
         "mean_miss": {k: v.mean(axis=1).tolist() for k, v in per_throw.items()},
+        "mean_miss_given": {k: float(v[within].mean()) for k, v in per_throw.items()},  # the launches the arm gives
         "reachable_share": float(arm_out["reachable"].mean()),
-        "within_share": float(arm_out["within"].mean()),
-        "asked_speed": {"min": float(asked[:, 2].min()), "max": float(asked[:, 2].max())},
-        "median_speed_error": float(np.median(arm_out["speed_error"])),
-    }
+        "within_share": float(within.mean()),
+        "asked": {
+            name: {"min": float(relative[:, i].min()), "max": float(relative[:, i].max())}
+            for i, name in enumerate(("pitch", "yaw_from_target", "speed"))
+        },
+        "per_launch": {"asked": relative.round(3).tolist(), "within": within.ravel().tolist(),
+                       "hand": per_throw["hand"].ravel().round(4).tolist(), "arm": per_throw["arm"].ravel().round(4).tolist()},
+    }  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -228,8 +228,9 @@ def test_arm_agent_flies_the_runs_launches_from_the_arm(tmp_path):
     result = read_json(out)
     (one,) = result["sets"]
     assert len(one["mean_miss"]["hand"]) == len(one["mean_miss"]["arm"]) == 6 and finite(one["mean_miss"]["arm"])
-    assert 3.0 - 1e-4 <= one["asked_speed"]["min"] <= one["asked_speed"]["max"] <= 3.2 + 1e-4
-    assert one["within_share"] > 0.5
+    speed, yaw = one["asked"]["speed"], one["asked"]["yaw_from_target"]
+    assert 3.0 - 1e-4 <= speed["min"] <= speed["max"] <= 3.2 + 1e-4 and -45.01 <= yaw["min"] <= yaw["max"] <= 45.01
+    assert one["within_share"] > 0.5 and len(one["per_launch"]["within"]) == 6 * len(one["per_launch"]["asked"]) // 6
 
 
 def test_arm_inverse(tmp_path):
