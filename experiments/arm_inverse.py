@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ppt.learn.task import TaskConfig
-from ppt.report import write_json
+from ppt.report import finish_figure, write_json
 from ppt.sim import arm
 from ppt.sim import arm_inverse as inv
 from ppt.versions import versions
@@ -90,10 +90,7 @@ def measure(
 
 
 def figure(result: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # ppt.report chose the Agg backend
 
     launches = np.asarray(result["launches"])
     reachable = np.asarray(result["reachable"])
@@ -104,14 +101,9 @@ def figure(result: dict, path: Path) -> None:
     shown = launches[reachable]
     ax.plot(shown[within, 0], shown[within, 2], ".", color="tab:green", label="achieved within 0.1 m/s, 1 degree")
     ax.plot(shown[~within, 0], shown[~within, 2], "x", color="tab:red", label="reachable, achieved outside")
-    ax.set_xlabel("asked pitch (degrees)")
-    ax.set_ylabel("asked speed (m/s)")
-    ax.set_title("Launches the arm gives (the task's speeds reach 12 m/s)", fontsize=9)
-    ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    labels = ("asked pitch (degrees)", "asked speed (m/s)", "Launches the arm gives (the task's speeds reach 12 m/s)")
+    finish_figure(fig, ax, path, *labels)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from ppt.learn.task import TaskConfig
-from ppt.report import write_json
+from ppt.report import finish_figure, write_json
 from ppt.sim import arm
 from ppt.versions import versions
 
@@ -98,10 +98,7 @@ def reach(samples: int, seed: int, roll: float, width: float, task: TaskConfig) 
 
 
 def figure(result: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # ppt.report chose the Agg backend
 
     mid = [np.mean(b["pitch"]) for b in result["bins"]]
     fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -109,15 +106,14 @@ def figure(result: dict, path: Path) -> None:
     ax.fill_between([p0, p1], s0, s1, color="tab:blue", alpha=0.15, label="the task's launches")
     ax.plot(mid, [b["sampled_speed"] for b in result["bins"]], "o", color="gray", label="best sampled posture")
     ax.plot(mid, [b["speed"] for b in result["bins"]], "o-", color="tab:red", label="after the local search")
-    ax.set_xlabel("launch pitch (degrees)")
-    ax.set_ylabel("fastest release (m/s)")
-    ax.set_title("The arm's fastest level release within its joints' velocity limits", fontsize=9)
     ax.set_ylim(0, s1 + 0.5)
-    ax.legend(fontsize=8, loc="upper right")
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    labels = (
+        "launch pitch (degrees)",
+        "fastest release (m/s)",
+        "The arm's fastest level release within its joints' velocity limits",
+    )
+    finish_figure(fig, ax, path, *labels)
 
 
 def main(argv: list[str] | None = None) -> int:
