@@ -12,7 +12,8 @@ arm is taken to stand where its hand lets go at the task's launch point, facing 
 person throwing would: the throw starts there and the arm is asked for the yaw from the target's
 bearing, so what differs from the hand-set throw is what the arm gives (its attitude, speed and
 spin), not where it stands. Where the arm cannot meet a launch, it gives the release state nearest
-to it.
+to it. Each arm throw is also flown without the hand's spin, to tell the spin's part from the
+attitude's and speed's.
 
 Open loop: each throw's launch is the one the agent chose after the hand-set throws before it, so
 the arm's misses are those of the agent's launches, not of an agent whose history held the arm's
@@ -80,9 +81,14 @@ def arm_throws(fleet, design, start, target, asked, flight_config, model) -> dic
         jnp.asarray(start), quat_mul(axis_angle(up, turn), release.quat), yaw_turn(release.velocity, turn),
         spin=yaw_turn(release.angular_velocity, turn),
     )  # fmt: skip
-    flight = throw(fleet.take(jnp.asarray(design)), launch, jnp.asarray(target), flight_config)
+    planes, features = fleet.take(jnp.asarray(design)), task.task_features(jnp.asarray(start), jnp.asarray(target))
+
+    def miss(launch):
+        return -np.asarray(task.reward(throw(planes, launch, jnp.asarray(target), flight_config), features))
+
     return {
-        "miss": -np.asarray(task.reward(flight, task.task_features(jnp.asarray(start), jnp.asarray(target)))),
+        "miss": miss(launch),
+        "miss_without_spin": miss(launch.replace(spin=None)),  # the arm's attitude and speed alone
         "reachable": np.asarray(aim.miss) <= inv.REACHABLE,
         "within": np.asarray(errors.within()),
         "relative": relative,
@@ -106,6 +112,7 @@ def one_set(config, state, search: oracle.SearchConfig, model) -> dict:
     per_throw = {
         "hand": -np.asarray(rewards),
         "arm": arm_out["miss"].reshape(throws, episodes),
+        "arm_without_spin": arm_out["miss_without_spin"].reshape(throws, episodes),
         "best": np.asarray(found.miss).reshape(throws, episodes),
     }
     within = arm_out["within"].reshape(throws, episodes)
@@ -141,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         m = sets[-1]["mean_miss"]
         print(f"set {seed}: last throw hand {m['hand'][-1]:.3f} m, arm {m['arm'][-1]:.3f} m, best {m['best'][-1]:.3f} m; "
               f"{sets[-1]['within_share']:.1%} of the launches given within 0.1 m/s and 1 degree", file=sys.stderr)  # fmt: skip
-    mean = {k: np.mean([s["mean_miss"][k] for s in sets], axis=0).tolist() for k in ("hand", "arm", "best")}
+    mean = {k: np.mean([s["mean_miss"][k] for s in sets], axis=0).tolist() for k in sets[0]["mean_miss"]}
     result = {
         "command": " ".join(["python", "experiments/arm_agent.py", *(sys.argv[1:] if argv is None else argv)]),
         "device": jax.devices()[0].device_kind, "run_config": {"setting": config.setting, "speed": config.task.bounds.speed},
