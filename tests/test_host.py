@@ -185,3 +185,13 @@ def test_first_of_shapes_shares_one_program_between_fleets_of_the_same_shapes(se
     two, three = fleet.take(np.array([0, 1])), fleet.take(np.array([0, 1, 1]))
     sharing = host.first_of_shapes({"a": two, "b": three, "c": fleet.take(np.array([1, 0]))})
     assert sharing == {"a": "a", "b": "b", "c": "a"}
+
+
+def test_eval_rows_count_throws_and_tell_the_splits_apart():
+    """eval.csv's rows: the throws so far are the step times the environments, the training planes'
+    split 0 and the unseen planes' 1, one row per throw number with its mean and spread."""
+    rewards = {"train": np.array([[-1.0, -0.5], [-3.0, -1.5]]), "unseen": np.array([[-2.0, -1.0]])}
+    rows = host.eval_rows(rewards, step=7, envs=64)
+    assert [(r["split"], r["throw_number"]) for r in rows] == [(0, 1), (0, 2), (1, 1), (1, 2)]
+    assert all(r["step"] == 7 and r["throws"] == 448 for r in rows)
+    assert [float(r["mean"]) for r in rows] == [-2.0, -1.0, -2.0, -1.0] and float(rows[0]["std"]) == 1.0
