@@ -201,6 +201,7 @@ def test_without_a_gl_backend_rendering_fails_in_one_line_and_training_only_warn
     assert not (tmp_path / "figures").exists()
 
 
+@pytest.mark.smoke  # a training run with the estimator's bank: half a minute (make smoke), to keep make test in CI's time
 def test_a_bank_estimators_run_folder_loads_as_its_last_checkpoint(tmp_path):
     """``load_run`` rebuilds a run's state as a resume does, the estimator's bank of throws included
     (a bank run's trainer refuses to build without it)."""
