@@ -54,7 +54,7 @@ def asked_launches(trajectory: np.ndarray) -> np.ndarray:
     v = trajectory[:, 0, 3:6]
     speed = np.linalg.norm(v, axis=-1)
     pitch = np.degrees(np.arcsin(np.clip(v[:, 2] / np.maximum(speed, 1e-9), -1.0, 1.0)))
-    return np.stack([pitch, np.degrees(np.arctan2(-v[:, 0], v[:, 1])), speed], -1)
+    return np.stack([pitch, np.degrees(np.asarray(heading(jnp.asarray(v)))), speed], -1)
 
 
 def facing(start: np.ndarray, target: np.ndarray, asked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -71,8 +71,8 @@ def arm_throws(fleet, design, start, target, asked, flight_config, model) -> dic
     ``start`` to ``target`` (N, 3), the arm facing each target: its misses, whether each launch is
     reachable (the release solve) and given within 0.1 m/s and 1 degree (the release flown)."""
     bearing, relative = facing(start, target, asked)
-    postures = jnp.asarray(inv.starting_postures(32), jnp.float32)
-    aim = inv.solve_release(inv.chain_of(model), jnp.asarray(relative, jnp.float32), postures, 150)
+    postures = jnp.asarray(inv.starting_postures(), jnp.float32)
+    aim = inv.solve_release(inv.chain_of(model), jnp.asarray(relative, jnp.float32), postures)
     release = inv.realise(inv.c_swings(model), aim).release
     errors = inv.launch_errors(release, jnp.asarray(relative, jnp.float32))
     turn = jnp.asarray(bearing, jnp.float32)

@@ -110,8 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--launches", type=int, default=512)
     p.add_argument("--top-speed", type=float, default=3.6, help="m/s: the drawn speeds' top")
-    p.add_argument("--starts", type=int, default=32, help="starting postures of the release-state solve")
-    p.add_argument("--iterations", type=int, default=150, help="Levenberg-Marquardt steps from each start")
+    p.add_argument("--starts", type=int, default=inv.STARTS, help="starting postures of the release-state solve")
+    p.add_argument("--iterations", type=int, default=inv.ITERATIONS, help="Levenberg-Marquardt steps from each start")
     p.add_argument("--engine", choices=("auto", "mjx", "c"), default="auto",
                    help="who flies the swings: MJX (auto on a GPU) or MuJoCo C (auto on a CPU)")  # fmt: skip
     p.add_argument(

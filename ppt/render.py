@@ -401,8 +401,8 @@ def arm_shot(launch: Sequence[float], fleet: Fleet, design: int, flight: FlightC
     flight from the hand with the hand's spin; ``ValueError`` where the arm cannot give the launch."""
     model = arm.build_arm_spec().compile()
     asked = jnp.asarray([launch], jnp.float32)
-    postures = jnp.asarray(arm_inverse.starting_postures(32), jnp.float32)
-    aim = arm_inverse.solve_release(arm_inverse.chain_of(model), asked, postures, 150)
+    postures = jnp.asarray(arm_inverse.starting_postures(), jnp.float32)
+    aim = arm_inverse.solve_release(arm_inverse.chain_of(model), asked, postures)
     if not float(aim.miss[0]) <= arm_inverse.REACHABLE:
         raise ValueError(f"the arm cannot give the launch (pitch, yaw, speed) = {tuple(launch)}: its joints' "
                          "speeds reach about 3.3 m/s (docs/arm.md)")  # fmt: skip

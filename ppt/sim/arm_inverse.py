@@ -47,6 +47,8 @@ ANGLE_SCALE = np.deg2rad(1.0)  # the residuals' units: one degree ...
 SPEED_SCALE = 0.1  # ... and 0.1 m/s
 PULL = 1e-2  # the unknowns' pull towards the ranges' middles and rest, in those units
 ROOM_SCALE = 0.01  # rad: a joint's want of room for the full swing, in the residuals' units (``swing_room``)
+STARTS = 32  # starting postures of the release solve ...
+ITERATIONS = 150  # ... and its Levenberg-Marquardt steps from each (docs/arm.md's numbers)
 REACHABLE = 0.5  # a launch is reachable where the release state meets it within this, in those units
 
 
@@ -210,7 +212,7 @@ def _solve_one(chain: Chain, launch: jax.Array, x0: jax.Array, iterations: int) 
     return x, c
 
 
-def starting_postures(starts: int, seed: int = 0) -> np.ndarray:
+def starting_postures(starts: int = STARTS, seed: int = 0) -> np.ndarray:
     """(starts, 7): the home posture, then postures drawn within the ranges' shares."""
     rng = np.random.default_rng(seed)
     middle, half = (arm.LOWER + arm.UPPER) / 2, RANGE_SHARE * (arm.UPPER - arm.LOWER) / 2
@@ -218,7 +220,7 @@ def starting_postures(starts: int, seed: int = 0) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("iterations",))
-def solve_release(chain: Chain, launch: jax.Array, postures: jax.Array, iterations: int = 60) -> ReleaseState:
+def solve_release(chain: Chain, launch: jax.Array, postures: jax.Array, iterations: int = ITERATIONS) -> ReleaseState:
     """The release state for each launch (B, 3) (pitch deg, yaw deg, speed m/s), from every starting
     posture (S, 7) turned about joint 1 towards the asked yaw, the best start kept. Batched with
     ``vmap`` over launches and starts; the model shared."""
